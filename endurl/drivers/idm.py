@@ -1,0 +1,55 @@
+"""The Intelligent Driver Model with noise (SPEC §2.1), vectorised over vehicles.
+
+This is the one IDM of the platform: HVs, RVs during warm-up and every benchmark use it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MIN_GAP_FLOOR_M = 1e-3
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """IDM parameters of SPEC §2.1 (a, b in m/s², T in s, s0 in m, v0 in m/s)."""
+
+    a: float = 1.0
+    b: float = 1.5
+    T: float = 1.0
+    delta: float = 4.0
+    s0: float = 2.0
+    v0: float = 30.0
+    noise_std: float = 0.2
+
+
+def idm_acceleration(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray, p: IDMParams = IDMParams()) -> np.ndarray:
+    """``a·[1 − (v/v0)^δ − (s*/s)²]`` with ``s* = s0 + max(0, v·T + v·Δv/(2√(ab)))``.
+
+    ``gap`` is bumper-to-bumper (floored at 1e-3); a non-finite gap means no leader, and then
+    the interaction term is 0.
+    """
+    speed = np.asarray(speed, dtype=float)
+    free = 1.0 - (speed / p.v0) ** p.delta
+    has_leader = np.isfinite(gap)
+    s = np.maximum(np.where(has_leader, gap, 1.0), MIN_GAP_FLOOR_M)
+    dv = speed - np.where(has_leader, leader_speed, speed)
+    s_star = p.s0 + np.maximum(0.0, speed * p.T + speed * dv / (2.0 * np.sqrt(p.a * p.b)))
+    interaction = np.where(has_leader, (s_star / s) ** 2, 0.0)
+    return p.a * (free - interaction)
+
+
+def idm_noise(rng: np.random.Generator, n: int, dt: float, p: IDMParams = IDMParams()) -> np.ndarray:
+    """Per-step noise ``√dt · N(0, σ²)`` added to every IDM acceleration (SPEC §2.1)."""
+    return np.sqrt(dt) * rng.normal(0.0, p.noise_std, n)
+
+
+def idm_equilibrium_speed(gap_m: float, p: IDMParams = IDMParams()) -> float:
+    """Speed at which the IDM is in equilibrium at a bumper-to-bumper ``gap_m`` (bisection)."""
+    lo, hi = 0.0, p.v0
+    for _ in range(100):
+        v = 0.5 * (lo + hi)
+        a = idm_acceleration(np.array([v]), np.array([gap_m]), np.array([v]), p)[0]
+        lo, hi = (v, hi) if a > 0 else (lo, v)
+    return 0.5 * (lo + hi)
