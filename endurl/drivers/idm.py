@@ -27,22 +27,37 @@ class IDMParams:
 def idm_acceleration(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarray, p: IDMParams = IDMParams()) -> np.ndarray:
     """``a·[1 − (v/v0)^δ − (s*/s)²]`` with ``s* = s0 + max(0, v·T + v·Δv/(2√(ab)))``.
 
-    ``gap`` is bumper-to-bumper (floored at 1e-3); a non-finite gap means no leader, and then
-    the interaction term is 0.
+    ``gap`` is bumper-to-bumper (floored at 1e-3); an infinite gap (and nan leader speed) means
+    no leader, and then the interaction term is 0. This runs every step for every vehicle, so
+    it is written with few temporaries.
     """
-    speed = np.asarray(speed, dtype=float)
-    free = 1.0 - (speed / p.v0) ** p.delta
-    has_leader = np.isfinite(gap)
-    s = np.maximum(np.where(has_leader, gap, 1.0), MIN_GAP_FLOOR_M)
-    dv = speed - np.where(has_leader, leader_speed, speed)
-    s_star = p.s0 + np.maximum(0.0, speed * p.T + speed * dv / (2.0 * np.sqrt(p.a * p.b)))
-    interaction = np.where(has_leader, (s_star / s) ** 2, 0.0)
-    return p.a * (free - interaction)
+    v = np.asarray(speed, dtype=float)
+    s_star = v - leader_speed  # Δv
+    if np.isnan(s_star).any():  # no leader: Δv does not matter, the gap is infinite
+        np.nan_to_num(s_star, copy=False, nan=0.0)
+    s_star *= 1.0 / (2.0 * np.sqrt(p.a * p.b))
+    s_star += p.T
+    s_star *= v
+    np.maximum(s_star, 0.0, out=s_star)
+    s_star += p.s0
+    s_star /= np.maximum(gap, MIN_GAP_FLOOR_M)
+    s_star *= s_star  # (s*/s)²
+    if p.delta == 4.0:
+        free = v * (1.0 / p.v0)
+        free *= free
+        free *= free
+    else:
+        free = (v / p.v0) ** p.delta
+    out = 1.0 - free
+    out -= s_star
+    if p.a != 1.0:
+        out *= p.a
+    return out
 
 
 def idm_noise(rng: np.random.Generator, n: int, dt: float, p: IDMParams = IDMParams()) -> np.ndarray:
     """Per-step noise ``√dt · N(0, σ²)`` added to every IDM acceleration (SPEC §2.1)."""
-    return np.sqrt(dt) * rng.normal(0.0, p.noise_std, n)
+    return rng.standard_normal(n) * (np.sqrt(dt) * p.noise_std)
 
 
 def idm_equilibrium_speed(gap_m: float, p: IDMParams = IDMParams()) -> float:

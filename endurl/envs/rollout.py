@@ -27,17 +27,21 @@ def rollout(
     record_from: int = 0,
     override: Callable[[int, Scenario], StepOverride | None] | None = None,
     progress: Callable[[int], None] | None = None,
+    stop: Callable[[int, Scenario], bool] | None = None,
 ) -> RolloutResult:
     """Step an already reset ``scenario`` ``steps`` times.
 
     RVs drive as IDM HVs before ``takeover_step`` and by ``controller`` after (SPEC §1.1);
     ``override(step, scenario)`` may replace HV accelerations (perturbations, SPEC §2.2).
-    Steps before ``record_from`` are not recorded.
+    Steps before ``record_from`` are not recorded. ``stop(step, scenario)``, called after each
+    step, ends the rollout early when it returns True.
     """
     rec = TrajectoryRecorder(scenario.dt)
     if controller is not None:
         controller.reset()
+    done = 0
     for k in range(steps):
+        scenario.session.read_fuel = k >= record_from
         rv_accel = None
         if controller is not None and k >= takeover_step:
             rv = scenario.rv_inputs()
@@ -48,4 +52,7 @@ def rollout(
             rec.record(k, state)
         if progress is not None:
             progress(k)
-    return RolloutResult(rec.frame(), scenario.collisions, scenario.overrides, steps)
+        done = k + 1
+        if stop is not None and stop(k, scenario):
+            break
+    return RolloutResult(rec.frame(), scenario.collisions, scenario.overrides, done)

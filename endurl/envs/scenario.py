@@ -6,12 +6,11 @@ RVs' accelerations from the caller (IDM during warm-up when none are given), and
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from endurl.drivers.base import RVInputs, bound_rv_accel
 from endurl.drivers.idm import IDMParams, idm_acceleration, idm_noise
+from endurl.drivers.perturbation import StepOverride  # lives in drivers; re-exported here
 from endurl.sim.networks import BottleneckNetwork, RingNetwork
 from endurl.sim.session import HV, RV, SumoSession, VehicleState
 
@@ -29,14 +28,6 @@ def validate_penetration(penetration: float) -> float:
     if not (0 <= penetration < 1):
         raise ValueError(f"penetration: must be in [0, 1), got {penetration}")
     return penetration
-
-
-@dataclass
-class StepOverride:
-    """HV accelerations that replace the IDM term this step (perturbation events, SPEC §2.2)."""
-
-    vehicle_ids: list[str]
-    accel_mps2: np.ndarray
 
 
 class Scenario:
@@ -134,7 +125,7 @@ class Scenario:
             rv = s.kind == RV
             a[rv] = bound_rv_accel(np.asarray(rv_accel, dtype=float))
         self.last_accel = a
-        v_cmd = np.clip(s.speed_mps + a * self.dt, 0.0, self.speed_limit)
+        v_cmd = np.minimum(np.maximum(s.speed_mps + a * self.dt, 0.0), self.speed_limit)
         self.session.command_speeds(s, v_cmd)
         self.state = self.session.step()
         self.step_index += 1

@@ -160,7 +160,9 @@ class RingNetwork:
         routes = "<routes>\n" + _vtype("hv", self.hv_min_gap_m, "white") + _vtype("rv", self.hv_min_gap_m, "red")
         for i, name in enumerate(self.edges):
             loop = " ".join(self.edges[(i + k) % 4] for k in range(4))
-            routes += f'  <route id="from_{name}" edges="{loop}" repeat="100000"/>\n'
+            # 10,000 laps outlast any run (≥ 1 Mm); SUMO's start-up time grows with the route
+            # (100,000 laps took ~23 s to load, 10,000 take ~0.3 s)
+            routes += f'  <route id="from_{name}" edges="{loop}" repeat="10000"/>\n'
         routes += "</routes>\n"
         net = _cached_net(key, write_inputs, ["--no-internal-links", "true", "--no-turnarounds", "true",
                                               "--junctions.limit-turn-speed", "-1"])

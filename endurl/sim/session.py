@@ -36,6 +36,58 @@ def _backend(name: str):
     raise ValueError(f"backend: unknown SUMO backend {name!r} (libsumo or traci)")
 
 
+class _Accessors:
+    """Per-vehicle getters/setters of the hot path.
+
+    With libsumo these are the SWIG functions themselves, skipping the Python wrapper layer of
+    ``libsumo.vehicle`` (half the cost of each call); with TraCI the usual methods.
+    """
+
+    def __init__(self, sumo, backend: str) -> None:
+        if backend == "libsumo":
+            from libsumo import _libsumo as raw
+
+            self.speed, self.distance = raw.vehicle_getSpeed, raw.vehicle_getDistance
+            self.lane_index, self.fuel = raw.vehicle_getLaneIndex, raw.vehicle_getFuelConsumption
+            self.leader = raw.vehicle_getLeader  # ('', -1) without a leader
+            self.set_speed = raw.vehicle_setSpeed
+        else:
+            self.set_speed = sumo.vehicle.setSpeed
+
+    def register(self, vehicle_id: str, lookahead_m: float) -> None:
+        """Called once per new vehicle (nothing to do for plain getters)."""
+
+    def refresh(self) -> None:
+        """Called once per step before the getters (nothing to do for plain getters)."""
+
+
+class _SubscribedAccessors(_Accessors):
+    """FLOW-style reading over TraCI: every vehicle subscribed, one bulk fetch per step.
+
+    Used by ``jobs/bench.py`` to measure the stack the paper ran on with the same read code.
+    """
+
+    def __init__(self, sumo, backend: str) -> None:
+        super().__init__(sumo, backend)
+        c = sumo.constants
+        self._sumo, self._vars = sumo, (c.VAR_SPEED, c.VAR_DISTANCE, c.VAR_LANE_INDEX,
+                                        c.VAR_FUELCONSUMPTION, c.VAR_ROAD_ID, c.VAR_LANEPOSITION)
+        self._res: dict = {}
+        V = self._vars
+        self.speed = lambda vid: self._res[vid][V[0]]
+        self.distance = lambda vid: self._res[vid][V[1]]
+        self.lane_index = lambda vid: self._res[vid][V[2]]
+        self.fuel = lambda vid: self._res[vid][V[3]]
+        self.leader = lambda vid, look: self._res[vid][c.VAR_LEADER] or ("", -1)
+
+    def register(self, vehicle_id: str, lookahead_m: float) -> None:
+        self._sumo.vehicle.subscribe(vehicle_id, self._vars)
+        self._sumo.vehicle.subscribeLeader(vehicle_id, lookahead_m)
+
+    def refresh(self) -> None:
+        self._res = self._sumo.vehicle.getAllSubscriptionResults()
+
+
 @dataclass
 class VehicleState:
     """Every vehicle on the road after one step; index ``i`` is the same vehicle in all arrays.
@@ -66,9 +118,10 @@ class VehicleState:
     @property
     def leader_speed_mps(self) -> np.ndarray:
         """Speed of each vehicle's leader (nan without one)."""
-        out = np.full(self.n, np.nan)
-        has = self.leader >= 0
-        out[has] = self.speed_mps[self.leader[has]]
+        out = self.speed_mps[self.leader]
+        none = self.leader < 0
+        if none.any():
+            out[none] = np.nan
         return out
 
     @property
@@ -97,6 +150,7 @@ class SumoSession:
         min_gap_m: dict[int, float] | None = None,
         backend: str = "libsumo",
         controlled: bool = True,
+        vehicle_length_m: float = 5.0,
     ) -> None:
         self.files = files
         self.step_length_s = step_length_s
@@ -107,7 +161,11 @@ class SumoSession:
         self.min_gap_m = min_gap_m or {HV: 0.0, RV: 0.0}
         self.backend_name = backend
         self.controlled = controlled
+        self.vehicle_length_m = vehicle_length_m
+        # fuel is read only while someone records it (metrics); control does not need it
+        self.read_fuel = False
         self.sumo = _backend(backend)
+        self._get = (_Accessors if backend == "libsumo" else _SubscribedAccessors)(self.sumo, backend)
         self._started = False
         self._reset_counters()
 
@@ -169,9 +227,10 @@ class SumoSession:
         self.arrived = 0
         self._kind: dict[str, int] = {}
         self._offset: dict[str, float] = {}
-        self._pending: list[str] = []
-        self._commanded: dict[str, float] = {}
+        self._ids: list[str] | None = None
+        self._commanded: tuple[list[str], np.ndarray] | None = None
         self._collided: set[tuple[str, str]] = set()
+        self._changed = True
         self.state: VehicleState | None = None
 
     # -- vehicles ----------------------------------------------------------------------------
@@ -184,34 +243,31 @@ class SumoSession:
     def _register(self, vehicle_id: str) -> None:
         v = self.sumo.vehicle
         self._kind[vehicle_id] = RV if v.getTypeID(vehicle_id) == "rv" else HV
-        c = self.sumo.constants
-        v.subscribe(vehicle_id, [c.VAR_SPEED, c.VAR_ACCELERATION, c.VAR_DISTANCE, c.VAR_ROAD_ID,
-                                 c.VAR_LANEPOSITION, c.VAR_LANE_INDEX, c.VAR_FUELCONSUMPTION])
-        v.subscribeLeader(vehicle_id, self.leader_lookahead_m)
+        self._offset[vehicle_id] = (self.edge_offsets.get(v.getRoadID(vehicle_id), 0.0)
+                                    + v.getLanePosition(vehicle_id) - v.getDistance(vehicle_id))
+        self._get.register(vehicle_id, self.leader_lookahead_m)
         if self.controlled:
             v.setSpeedMode(vehicle_id, SPEED_MODE_SAFE)
             v.setLaneChangeMode(vehicle_id, 0)  # no voluntary lane changes (SPEC §1.2)
-        self._pending.append(vehicle_id)
 
     # -- stepping ----------------------------------------------------------------------------
     def command_speeds(self, state: VehicleState, speeds_mps: np.ndarray) -> None:
-        """Command next speeds for every vehicle of ``state`` (nan: leave to SUMO)."""
-        set_speed = self.sumo.vehicle.setSpeed
-        commanded = self._commanded
-        commanded.clear()
-        for vid, v in zip(state.ids, speeds_mps.tolist()):
-            if v == v:  # not nan
-                set_speed(vid, v)
-                commanded[vid] = v
+        """Command the next speed of every vehicle of ``state`` (SPEC §1.3)."""
+        list(map(self._get.set_speed, state.ids, speeds_mps.tolist()))
+        self._commanded = (state.ids, speeds_mps)
 
     def step(self) -> VehicleState:
         """Advance one step and return the new state; counts collisions and overrides."""
         sim = self.sumo.simulation
         self.sumo.simulationStep()
         self.time_s = sim.getTime()
-        for vid in sim.getDepartedIDList():
-            self._register(vid)
-        self.arrived += sim.getArrivedNumber()
+        departed = sim.getDepartedIDList()
+        arrived = sim.getArrivedIDList()
+        if departed or arrived or self._ids is None:
+            for vid in departed:
+                self._register(vid)
+            self._membership_changed(arrived)
+        self.arrived += len(arrived)
         if sim.getCollidingVehiclesNumber():
             for col in sim.getCollisions():
                 pair = (col.collider, col.victim)
@@ -221,46 +277,90 @@ class SumoSession:
         self.state = self._read()
         return self.state
 
-    def _read(self) -> VehicleState:
-        c = self.sumo.constants
-        results = self.sumo.vehicle.getAllSubscriptionResults()
-        ids = list(results)
-        rows = list(results.values())
+    def _membership_changed(self, arrived) -> None:
+        for vid in arrived:
+            self._kind.pop(vid, None)
+            self._offset.pop(vid, None)
+        prev_ids, prev_speed = (self.state.ids, self.state.speed_mps) if self.state is not None else ([], [])
+        self._prev_speed_by_id = dict(zip(prev_ids, np.asarray(prev_speed).tolist()))
+        ids = list(self._offset)  # departure order: deterministic for a seed
         n = len(ids)
-        index = {vid: i for i, vid in enumerate(ids)}
-        speed = np.fromiter((r[c.VAR_SPEED] for r in rows), float, n)
-        distance = np.fromiter((r[c.VAR_DISTANCE] for r in rows), float, n)
-        if self._pending:  # first sight of a vehicle: fix the odometer's origin on the road
-            for vid in self._pending:
-                r = results.get(vid)
-                if r is not None:
-                    self._offset[vid] = (self.edge_offsets.get(r[c.VAR_ROAD_ID], 0.0)
-                                         + r[c.VAR_LANEPOSITION] - r[c.VAR_DISTANCE])
-            self._pending = [vid for vid in self._pending if vid not in results]
-        offset = self._offset
-        x = distance + np.fromiter((offset[v] for v in ids), float, n)
-        if self.ring_length_m is not None:
-            x %= self.ring_length_m
-        kind = np.fromiter((self._kind[v] for v in ids), np.int8, n)
-        leaders = [r[c.VAR_LEADER] for r in rows]
-        leader = np.fromiter((index.get(lv[0], -1) if lv else -1 for lv in leaders), np.int64, n)
-        gap = np.fromiter((lv[1] if lv and lv[0] else np.inf for lv in leaders), float, n)
-        gap[leader < 0] = np.inf
-        if n:
-            gap += np.where(kind == RV, self.min_gap_m[RV], self.min_gap_m[HV])  # getLeader excludes ego minGap
-        follower, follower_gap = _followers(leader, gap)
-        if self._commanded:
-            cmd = self._commanded
-            self.overrides += sum(1 for vid, v in zip(ids, speed.tolist())
-                                  if vid in cmd and v < cmd[vid] - OVERRIDE_TOLERANCE_MPS)
+        self._ids = ids
+        self._index = {vid: i for i, vid in enumerate(ids)}
+        self._kind_arr = np.fromiter((self._kind[v] for v in ids), np.int8, n)
+        self._offset_arr = np.fromiter((self._offset[v] for v in ids), float, n)
+        self._min_gap_arr = np.where(self._kind_arr == RV, self.min_gap_m[RV], self.min_gap_m[HV])
+        self._arange = np.arange(n)
+        self._no_fuel = np.full(n, np.nan)
+        self._single_lane = np.zeros(n, dtype=np.int64)
+        for a in (self._kind_arr, self._no_fuel, self._single_lane):
+            a.flags.writeable = False  # shared between steps
+        self._changed = True
+
+    def _read(self) -> VehicleState:
+        """The state of every vehicle, with one libsumo getter per vehicle and quantity.
+
+        (Plain getters are cheaper than subscriptions in libsumo: measured in jobs/bench.py.)
+        Ring leaders come from the order along the ring; bottleneck leaders from getLeader.
+        """
+        get = self._get
+        get.refresh()
+        ids, n = self._ids, len(self._ids)
+        speed = np.fromiter(map(get.speed, ids), float, n)
+        x = np.fromiter(map(get.distance, ids), float, n)
+        x += self._offset_arr
+        if self.ring_length_m is not None and n > 1:
+            L = self.ring_length_m
+            x %= L
+            lane = self._single_lane
+            order = x.argsort()
+            leader = np.empty(n, dtype=np.int64)
+            leader[order[:-1]] = order[1:]
+            leader[order[-1]] = order[0]
+            gap = x[leader]
+            gap -= x
+            gap %= L
+            gap -= self.vehicle_length_m
+            follower = np.empty(n, dtype=np.int64)  # one lane, a cycle: invert the permutation
+            follower[leader] = self._arange
+            follower_gap = gap[follower]
+        else:
+            if self.ring_length_m is not None:
+                x %= self.ring_length_m
+            lane = np.fromiter(map(get.lane_index, ids), np.int64, n)
+            look, index = self.leader_lookahead_m, self._index
+            leaders = [get.leader(vid, look) for vid in ids]
+            leader = np.fromiter((index.get(lv[0], -1) for lv in leaders), np.int64, n)
+            gap = np.fromiter((lv[1] for lv in leaders), float, n)
+            gap[leader < 0] = np.inf
+            gap += self._min_gap_arr  # getLeader excludes the ego's minGap
+            follower, follower_gap = _followers(leader, gap)
+        if self._changed:
+            prev = self._prev_speed_by_id
+            prev_speed = np.fromiter((prev.get(vid, np.nan) for vid in ids), float, n)
+            new = np.isnan(prev_speed)
+            prev_speed[new] = speed[new]
+            accel = (speed - prev_speed) / self.step_length_s
+            if new.any():  # first sight: SUMO's own value
+                accel[new] = [self.sumo.vehicle.getAcceleration(ids[i]) for i in np.flatnonzero(new)]
+        else:
+            accel = speed - self.state.speed_mps
+            accel /= self.step_length_s
+        if self._commanded is not None:
+            cmd_ids, cmd = self._commanded
+            if not self._changed and cmd_ids is ids:
+                self.overrides += int(np.count_nonzero(speed < cmd - OVERRIDE_TOLERANCE_MPS))
+            else:
+                cmd_by_id = dict(zip(cmd_ids, cmd.tolist()))
+                self.overrides += sum(1 for vid, s in zip(ids, speed.tolist())
+                                      if vid in cmd_by_id and s < cmd_by_id[vid] - OVERRIDE_TOLERANCE_MPS)
+            self._commanded = None
+        fuel = np.fromiter(map(get.fuel, ids), float, n) if self.read_fuel else self._no_fuel
+        self._changed = False
         return VehicleState(
-            time_s=self.time_s, ids=ids, kind=kind, x_m=x,
-            lane=np.fromiter((r[c.VAR_LANE_INDEX] for r in rows), np.int64, n),
-            speed_mps=speed,
-            accel_mps2=np.fromiter((r[c.VAR_ACCELERATION] for r in rows), float, n),
-            leader=leader, gap_m=gap, follower=follower, follower_gap_m=follower_gap,
-            fuel_mg_per_s=np.fromiter((r[c.VAR_FUELCONSUMPTION] for r in rows), float, n),
-            index=index,
+            time_s=self.time_s, ids=ids, kind=self._kind_arr, x_m=x, lane=lane, speed_mps=speed,
+            accel_mps2=accel, leader=leader, gap_m=gap, follower=follower, follower_gap_m=follower_gap,
+            fuel_mg_per_s=fuel, index=self._index,
         )
 
 

@@ -1,0 +1,111 @@
+#!/usr/bin/env python
+"""Steps per second of the simulation core, all measured in this run on this machine.
+
+(a) raw SUMO stepping with SUMO's own car-following, (b) this platform (Python IDM control
+through libsumo), (c) the same Python control through TraCI with per-vehicle subscriptions
+(the FLOW stack the paper ran on). Ring: 22 cars, dt 0.1. Bottleneck: 3600 veh/h, dt 0.5,
+measured after the road has filled. Each measurement runs in a fresh process.
+
+    python jobs/bench.py            # readable table
+    python jobs/bench.py --json     # one JSON object
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+SCENARIOS = {
+    # name: (warm-up steps before timing, timed steps for libsumo modes, timed steps for traci)
+    # few timed steps in the bottleneck: SUMO's own car-following soon drives a different
+    # traffic state (fewer vehicles) than the IDM, and the comparison is of the same state
+    "ring": (500, 20000, 2000),
+    "bottleneck": (700, 200, 100),
+}
+
+
+def _network(name: str):
+    from endurl.sim.networks import BottleneckNetwork, RingNetwork
+
+    return RingNetwork(length_m=260.0) if name == "ring" else BottleneckNetwork(inflow_veh_per_h=3600.0)
+
+
+def _measure(name: str, mode: str, queue) -> None:
+    """One timing in this (fresh) process; puts steps/s on ``queue``."""
+    from endurl.envs.scenario import Scenario
+
+    fill, steps, traci_steps = SCENARIOS[name]
+    backend = "traci" if mode == "traci" else "libsumo"
+    scenario = Scenario(_network(name), 0.0, seed=0, backend=backend)
+    try:
+        scenario.reset()
+        for _ in range(fill):  # every mode starts timing from the same filled traffic state
+            scenario.step()
+        if mode == "raw":
+            sumo = scenario.session.sumo
+            for vid in scenario.state.ids:  # hand every vehicle back to SUMO's car-following
+                sumo.vehicle.setSpeed(vid, -1)
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                sumo.simulationStep()
+            rate = steps / (time.perf_counter() - t0)
+        else:
+            n = traci_steps if mode == "traci" else steps
+            t0 = time.perf_counter()
+            for _ in range(n):
+                scenario.step()
+            rate = n / (time.perf_counter() - t0)
+        queue.put(rate)
+    finally:
+        scenario.close()
+
+
+def measure(name: str, mode: str) -> float:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_measure, args=(name, mode, q))
+    p.start()
+    rate = q.get(timeout=900)
+    p.join()
+    return rate
+
+
+def bench_core() -> dict:
+    out = {}
+    for name in SCENARIOS:
+        raw = measure(name, "raw")
+        platform = measure(name, "platform")
+        traci = measure(name, "traci")
+        out[name] = {
+            "raw_steps_per_s": round(raw, 1),
+            "platform_steps_per_s": round(platform, 1),
+            "traci_steps_per_s": round(traci, 1),
+            "vs_raw": round(platform / raw, 3),
+            "vs_traci": round(platform / traci, 2),
+        }
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args(argv)
+    result = bench_core()
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{'scenario':<12}{'raw SUMO':>12}{'platform':>12}{'TraCI':>12}{'vs raw':>9}{'vs TraCI':>10}")
+    for name, r in result.items():
+        print(f"{name:<12}{r['raw_steps_per_s']:>12.0f}{r['platform_steps_per_s']:>12.0f}"
+              f"{r['traci_steps_per_s']:>12.0f}{r['vs_raw']:>9.2f}{r['vs_traci']:>10.1f}")
+    print("(steps per second; vs raw = platform / raw, vs TraCI = platform / TraCI)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
