@@ -1,0 +1,145 @@
+#!/usr/bin/env python
+"""Fit a perturbation profile from I-24 MOTION trajectories (SPEC §2.3) and compare accelerations.
+
+    python jobs/fit_profile.py TRAJECTORIES.json [MORE.json ...] --out profile.yaml --figure accel.png \\
+        [--idm-trajectory trajectory.parquet] [--network ring|bottleneck]
+
+Streams the files (JSON array or one document per line, .gz accepted), keeps the car-following
+samples, segments acceleration events and writes the fitted profile (YAML, loadable with
+``jobs/simulate.py --perturb --profile``). The figure overlays the histogram of the real
+car-following accelerations with that of the HVs of an IDM simulation: a trajectory table from
+``jobs/simulate.py`` (``--idm-trajectory``; the last ``--idm-window-steps`` steps), or, without
+one, a ring run at 260 m simulated here in a subprocess. The share inside ±0.5 m/s² is printed
+for both.
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import pandas as pd  # noqa: E402
+from pydantic import ValidationError  # noqa: E402
+
+from endurl.realworld import (  # noqa: E402
+    AccelHistogram,
+    FilterConfig,
+    acceleration_histogram_figure,
+    car_following_data,
+    fit_profile,
+)
+from endurl.realworld.i24 import FEET_M  # noqa: E402
+
+
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("trajectories", nargs="+", type=Path, help="I-24 MOTION trajectory files")
+    p.add_argument("--out", type=Path, required=True, help="profile YAML to write")
+    p.add_argument("--figure", type=Path, required=True, help="acceleration histogram PNG to write")
+    p.add_argument("--idm-trajectory", type=Path, default=None, help="trajectory.parquet of an IDM run")
+    p.add_argument("--idm-window-steps", type=int, default=3600, help="last steps of the IDM run to use")
+    p.add_argument("--network", default="ring", help="network the profile is for: ring or bottleneck")
+    p.add_argument("--speed-limit", type=float, default=31.0, help="speed limit of the data, m/s")
+    p.add_argument("--threshold", type=float, default=0.5, help="event threshold, m/s²")
+    p.add_argument("--lane-width-ft", type=float, default=12.0, help="lane width for lanes from y, feet")
+    p.add_argument("--tail", type=float, default=0.005, help="quantile that sets the range ends")
+    p.add_argument("--seed", type=int, default=0, help="seed of the IDM ring run (without --idm-trajectory)")
+    return p.parse_args(argv)
+
+
+def _config(args: argparse.Namespace) -> FilterConfig:
+    try:
+        return FilterConfig(speed_limit_mps=args.speed_limit, event_threshold_mps2=args.threshold,
+                            lane_width_m=args.lane_width_ft * FEET_M)
+    except ValidationError as e:
+        err = e.errors()[0]
+        raise ValueError(f"{'.'.join(map(str, err['loc'])) or 'config'}: {err['msg']}") from None
+
+
+def _validate(args: argparse.Namespace) -> FilterConfig:
+    """Everything checkable before the (long) pass over the data."""
+    for path in args.trajectories:
+        if not path.is_file():
+            raise ValueError(f"trajectories: no such file {path}")
+    if args.network not in ("ring", "bottleneck"):
+        raise ValueError(f"network: unknown network {args.network!r} (ring or bottleneck)")
+    if not 0 <= args.tail < 0.5:
+        raise ValueError(f"tail: must be in [0, 0.5), got {args.tail}")
+    if args.idm_window_steps <= 0:
+        raise ValueError(f"idm-window-steps: must be positive, got {args.idm_window_steps}")
+    if args.idm_trajectory is not None and not args.idm_trajectory.is_file():
+        raise ValueError(f"idm-trajectory: no such file {args.idm_trajectory}")
+    return _config(args)
+
+
+def idm_accelerations(traj: pd.DataFrame, window_steps: int, where: str) -> pd.Series:
+    """HV accelerations of the last ``window_steps`` recorded steps of a trajectory table."""
+    missing = {"step", "kind", "accel_mps2"} - set(traj.columns)
+    if missing:
+        raise ValueError(f"idm-trajectory: {where} lacks the column(s) {', '.join(sorted(missing))}")
+    steps = traj["step"].drop_duplicates().sort_values()
+    last = traj[traj["step"].isin(steps.iloc[-window_steps:]) & (traj["kind"] == "hv")]
+    if last.empty:
+        raise ValueError(f"idm-trajectory: {where} has no HV rows")
+    return last["accel_mps2"]
+
+
+def simulate_idm_ring(seed: int, workdir: Path) -> Path:
+    """A 260-m IDM ring run (SPEC §1.1, 6100 steps) in its own process (libsumo: one per process)."""
+    out = workdir / "idm_ring"
+    cmd = [sys.executable, str(ROOT / "jobs" / "simulate.py"), "--env", "ring", "--controller", "idm",
+           "--length", "260", "--seed", str(seed), "--steps", "6100", "--out", str(out)]
+    print("simulating the IDM ring:", " ".join(cmd[1:]), flush=True)
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        tail = (res.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise RuntimeError(f"the IDM ring simulation failed: {tail}")
+    return out / "trajectory.parquet"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    try:
+        cfg = _validate(args)
+        idm = None
+        if args.idm_trajectory is not None:  # read before the long pass: a bad table fails fast
+            idm = idm_accelerations(pd.read_parquet(args.idm_trajectory), args.idm_window_steps,
+                                    str(args.idm_trajectory))
+            idm_label = f"IDM in simulation ({args.idm_trajectory.name}, HVs, last {args.idm_window_steps} steps)"
+        data = car_following_data(args.trajectories, cfg)
+        print(data.describe())
+        profile = fit_profile(data, network=args.network, tail=args.tail)
+    except ValueError as e:  # TrajectoryFormatError is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    names = ", ".join(p.name for p in args.trajectories)
+    profile.to_yaml(args.out, comment=(
+        f"perturbation profile fitted from {names} (jobs/fit_profile.py, SPEC §2.3)\n{data.describe()}"))
+    print(f"profile → {args.out}")
+    print("  " + "\n  ".join(f"{k}: {v}" for k, v in profile.model_dump().items()))
+    try:
+        if idm is None:
+            with tempfile.TemporaryDirectory(prefix="endurl-fit-") as tmp:
+                traj = simulate_idm_ring(args.seed, Path(tmp))
+                idm = idm_accelerations(pd.read_parquet(traj), args.idm_window_steps, "the ring run")
+            idm_label = f"IDM in simulation (ring 260 m, seed {args.seed}, HVs, last {args.idm_window_steps} steps)"
+    except (RuntimeError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    real = data.accel
+    sim = AccelHistogram.of(idm.to_numpy())
+    acceleration_histogram_figure({f"real car-following ({names})": real, idm_label: sim}, args.figure,
+                                  "Accelerations: real car-following vs IDM")
+    print(f"figure → {args.figure}")
+    print(f"share inside ±0.5 m/s²: real {real.share_within:.1%} (n = {real.n:,}), "
+          f"IDM {sim.share_within:.1%} (n = {sim.n:,})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
