@@ -3,26 +3,42 @@
 
     python jobs/simulate.py --env ring --controller idm --length 260 --seed 0 --steps 6100 --out out/ring
     python jobs/simulate.py --env bottleneck --controller idm --inflow 3600 --seed 0 --steps 1300 --out out/bn
+    python jobs/simulate.py --env ring --perturb [--profile profile.yaml] ...   (SPEC §2.2 perturbations
+        over the measurement window; the applied events go to perturbations.json)
+
+The evaluation protocol of SPEC §7 (every metric of SPEC §6 in summary.json, the
+wave-attenuation figure in wave_attenuation.png):
+
+    python jobs/simulate.py --env ring --controller fs --penetration 0.05 --protocol perturbed --out out/fs
+    python jobs/simulate.py --env ring --density 81 --controller bcm --n-rv 3 --protocol stability --out out/bcm
+
+Without --protocol the job is a plain run of --steps: RVs drive by IDM during the warm-up
+(ring 2500, bottleneck 100 steps) and by --controller after; metrics over the last 3600 / 720 steps.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from endurl.drivers.perturbation import PerturbationProfile, Perturber  # noqa: E402
 from endurl.envs.rollout import rollout  # noqa: E402
 from endurl.envs.scenario import Scenario, validate_penetration  # noqa: E402
-from endurl.metrics.traffic import (exit_throughput_veh_per_h, mean_speed,  # noqa: E402
-                                    ring_throughput_veh_per_h, speed_std_across_vehicles, window)
+from endurl.experiments.controllers import check_controller, controller_names, make_controller  # noqa: E402
+from endurl.experiments.protocol import (BOTTLENECK_WARMUP_STEPS, PROTOCOLS, RING_WARMUP_STEPS,  # noqa: E402
+                                         check_inputs, evaluate, window_flags, window_metrics)
+from endurl.metrics.traffic import window  # noqa: E402
 from endurl.sim.networks import BottleneckNetwork, RingNetwork  # noqa: E402
 
 ENVS = ("ring", "bottleneck")
-CONTROLLERS = ("idm",)
+CONTROLLERS = controller_names()
 SUMMARY_WINDOW_STEPS = {"ring": 3600, "bottleneck": 720}
+WARMUP_STEPS = {"ring": RING_WARMUP_STEPS, "bottleneck": BOTTLENECK_WARMUP_STEPS}
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -37,6 +53,16 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="steps to simulate (ring 6100, bottleneck 1300)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--perturb", action="store_true",
+                   help="real-world perturbations of the HVs over the measurement window (SPEC §2.2)")
+    p.add_argument("--profile", type=Path, default=None,
+                   help="perturbation profile YAML (with --perturb; default: the SPEC profile of --env)")
+    p.add_argument("--protocol", default=None,
+                   help="run the evaluation protocol of SPEC §7 instead of --steps: " + " or ".join(PROTOCOLS))
+    p.add_argument("--n-rv", type=int, default=None, help="ring RV count (instead of round(22·penetration))")
+    p.add_argument("--warmup-steps", type=int, default=None, help="protocol warm-up (ring 2500, bottleneck 100)")
+    p.add_argument("--horizon-s", type=float, default=None, help="protocol stabilisation horizon (s, default 1200)")
+    p.add_argument("--window-s", type=float, default=None, help="protocol measured window (s, default 360)")
     return p.parse_args(argv)
 
 
@@ -44,8 +70,7 @@ def build_network(args: argparse.Namespace) -> RingNetwork | BottleneckNetwork:
     """Validate the command line into a network, before SUMO starts (raises ValueError)."""
     if args.env not in ENVS:
         raise ValueError(f"env: unknown environment {args.env!r} (choose from {', '.join(ENVS)})")
-    if args.controller not in CONTROLLERS:
-        raise ValueError(f"controller: unknown controller {args.controller!r} (choose from {', '.join(CONTROLLERS)})")
+    check_controller(args.controller)
     validate_penetration(args.penetration)
     if args.steps is not None and args.steps <= 0:
         raise ValueError(f"steps: must be positive, got {args.steps}")
@@ -61,14 +86,68 @@ def build_network(args: argparse.Namespace) -> RingNetwork | BottleneckNetwork:
                              penetration=args.penetration)
 
 
+def protocol_call(args: argparse.Namespace) -> dict:
+    """The keyword arguments of ``evaluate`` for ``--protocol`` (raises ValueError)."""
+    if args.env not in ENVS:
+        raise ValueError(f"env: unknown environment {args.env!r} (choose from {', '.join(ENVS)})")
+    if args.steps is not None:
+        raise ValueError("steps: the protocol sets its own budgets (use --warmup-steps, --horizon-s, --window-s)")
+    if args.perturb:
+        raise ValueError("perturb: with --protocol, use --protocol perturbed for perturbations")
+    if args.protocol == "perturbed" and args.n_rv is None and args.penetration == 0 and args.controller != "idm":
+        raise ValueError(f"penetration: controller {args.controller!r} needs RVs (penetration > 0 or --n-rv)")
+    call = dict(env=args.env, controller=args.controller, penetration=args.penetration, seed=args.seed,
+                density=args.density, inflow=args.inflow, protocol=args.protocol)
+    for name, value in (("n_rv", args.n_rv), ("ring_length_m", args.length), ("profile", args.profile),
+                        ("warmup_steps", args.warmup_steps), ("stabilization_horizon_s", args.horizon_s),
+                        ("window_s", args.window_s)):
+        if value is not None:
+            call[name] = value
+    check_inputs(**call)
+    return call
+
+
+def run_protocol(args: argparse.Namespace) -> int:
+    try:
+        call = protocol_call(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    result = evaluate(**call, out_dir=args.out)
+    result.trajectory.to_parquet(args.out / "trajectory.parquet", index=False)
+    result.write_summary(args.out / "summary.json")
+    if result.perturbations:
+        (args.out / "perturbations.json").write_text(json.dumps({"applied": result.perturbations}, indent=1))
+    print(json.dumps(result.summary(), indent=2))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
+    if args.protocol is not None:
+        return run_protocol(args)
     try:
+        for name in ("n_rv", "warmup_steps", "horizon_s", "window_s"):
+            if getattr(args, name) is not None:
+                raise ValueError(f"{name}: only used with --protocol")
         network = build_network(args)
+        controller = make_controller(args.controller, args.env, network)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     steps = args.steps or (6100 if args.env == "ring" else 1300)
+    try:  # the profile is validated before SUMO starts
+        if args.profile is not None and not args.perturb:
+            raise ValueError("profile: --profile is only used with --perturb")
+        profile = (PerturbationProfile.from_yaml(args.profile) if args.profile is not None
+                   else PerturbationProfile.for_network(args.env)) if args.perturb else None
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    perturber = None
+    if profile is not None:  # the measurement window: the last 3600 (ring) / 720 (bottleneck) steps
+        start = max(0, steps - SUMMARY_WINDOW_STEPS[args.env])
+        perturber = Perturber(profile, start, steps - start, network.step_length_s, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with Scenario(network, args.penetration, seed=args.seed) as scenario:
@@ -76,26 +155,29 @@ def main(argv: list[str] | None = None) -> int:
             if (k + 1) % max(1, steps // 10) == 0:
                 print(f"  step {k + 1}/{steps}  t={scenario.session.time_s:.1f}s  vehicles={scenario.state.n}", flush=True)
 
-        result = rollout(scenario, steps, progress=progress)
+        result = rollout(scenario, steps, controller, takeover_step=WARMUP_STEPS[args.env], progress=progress,
+                         override=perturber)
     wall = time.perf_counter() - t0
     traj = result.trajectory
     last = window(traj, SUMMARY_WINDOW_STEPS[args.env])
-    if args.env == "ring":
-        throughput = ring_throughput_veh_per_h(last, network.length_m, network.step_length_s)
-    else:
-        throughput = exit_throughput_veh_per_h(last, network.step_length_s)
+    metrics = window_metrics(last, network)
     summary = {
         "env": args.env, "controller": args.controller, "penetration": args.penetration, "seed": args.seed,
         "ring_length_m": getattr(network, "length_m", None) if args.env == "ring" else None,
         "inflow_veh_per_h": network.inflow_veh_per_h if args.env == "bottleneck" else None,
-        "mean_speed": mean_speed(last),
-        "speed_std_across_vehicles": speed_std_across_vehicles(last),
-        "throughput_veh_per_h": throughput,
+        **metrics,
         "collisions": result.collisions, "overrides": result.overrides,
-        "steps": steps, "wall_s": wall,
+        "perturbed": perturber is not None,
+        "perturbation_events": len(perturber.applied) if perturber is not None else 0,
+        "steps": steps, "wall_s": wall, "flags": window_flags(metrics),
     }
+    summary = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in summary.items()}
     traj.to_parquet(args.out / "trajectory.parquet", index=False)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if perturber is not None:
+        (args.out / "perturbations.json").write_text(json.dumps(
+            {"profile": perturber.profile.model_dump(), "window_start_step": perturber.window_start_step,
+             "window_steps": perturber.window_steps, "applied": perturber.applied}, indent=1))
     from endurl.viz.figures import time_space_diagram
 
     time_space_diagram(traj, args.out / "time_space.png",

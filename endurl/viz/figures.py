@@ -27,3 +27,37 @@ def time_space_diagram(traj: pd.DataFrame, path: Path, title: str, max_points: i
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def wave_attenuation_figure(traj: pd.DataFrame, path: Path, lead_id: str, rv_ids: list[str], behind_ids: list[str],
+                            start_step: int, end_step: int, perturbation_step: int, title: str) -> Path:
+    """Speed traces around the standard perturbation (SPEC §6, WAR; the paper's
+    wave-attenuation figure): the perturbed HV just ahead of the RVs, the RVs (front first)
+    and the HVs just behind them."""
+    df = traj[(traj["step"] >= start_step) & (traj["step"] < end_step)]
+    fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
+
+    def trace(vid: str, **style) -> None:
+        rows = df[df["vehicle_id"] == vid]
+        ax.plot(rows["time_s"], rows["speed_mps"], **style)
+
+    trace(lead_id, color="tab:red", lw=2.0, label=f"perturbed HV ({lead_id})")
+    blues = plt.cm.Blues([0.9 - 0.5 * i / max(1, len(rv_ids) - 1) for i in range(len(rv_ids))])
+    for i, vid in enumerate(rv_ids):
+        labelled = len(rv_ids) <= 4 or i in (0, len(rv_ids) - 1)  # a long platoon: its front and rear
+        trace(vid, color=blues[i], lw=1.4, label=f"RV ({vid})" if labelled else None)
+    greys = ["black", "dimgray", "darkgray", "silver"]
+    for i, vid in enumerate(behind_ids):
+        trace(vid, color=greys[min(i, 3)], lw=1.2, ls="--", label=f"HV behind #{i + 1} ({vid})")
+    at = traj.loc[traj["step"] == perturbation_step, "time_s"]
+    if len(at):
+        ax.axvline(float(at.iloc[0]), color="tab:red", lw=0.8, ls=":")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("speed (m/s)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

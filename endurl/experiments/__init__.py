@@ -1,0 +1,1 @@
+"""Experiments: the controller registry, the evaluation protocol (SPEC §7), sweeps and reports."""

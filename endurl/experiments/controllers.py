@@ -1,0 +1,105 @@
+"""Controller registry: a name → a factory ``(env_name, network, **options) -> RVController | None``.
+
+``None`` means no RV controller: the RV slots drive by IDM all run long ("idm", SPEC §3).
+Classic controllers take no options; learned ones (added by later issues: "endurl_safety",
+"endurl_efficiency", "rl_local", "rl_global") receive theirs, e.g. a policy checkpoint path,
+through :func:`make_controller`'s ``**options`` (and so through
+``endurl.experiments.protocol.evaluate(..., **options)``). A factory must reject options it
+does not know with a ``ValueError`` naming the option, before any simulation starts.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+from endurl.drivers.base import RVController
+from endurl.drivers.controllers import (BOTTLENECK_DESIRED_SPEED_MPS, LACC_BOTTLENECK_GAINS, LACC_RING_GAINS,
+                                        BilateralControl, FollowerStopper, LinearACC, PIWithSaturation,
+                                        ring_desired_speed)
+from endurl.sim.networks import VEHICLE_LENGTH_M, BottleneckNetwork, RingNetwork
+
+Network = RingNetwork | BottleneckNetwork
+ControllerFactory = Callable[..., "RVController | None"]
+ENVS = ("ring", "bottleneck")
+
+_REGISTRY: dict[str, ControllerFactory] = {}
+
+
+def register(name: str, factory: ControllerFactory, replace: bool = False) -> None:
+    """Add a controller; names are unique unless ``replace``."""
+    if name in _REGISTRY and not replace:
+        raise ValueError(f"controller: {name!r} is already registered")
+    _REGISTRY[name] = factory
+
+
+def controller_names() -> tuple[str, ...]:
+    return tuple(_REGISTRY)
+
+
+def check_controller(name: str) -> str:
+    if name not in _REGISTRY:
+        raise ValueError(f"controller: unknown controller {name!r} (choose from {', '.join(_REGISTRY)})")
+    return name
+
+
+def make_controller(name: str, env_name: str, network: Network, **options) -> RVController | None:
+    """Build controller ``name`` for ``network`` of ``env_name`` ("ring" or "bottleneck")."""
+    check_controller(name)
+    if env_name not in ENVS:
+        raise ValueError(f"env: unknown environment {env_name!r} (choose from {', '.join(ENVS)})")
+    return _REGISTRY[name](env_name, network, **options)
+
+
+def _no_options(name: str, options: dict) -> None:
+    if options:
+        raise ValueError(f"{next(iter(options))}: unknown option for controller {name!r} (it takes none)")
+
+
+def desired_speed(env_name: str, network: Network) -> float:
+    """FS's U / BCM's v_des: 0.94·v_eq(L) in the ring, 5 m/s in the bottleneck (SPEC §3)."""
+    if env_name == "ring":
+        return ring_desired_speed(network.length_m, network.n_vehicles, VEHICLE_LENGTH_M)
+    return BOTTLENECK_DESIRED_SPEED_MPS
+
+
+def _idm(env_name: str, network: Network, **options) -> None:
+    _no_options("idm", options)
+    return None
+
+
+def _fs(env_name: str, network: Network, **options) -> FollowerStopper:
+    _no_options("fs", options)
+    return FollowerStopper(desired_speed(env_name, network))
+
+
+def _piws(env_name: str, network: Network, **options) -> PIWithSaturation:
+    _no_options("piws", options)
+    return PIWithSaturation()
+
+
+def _bcm(env_name: str, network: Network, **options) -> BilateralControl:
+    _no_options("bcm", options)
+    return BilateralControl(desired_speed(env_name, network))
+
+
+def _lacc(env_name: str, network: Network, **options) -> LinearACC:
+    _no_options("lacc", options)
+    return LinearACC(**(LACC_RING_GAINS if env_name == "ring" else LACC_BOTTLENECK_GAINS))
+
+
+for _name, _factory in (("idm", _idm), ("fs", _fs), ("piws", _piws), ("bcm", _bcm), ("lacc", _lacc)):
+    register(_name, _factory)
+
+
+# Learned controllers (issue 7): options policy (a policy dir, an MLflow run id, or
+# "train:<name>" with trials_dir), csc, tracking_uri; see endurl.rl.controller.
+def _learned(name: str) -> ControllerFactory:
+    def factory(env_name: str, network: Network, **options):
+        from endurl.rl.controller import make_learned_controller
+
+        return make_learned_controller(name, env_name, network, **options)
+
+    return factory
+
+
+for _name in ("endurl_safety", "endurl_efficiency", "rl_local"):
+    register(_name, _learned(_name))

@@ -1,0 +1,61 @@
+"""Safety metrics of SPEC §6: time to collision (TTC) and deceleration rate to avoid a crash
+(DRAC), of each RV with respect to its leader, from the trajectory table.
+
+Per-vehicle metrics are about the RVs (``kind == "rv"``). In the IDM baseline the RV slots are
+driven by IDM (SPEC §3: "use the vehicle that sits in the RV's slot"); a table without any RV
+row falls back to every vehicle (:func:`controlled_rows`).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from endurl.drivers.idm import MIN_GAP_FLOOR_M
+
+
+def controlled_rows(traj: pd.DataFrame) -> pd.DataFrame:
+    """Rows of the RVs, or every row when the table has no RV (a 100 % HV run)."""
+    rv = traj["kind"] == "rv"
+    return traj[rv] if rv.any() else traj
+
+
+def _closing(traj: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """``(closing speed v_f − v_l, gap)``; the closing speed is 0 without a leader."""
+    gap = traj["gap_m"].to_numpy(dtype=float)
+    dv = traj["speed_mps"].to_numpy(dtype=float) - traj["leader_speed_mps"].to_numpy(dtype=float)
+    dv = np.where(np.isfinite(gap) & np.isfinite(dv), dv, 0.0)
+    return dv, np.maximum(np.where(np.isfinite(gap), gap, np.inf), MIN_GAP_FLOOR_M)
+
+
+def time_to_collision(traj: pd.DataFrame) -> np.ndarray:
+    """TTC per row: ``gap/(v_f − v_l)`` when closing in (v_f > v_l), else ∞ (SPEC §6).
+
+    ``gap_m`` is bumper-to-bumper (``s − l`` in the SPEC's front-to-front notation), floored
+    at 1 mm like the IDM's gap.
+    """
+    dv, gap = _closing(traj)
+    out = np.full(len(dv), np.inf)
+    closing = dv > 0
+    out[closing] = gap[closing] / dv[closing]
+    return out
+
+
+def drac(traj: pd.DataFrame) -> np.ndarray:
+    """DRAC per row: ``(v_f − v_l)²/gap`` when closing in, else 0 (SPEC §6), in m/s²."""
+    dv, gap = _closing(traj)
+    out = np.zeros(len(dv))
+    closing = dv > 0
+    out[closing] = dv[closing] ** 2 / gap[closing]
+    return out
+
+
+def worst_ttc(traj: pd.DataFrame) -> float:
+    """Lowest TTC over the table's rows and RVs (s); ∞ when no RV ever closes in."""
+    rows = controlled_rows(traj)
+    return float(time_to_collision(rows).min()) if len(rows) else float("nan")
+
+
+def worst_drac(traj: pd.DataFrame) -> float:
+    """Highest DRAC over the table's rows and RVs (m/s²); 0 when no RV ever closes in."""
+    rows = controlled_rows(traj)
+    return float(drac(rows).max()) if len(rows) else float("nan")
