@@ -178,7 +178,9 @@ class SumoSession:
             binary, "-n", str(self.files.net), "-r", str(self.files.routes),
             "--step-length", str(self.step_length_s), "--seed", str(seed),
             "--no-step-log", "true", "--no-warnings", "true", "--time-to-teleport", "-1",
-            "--collision.action", "warn", "--collision.check-junctions", "true",
+            # SUMO's default lane-level collision check; its optional junction check flags the
+            # overlap of the two converging lane shapes inside a zipper merge as collisions
+            "--collision.action", "warn", "--collision.check-junctions", "false",
             "--device.emissions.probability", "0",
         ]
 
