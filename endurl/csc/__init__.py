@@ -1,0 +1,1 @@
+"""Congestion Stage Classifier (SPEC §4): labels, zone observations, data, network, training."""

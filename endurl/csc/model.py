@@ -1,0 +1,156 @@
+"""The CSC network (SPEC §4: MLP 20 → 32 → 16 → 16 → 6, ReLU) and its run-time wrapper.
+
+:class:`CSCNet` is the one definition, trained by :mod:`endurl.csc.train` and evaluated by
+:class:`CongestionStageClassifier` at run time for every RV every step (vectorised over RVs,
+torch with one intra-op thread). Output unit ``k`` is ``CongestionStage(k)``.
+
+A trained CSC is stored as ``csc_state.pt``: ``{"state_dict", "meta"}`` loaded with
+``torch.load(weights_only=True)`` (no pickled code). MLflow runs carry it next to the logged
+``mlflow.pytorch`` model, so ``load`` accepts a local file, a local model directory, or an
+MLflow URI (``runs:/<run_id>/model``, ``models:/…``) from the local tracking store.
+"""
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from endurl.csc.labels import N_STAGES, CongestionStage
+from endurl.csc.observation import OBS_SIZE, check_observations, zone_observations
+from endurl.sim.session import VehicleState
+
+LAYER_SIZES = (OBS_SIZE, 32, 16, 16, N_STAGES)
+STATE_FILE = "csc_state.pt"
+
+
+class CSCNet(nn.Module):
+    """MLP 20 → 32 → 16 → 16 → 6 with ReLU; returns logits over :class:`CongestionStage`."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for i, (a, b) in enumerate(itertools.pairwise(LAYER_SIZES)):
+            layers.append(nn.Linear(a, b))
+            if i < len(LAYER_SIZES) - 2:
+                layers.append(nn.ReLU())
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layers(x)
+
+
+class CongestionStageClassifier:
+    """Raw zone observations (n, 20) → stages (n,), for every RV every step.
+
+    ``num_threads`` sets torch's intra-op threads for this process (1: the per-step calls are
+    tiny and extra threads only add overhead and contend with the simulation).
+    """
+
+    def __init__(self, net: CSCNet, meta: dict | None = None, num_threads: int | None = 1) -> None:
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
+        self.net = net.eval()
+        self.meta = dict(meta or {})
+
+    # -- inference ---------------------------------------------------------------------------
+    def logits(self, obs) -> np.ndarray:
+        x = check_observations(obs)
+        if len(x) == 0:
+            return np.zeros((0, N_STAGES), dtype=np.float32)
+        with torch.inference_mode():
+            return self.net(torch.from_numpy(np.ascontiguousarray(x))).numpy()
+
+    def predict(self, obs) -> np.ndarray:
+        """Stage value (int64) of each observation: the stage expected 10 steps ahead."""
+        x = check_observations(obs)
+        if len(x) == 0:
+            return np.zeros(0, dtype=np.int64)
+        with torch.inference_mode():
+            return self.net(torch.from_numpy(np.ascontiguousarray(x))).argmax(dim=1).numpy()
+
+    def one_hot(self, obs) -> np.ndarray:
+        """(n, 6) float32 one-hot of :meth:`predict`, the vector RL observations carry (SPEC §5)."""
+        stage = self.predict(obs)
+        out = np.zeros((len(stage), N_STAGES), dtype=np.float32)
+        out[np.arange(len(stage)), stage] = 1.0
+        return out
+
+    def predict_state(self, state: VehicleState, rv_indices, ring_length_m: float | None) -> np.ndarray:
+        """Zone observations of ``rv_indices`` in ``state``, classified."""
+        return self.predict(zone_observations(state, rv_indices, ring_length_m))
+
+    @staticmethod
+    def stage_names(stages) -> list[str]:
+        return [CongestionStage(int(s)).name for s in np.asarray(stages).ravel()]
+
+    # -- storage -----------------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"state_dict": self.net.state_dict(), "meta": self.meta}, path)
+        return path
+
+    @classmethod
+    def from_state(cls, blob: dict, num_threads: int | None = 1) -> CongestionStageClassifier:
+        net = CSCNet()
+        net.load_state_dict(blob["state_dict"])
+        return cls(net, blob.get("meta") or {}, num_threads=num_threads)
+
+    @classmethod
+    def load(cls, path_or_uri: str | Path, tracking_uri: str | None = None,
+             num_threads: int | None = 1) -> CongestionStageClassifier:
+        """From a ``csc_state.pt`` file, a directory holding one (or an MLflow model), or an
+        MLflow URI resolved against ``tracking_uri`` (default: MLflow's current one)."""
+        text = str(path_or_uri)
+        local = Path(text)
+        if "://" not in text and ":/" not in text:
+            if not local.exists():
+                raise FileNotFoundError(f"path_or_uri: no CSC at {text}")
+            return cls._load_local(local, num_threads)
+        import tempfile
+
+        import mlflow
+
+        if text.startswith("file:"):
+            from urllib.parse import urlparse
+
+            return cls._load_local(Path(urlparse(text).path), num_threads)
+        client = mlflow.MlflowClient(tracking_uri)
+        with tempfile.TemporaryDirectory() as tmp:
+            if text.startswith("runs:/"):
+                # the run carries csc_state.pt itself: no model resolution through MLflow's
+                # global tracking URI (which would fall back to ./mlflow.db)
+                run_id = text[len("runs:/"):].split("/")[0]
+                local = client.download_artifacts(run_id, f"csc/{STATE_FILE}", tmp)
+            else:
+                previous = mlflow.get_tracking_uri()
+                if tracking_uri is not None:
+                    mlflow.set_tracking_uri(tracking_uri)
+                try:
+                    local = mlflow.artifacts.download_artifacts(artifact_uri=text, dst_path=tmp)
+                finally:
+                    mlflow.set_tracking_uri(previous)
+            return cls._load_local(Path(local), num_threads)
+
+    @classmethod
+    def _load_local(cls, path: Path, num_threads: int | None) -> CongestionStageClassifier:
+        if path.is_dir():
+            found = sorted(path.rglob(STATE_FILE))
+            if found:
+                path = found[0]
+            elif (path / "MLmodel").exists():
+                import mlflow.pytorch
+
+                module = mlflow.pytorch.load_model(str(path))
+                net = CSCNet()
+                net.load_state_dict(module.state_dict())
+                return cls(net, {}, num_threads=num_threads)
+            else:
+                raise FileNotFoundError(f"path_or_uri: {path} holds neither {STATE_FILE} nor an MLflow model")
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(blob, dict) or "state_dict" not in blob:
+            raise ValueError(f"path_or_uri: {path} is not a CSC state file")
+        return cls.from_state(blob, num_threads=num_threads)
