@@ -1,0 +1,317 @@
+"""A sweep's report in ``results/<sweep>/`` (PLATFORM.md, Outputs; SPEC §6, §7).
+
+- ``table.md`` / ``table.csv``: the paper's main table. Rows are penetration × controller,
+  columns per environment (and density/inflow) the six metrics TTC, DRAC, FE, throughput,
+  CAV, WAR; each cell ``mean ± std (n)`` over the seeds (sample std, ddof = 1). RL+L (ring)
+  and RL+G (bottleneck) share the ``RL`` row; the ``EnduRL`` row takes its safety and
+  stability cells (TTC, DRAC, CAV, WAR) from the safety+stability RV and its efficiency cells
+  (FE, throughput) from the efficiency RV (SPEC §7). ``table_values.csv`` has the same numbers
+  in long form.
+- ``stabilization.md`` / ``.csv``: paper Table I. For each controller and seed the minimum RV
+  count that stabilised the ring (searched upwards), then the time to stabilise and the
+  average speed once stable at that count; mean ± std over the seeds that stabilised.
+- ``figures/``: each metric against penetration per environment, the stabilisation times
+  against RV count, and a copy of every per-run figure of the lowest seed.
+
+Conventions: a TTC of ∞ (no closing approach in the window) is the safest value; when only
+some seeds give ∞ the cell shows the finite seeds' mean and ``[k ∞]``. WAR is ``Unstable``
+when traffic stabilised in no seed; when only some seeds give a WAR, the cell is over those
+and says ``(k of n, m Unstable)``. Failed trials are not in the cells; they are listed below.
+"""
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from endurl.experiments.tracking import atomic_write_text
+
+CONTROLLER_ORDER = ("idm", "fs", "piws", "bcm", "lacc", "rl", "endurl")
+ROW_NAMES = {"idm": "IDM", "fs": "FS", "piws": "PIwS", "bcm": "BCM", "lacc": "LACC", "rl": "RL+L / RL+G",
+             "endurl": "EnduRL"}
+# controller → (table row, which metrics of that row it supplies; None = all)
+ROW_OF = {"idm": ("idm", None), "fs": ("fs", None), "piws": ("piws", None), "bcm": ("bcm", None),
+          "lacc": ("lacc", None), "rl_local": ("rl", None), "rl_global": ("rl", None),
+          "endurl_safety": ("endurl", ("ttc_worst_s", "drac_worst", "cav", "war")),
+          "endurl_efficiency": ("endurl", ("fuel_mpg", "throughput_veh_per_h"))}
+# metric → (column name, decimals)
+TABLE_METRICS = {"ttc_worst_s": ("TTC (s)", 2), "drac_worst": ("DRAC (m/s²)", 3), "fuel_mpg": ("FE (mpg)", 2),
+                 "throughput_veh_per_h": ("Throughput (veh/h)", 0), "cav": ("CAV (m/s²)", 3),
+                 "war": ("WAR", 3)}
+
+
+def env_label(env: str, density=None, inflow=None) -> str:
+    if env == "ring":
+        return f"Ring {float(density):.3g} veh/km"
+    return f"Bottleneck {float(inflow):.4g} veh/h"
+
+
+def frame(records: list[dict], stage: str) -> pd.DataFrame:
+    """Finished trials of ``stage`` as one row each: the grid point's parameters and its metrics."""
+    rows = []
+    for r in records:
+        if r["stage"] != stage or r.get("status") != "finished":
+            continue
+        rows.append({**r["params"], **(r.get("metrics") or {}), "key": r["key"]})
+    return pd.DataFrame(rows)
+
+
+def _to_float(values) -> np.ndarray:
+    out = []
+    for v in values:
+        if v is None or isinstance(v, str):
+            out.append(np.nan)
+        else:
+            try:
+                out.append(float(v))
+            except (TypeError, ValueError):
+                out.append(np.nan)
+    return np.asarray(out, dtype=float)
+
+
+def summarize(values, metric: str, stable=None) -> dict:
+    """Mean, sample std and counts over seeds, with ∞ (TTC) and unstable runs (``stable`` is
+    False: WAR is "Unstable") kept apart."""
+    x = _to_float(values)
+    n = len(x)
+    inf = int(np.isinf(x).sum())
+    finite = x[np.isfinite(x)]
+    unstable = sum(s is False or s == 0 for s in stable) if stable is not None else 0
+    return {"n": n, "n_valid": len(finite), "n_inf": inf, "n_unstable": int(unstable),
+            "mean": float(finite.mean()) if len(finite) else math.nan,
+            "std": float(finite.std(ddof=1)) if len(finite) > 1 else math.nan}
+
+
+def format_cell(s: dict, metric: str, decimals: int) -> str:
+    n = s["n"]
+    if n == 0:
+        return ""
+    if s["n_valid"] == 0:
+        if s["n_inf"] == n:
+            return f"∞ ({n})"
+        return f"Unstable ({n})" if metric == "war" and s.get("n_unstable") == n else f"n/a ({n})"
+    body = f"{s['mean']:.{decimals}f}"
+    if s["n_valid"] > 1:
+        body += f" ± {s['std']:.{decimals}f}"
+    if metric == "war" and s["n_valid"] < n:
+        unstable = f", {s['n_unstable']} Unstable" if s.get("n_unstable") else ""
+        return f"{body} ({s['n_valid']} of {n}{unstable})"
+    if s["n_inf"]:
+        return f"{body} ({n}) [{s['n_inf']} ∞]"
+    return f"{body} ({n})"
+
+
+def main_table(df: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The paper-layout table (strings) and the long-form numbers behind it."""
+    if df.empty:
+        return pd.DataFrame(), pd.DataFrame()
+    df = df.copy()
+    df["env_label"] = [env_label(e, d, q) for e, d, q in
+                       zip(df["env"], df.get("density", [None] * len(df)), df.get("inflow", [None] * len(df)))]
+    envs = list(dict.fromkeys(sorted(df["env_label"], key=lambda s: (not s.startswith("Ring"), s))))
+    long_rows = []
+    for (label, controller, p), g in df.groupby(["env_label", "controller", "penetration"], sort=False):
+        row, only = ROW_OF[controller]
+        for metric in TABLE_METRICS:
+            if only is not None and metric not in only:
+                continue
+            if metric not in g:
+                continue
+            stable = [None if isinstance(v, float) and math.isnan(v) else v for v in g["stable"]] \
+                if metric == "war" and "stable" in g else None
+            s = summarize(g[metric].tolist(), metric, stable)
+            long_rows.append({"env": label, "row": row, "controller": controller, "penetration": p,
+                              "metric": metric, **s})
+    long = pd.DataFrame(long_rows)
+    table_rows = []
+    pens = sorted(df["penetration"].unique())
+    rows_present = [r for r in CONTROLLER_ORDER if r in set(long["row"])] if len(long) else []
+    for p in pens:
+        for row in rows_present:
+            cells = {"Penetration": f"{p * 100:g} %", "Controller": ROW_NAMES[row]}
+            any_cell = False
+            for label in envs:
+                for metric, (col, dec) in TABLE_METRICS.items():
+                    sel = long[(long["env"] == label) & (long["row"] == row) & (long["penetration"] == p)
+                               & (long["metric"] == metric)]
+                    text = format_cell(sel.iloc[0].to_dict(), metric, dec) if len(sel) else ""
+                    any_cell |= bool(text)
+                    cells[f"{label}: {col}"] = text
+            if any_cell:
+                table_rows.append(cells)
+    return pd.DataFrame(table_rows), long
+
+
+def markdown(df: pd.DataFrame) -> str:
+    """A GitHub-flavoured markdown table (no extra dependency)."""
+    if df.empty:
+        return "_no finished runs_\n"
+    cols = list(df.columns)
+    lines = ["| " + " | ".join(cols) + " |", "| " + " | ".join("---" for _ in cols) + " |"]
+    for _, r in df.iterrows():
+        lines.append("| " + " | ".join(str(r[c]).replace("|", "\\|") for c in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Paper Table I: per controller the minimum stabilising RV count (over seeds), the time to
+    stabilise and the average speed once stable at that count (mean ± std over stable seeds)."""
+    if df.empty:
+        return pd.DataFrame()
+    order = {c: i for i, c in enumerate(("idm", "fs", "piws", "bcm", "lacc", "endurl_safety", "endurl_efficiency"))}
+    rows = []
+    for controller, g in sorted(df.groupby("controller"), key=lambda kv: order.get(kv[0], 99)):
+        n = len(g)
+        mins = [int(m) for m in _to_float(g["min_rvs"]) if np.isfinite(m)]
+        stable = g[np.isfinite(_to_float(g["min_rvs"]))]
+        tried = f"{int(g['rvs_from'].min())}–{int(g['rvs_to'].max())}"
+        if controller == "idm":
+            tried = "no RVs (all IDM)"
+        if not mins:
+            rows.append({"Controller": ROW_NAMES.get(controller, controller),
+                         "Min. RVs": "never stable" if controller == "idm"
+                         else f"not stable with ≤ {int(g['rvs_to'].max())}",
+                         "Time to stabilise (s)": "—", "Avg. speed once stable (m/s)": "—",
+                         "Seeds stable": f"0/{n}", "RV counts searched": tried})
+            continue
+        t = summarize(stable["time_to_stabilize_s"].tolist(), "time")
+        v = summarize(stable["stable_mean_speed"].tolist(), "speed")
+        rows.append({"Controller": ROW_NAMES.get(controller, controller),
+                     "Min. RVs": f"{min(mins)}" if min(mins) == max(mins) else f"{min(mins)}–{max(mins)}",
+                     "Time to stabilise (s)": format_cell(t, "time", 1),
+                     "Avg. speed once stable (m/s)": format_cell(v, "speed", 2),
+                     "Seeds stable": f"{len(mins)}/{n}", "RV counts searched": tried})
+    return pd.DataFrame(rows)
+
+
+# -- figures ------------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def metric_figures(long: pd.DataFrame, out_dir: Path) -> list[Path]:
+    """One figure per environment: each table metric against penetration, one line per table row."""
+    if long.empty:
+        return []
+    plt = _plt()
+    paths = []
+    for env, g in long.groupby("env", sort=False):
+        fig, axes = plt.subplots(2, 3, figsize=(13, 7), dpi=100)
+        for ax, (metric, (col, _)) in zip(axes.ravel(), TABLE_METRICS.items()):
+            gm = g[g["metric"] == metric]
+            for row in CONTROLLER_ORDER:
+                gr = gm[gm["row"] == row].sort_values("penetration")
+                if gr.empty:
+                    continue
+                ax.errorbar(gr["penetration"] * 100, gr["mean"], yerr=gr["std"].fillna(0), marker="o",
+                            capsize=3, label=ROW_NAMES[row])
+            ax.set_title(col)
+            ax.set_xlabel("penetration (%)")
+        axes.ravel()[0].legend(fontsize=8)
+        fig.suptitle(f"{env}: mean ± std over seeds")
+        fig.tight_layout()
+        path = out_dir / f"metrics_{env.split()[0].lower()}_{env.split()[1]}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def stabilization_figure(df: pd.DataFrame, out_dir: Path) -> list[Path]:
+    """Time to stabilise against the minimum stabilising RV count, one point per controller and seed."""
+    if df.empty or "min_rvs" not in df:
+        return []
+    ok = df[np.isfinite(_to_float(df["min_rvs"]))]
+    if ok.empty:
+        return []
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=100)
+    for controller, g in ok.groupby("controller", sort=False):
+        ax.scatter(_to_float(g["min_rvs"]), _to_float(g["time_to_stabilize_s"]), s=40,
+                   label=ROW_NAMES.get(controller, controller))
+    ax.set_xlabel("minimum number of RVs that stabilises the ring")
+    ax.set_ylabel("time to stabilise (s)")
+    ax.set_title("Stabilisation of the ring (paper Table I)")
+    ax.legend()
+    fig.tight_layout()
+    path = out_dir / "stabilization.png"
+    fig.savefig(path)
+    plt.close(fig)
+    return [path]
+
+
+def copy_run_figures(records: list[dict], trials_dir: Path, out_dir: Path) -> list[Path]:
+    """Per-run figures of the lowest seed of each grid point, copied as ``<trial key>_<name>.png``."""
+    fin = [r for r in records if r.get("status") == "finished" and r.get("figures")]
+    if not fin:
+        return []
+    min_seed = min(int(r["params"].get("seed", 0)) for r in fin)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for r in fin:
+        if int(r["params"].get("seed", 0)) != min_seed:
+            continue
+        for name, rel in r["figures"].items():
+            src = trials_dir / r["key"] / rel
+            if src.is_file():
+                dst = out_dir / f"{r['key']}_{Path(rel).name}"
+                shutil.copyfile(src, dst)
+                paths.append(dst)
+    return paths
+
+
+# -- the whole report -----------------------------------------------------------------------------
+def failures_md(records: list[dict]) -> str:
+    failed = [r for r in records if r.get("status") == "failed"]
+    if not failed:
+        return ""
+    lines = [f"\n**{len(failed)} failed trial(s)** (not in the table; rerun the sweep to retry them):\n"]
+    lines += [f"- `{r['key']}`: {(r.get('error') or '').splitlines()[0] if r.get('error') else 'error'}"
+              for r in failed]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(sweep_name: str, records: list[dict], results_dir: Path, trials_dir: Path,
+                 figures: bool = True) -> dict:
+    """Write every report file; returns ``{"files": [...], "summary": {...}}``."""
+    results_dir = Path(results_dir)
+    files: list[Path] = []
+    ev = [r for r in records if r["stage"] == "evaluate"]
+    st = [r for r in records if r["stage"] == "stability"]
+
+    table, long = main_table(frame(ev, "evaluate"))
+    head = (f"# {sweep_name}: main table\n\nmean ± std (number of seeds) over the perturbation window "
+            f"(SPEC §6–7). TTC/DRAC/CAV/WAR: safety+stability RV; FE/throughput: efficiency RV.\n\n")
+    atomic_write_text(results_dir / "table.md", head + markdown(table) + failures_md(ev))
+    atomic_write_text(results_dir / "table.csv", table.to_csv(index=False))
+    atomic_write_text(results_dir / "table_values.csv", long.to_csv(index=False))
+    files += [results_dir / "table.md", results_dir / "table.csv", results_dir / "table_values.csv"]
+
+    sdf = frame(st, "stability")
+    stab = stabilization_table(sdf)
+    head = (f"# {sweep_name}: stabilisation (paper Table I)\n\nRing, RVs take over after the warm-up, "
+            f"stable = speed std across vehicles ≤ 0.2 m/s for 100 steps (SPEC §6). Time: mean ± std "
+            f"(seeds) at the minimum stabilising RV count.\n\n")
+    atomic_write_text(results_dir / "stabilization.md", head + markdown(stab) + failures_md(st))
+    atomic_write_text(results_dir / "stabilization.csv", stab.to_csv(index=False))
+    files += [results_dir / "stabilization.md", results_dir / "stabilization.csv"]
+
+    if figures:
+        fig_dir = results_dir / "figures"
+        fig_dir.mkdir(parents=True, exist_ok=True)
+        files += metric_figures(long, fig_dir)
+        files += stabilization_figure(sdf, fig_dir)
+        files += copy_run_figures(ev + st, trials_dir, fig_dir / "runs")
+    summary = {"evaluate_finished": sum(r["status"] == "finished" for r in ev),
+               "evaluate_failed": sum(r["status"] == "failed" for r in ev),
+               "stability_finished": sum(r["status"] == "finished" for r in st),
+               "stability_failed": sum(r["status"] == "failed" for r in st)}
+    return {"files": files, "summary": summary}

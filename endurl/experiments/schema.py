@@ -1,0 +1,399 @@
+"""The sweep file: one YAML document that describes a whole study (PLATFORM.md, Sweep files).
+
+A sweep names the study, where it is tracked, the Ray resources, and the stages to run
+(``csc``, ``train``, ``evaluate``, ``stability``, ``report``) with their grids and budgets.
+It is data: it is read with ``yaml.safe_load`` semantics (plus a duplicate-key check) and
+validated by the pydantic models below before anything starts. Every model forbids unknown
+keys, types are strict (no "0.5" for 0.5, no ``true`` for 1), and impossible values (density at
+or above the jam density, SPEC §1.1; a penetration outside (0, 1); a learned controller without
+a policy) are errors. :func:`load_sweep` turns every problem into one line naming the field.
+
+This module imports only pydantic, PyYAML and the network constants, so validating a sweep
+takes well under a second (Ray and MLflow are imported later, by the runner).
+"""
+from __future__ import annotations
+
+import re
+import typing
+from pathlib import Path
+from typing import Annotated, Literal
+
+import yaml
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError,
+                      field_validator, model_validator)
+
+from endurl.sim.networks import JAM_DENSITY_VEH_PER_KM
+
+ENVS = ("ring", "bottleneck")
+CLASSIC_CONTROLLERS = ("idm", "fs", "piws", "bcm", "lacc")
+LEARNED_CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
+CONTROLLERS = CLASSIC_CONTROLLERS + LEARNED_CONTROLLERS
+# RL+L is the ring baseline and RL+G the bottleneck one (SPEC §3); the others run on both.
+CONTROLLER_ENVS = {"rl_local": ("ring",), "rl_global": ("bottleneck",)}
+RING_VEHICLES = 22  # SPEC §1.1
+
+EnvName = Literal["ring", "bottleneck"]
+ControllerName = Literal["idm", "fs", "piws", "bcm", "lacc",
+                         "endurl_safety", "endurl_efficiency", "rl_local", "rl_global"]
+LearnedControllerName = Literal["endurl_safety", "endurl_efficiency", "rl_local", "rl_global"]
+
+
+class SweepError(ValueError):
+    """A sweep file that cannot run; ``str()`` is one line naming the file and the field."""
+
+
+class _FieldError(ValueError):
+    """A cross-field error raised from a model validator, with the path of the field at fault."""
+
+    def __init__(self, loc: tuple, message: str) -> None:
+        super().__init__(message)
+        self.loc = loc
+        self.message = message
+
+
+# -- value checks (messages name the quantity; the field path is added by load_sweep) --------
+def _density(value: float) -> float:
+    if not value > 0:
+        raise ValueError(f"density must be positive, got {value}")
+    if value >= JAM_DENSITY_VEH_PER_KM:
+        raise ValueError(f"density {value:g} veh/km is at or above the jam density "
+                         f"{JAM_DENSITY_VEH_PER_KM:g} veh/km (SPEC §1.1)")
+    return float(value)
+
+
+def _penetration(value: float) -> float:
+    if not 0 < value < 1:
+        raise ValueError(f"penetration must be in (0, 1) (a share of RVs, 0.05 = 5 %), got {value:g}")
+    return float(value)
+
+
+def _unique(values: list) -> list:
+    dup = sorted({v for v in values if values.count(v) > 1}, key=str)
+    if dup:
+        raise ValueError(f"duplicate entries {dup}")
+    return values
+
+
+Density = Annotated[float, AfterValidator(_density)]
+Inflow = Annotated[float, Field(gt=0, le=10000, description="veh/h")]
+Penetration = Annotated[float, AfterValidator(_penetration)]
+Seed = Annotated[int, Field(ge=0, lt=2**31)]
+StepsScale = Annotated[float, Field(gt=0, le=1)]
+Seeds = Annotated[list[Seed], Field(min_length=1), AfterValidator(_unique)]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+# -- common parts ------------------------------------------------------------------------------
+class Tracking(Strict):
+    """MLflow store: ``<store>/mlflow.db`` (sqlite) and ``<store>/artifacts``; one experiment per sweep."""
+
+    store: str = "mlruns"
+    experiment: str | None = None  # default: the sweep name
+
+
+class RayResources(Strict):
+    """Where trials run. ``address`` (or ``--address`` / ``RAY_ADDRESS``) joins an existing cluster."""
+
+    address: str | None = None
+    num_cpus: Annotated[int, Field(ge=1)] | None = None  # local Ray only; default: every CPU
+    cpus_per_trial: Annotated[float, Field(gt=0)] = 1.0
+    max_concurrent_trials: Annotated[int, Field(ge=1)] | None = None  # default: CPUs / cpus_per_trial
+
+
+class RingLevels(Strict):
+    densities: Annotated[list[Density], Field(min_length=1), AfterValidator(_unique)] = [85.0]
+
+
+class BottleneckLevels(Strict):
+    inflows: Annotated[list[Inflow], Field(min_length=1), AfterValidator(_unique)] = [3600.0]
+
+
+class EnvGrid(Strict):
+    """The environments of a stage and their levels: ring densities (veh/km), bottleneck inflows (veh/h)."""
+
+    ring: RingLevels | None = None
+    bottleneck: BottleneckLevels | None = None
+
+    @model_validator(mode="after")
+    def _some_env(self) -> "EnvGrid":
+        if self.ring is None and self.bottleneck is None:
+            raise ValueError("give at least one environment (ring and/or bottleneck)")
+        return self
+
+    def levels(self) -> list[tuple[str, str, float]]:
+        """``(env, level name, value)`` for every environment level, ring first."""
+        out: list[tuple[str, str, float]] = []
+        if self.ring is not None:
+            out += [("ring", "density", d) for d in self.ring.densities]
+        if self.bottleneck is not None:
+            out += [("bottleneck", "inflow", q) for q in self.bottleneck.inflows]
+        return out
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(e for e in ENVS if getattr(self, e) is not None)
+
+
+class Stage(Strict):
+    enabled: bool = True
+
+
+# -- stages ------------------------------------------------------------------------------------
+class CSCStage(Stage):
+    """Congestion Stage Classifier (SPEC §4), one per environment: collection runs as trials,
+    then one training trial per environment. ``preset`` (``endurl.csc`` presets: ``paper`` the
+    SPEC §4 data grid and budgets, ``quick`` minutes) gives everything not set here."""
+
+    preset: Literal["quick", "paper"] = "paper"
+    envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = ["ring", "bottleneck"]
+    densities: Annotated[list[Density], Field(min_length=1), AfterValidator(_unique)] | None = None  # ring data
+    inflows: Annotated[list[Inflow], Field(min_length=1), AfterValidator(_unique)] | None = None  # bottleneck data
+    seeds: Seeds | None = None
+    epochs: Annotated[int, Field(ge=1)] | None = None
+    reuse: bool = True  # reuse a CSC trained earlier with the same configuration (any sweep)
+
+
+class PPOOptions(Strict):
+    """Overrides of the SPEC §5 PPO configuration (``endurl.rl.config.TrainSpec``; absent keys
+    keep its defaults)."""
+
+    lr: Annotated[float, Field(gt=0, lt=1)] | None = None
+    entropy_coeff: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=2, max_length=2)] | None = None
+    train_batch_size: Annotated[int, Field(ge=1)] | None = None
+    minibatch_size: Annotated[int, Field(ge=1)] | None = None
+    num_envs_per_env_runner: Annotated[int, Field(ge=1)] | None = None
+
+
+class TrainStage(Stage):
+    """PPO policies (SPEC §5) for the learned controllers, per environment and penetration."""
+
+    policies: Annotated[list[LearnedControllerName], Field(min_length=1), AfterValidator(_unique)]
+    envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = ["ring", "bottleneck"]
+    penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] = [0.05]
+    iterations: Annotated[int, Field(ge=1)] = 100  # PPO training iterations per policy
+    num_env_runners: Annotated[int, Field(ge=0)] = 1
+    seed: Seed = 0
+    reuse: bool = True  # reuse a policy trained earlier with the same configuration
+    time_budget_s: Annotated[float, Field(gt=0)] | None = None  # stop a policy's training after this wall time
+    ppo: PPOOptions | None = None
+
+
+class EvaluateStage(Stage):
+    """The main table (SPEC §7): envs × controllers × penetrations × seeds, one trial each."""
+
+    protocol: Literal["perturbed", "stability"] = "perturbed"
+    envs: EnvGrid = EnvGrid(ring=RingLevels(), bottleneck=BottleneckLevels())
+    controllers: Annotated[list[ControllerName], Field(min_length=1), AfterValidator(_unique)]
+    penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] = [0.05, 0.2, 0.4, 0.6]
+    seeds: Seeds = [0, 1, 2, 3, 4]
+    steps_scale: StepsScale = 1.0  # shrinks every step budget of the protocol (smoke runs, tests)
+    horizon_s: Annotated[float, Field(gt=0)] = 1200.0  # ring: time the RVs get to stabilise before the window
+    # explicit policies for learned controllers: an MLflow run id or a checkpoint directory
+    policies: dict[LearnedControllerName, str] = {}
+
+
+class StabilityStage(Stage):
+    """Paper Table I (SPEC §6): per controller and seed, the fewest RVs (searched upwards from
+    ``min_rvs`` to ``max_rvs``) that stabilise the ring at ``density`` within ``horizon_s``."""
+
+    density: Density = 81.0
+    controllers: Annotated[list[ControllerName], Field(min_length=1),
+                           AfterValidator(_unique)] = ["idm", "fs", "piws", "bcm", "lacc"]
+    min_rvs: Annotated[int, Field(ge=1, le=RING_VEHICLES - 1)] = 1
+    max_rvs: Annotated[int, Field(ge=1, le=RING_VEHICLES - 1)] = 13
+    seeds: Seeds = [0]
+    horizon_s: Annotated[float, Field(gt=0)] = 1200.0  # time the RVs get to stabilise the ring
+    steps_scale: StepsScale = 1.0
+    policies: dict[LearnedControllerName, str] = {}
+
+    @field_validator("controllers")
+    @classmethod
+    def _ring_only(cls, v: list[str]) -> list[str]:
+        bad = [c for c in v if "ring" not in CONTROLLER_ENVS.get(c, ENVS)]
+        if bad:
+            raise ValueError(f"{', '.join(bad)} does not drive the ring")
+        return v
+
+    @model_validator(mode="after")
+    def _range(self) -> "StabilityStage":
+        if self.min_rvs > self.max_rvs:
+            raise _FieldError(("stages", "stability", "min_rvs"),
+                              f"must not exceed max_rvs ({self.min_rvs} > {self.max_rvs})")
+        return self
+
+
+class ReportStage(Stage):
+    """``results/<name>/``: runs.csv, table.md/csv, stabilization.md, figures; logged as a ``report`` run."""
+
+    figures: bool = True
+
+
+class Stages(Strict):
+    csc: CSCStage | None = None
+    train: TrainStage | None = None
+    evaluate: EvaluateStage | None = None
+    stability: StabilityStage | None = None
+    report: ReportStage | None = None
+
+
+STAGE_ORDER = ("csc", "train", "evaluate", "stability", "report")
+
+
+class Sweep(Strict):
+    """A whole study."""
+
+    name: str  # results/<name>/ and the MLflow experiment
+    description: str = ""
+    tracking: Tracking = Tracking()
+    results_dir: str = "results"
+    ray: RayResources = RayResources()
+    stages: Stages
+
+    @field_validator("name")
+    @classmethod
+    def _file_name(cls, v: str) -> str:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", v):
+            raise ValueError(f"use 1-64 letters, digits, '_', '.' or '-' (it names results/<name>/), got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _policies_exist(self) -> "Sweep":
+        """A learned controller needs its policy: from an enabled ``train`` stage or given explicitly."""
+        train = self.stages.train
+        trained = set(train.policies) if train is not None and train.enabled else set()
+        for stage_name in ("evaluate", "stability"):
+            stage = getattr(self.stages, stage_name)
+            if stage is None or not stage.enabled:
+                continue
+            for name in stage.policies:
+                if name not in stage.controllers:
+                    raise _FieldError(("stages", stage_name, "policies", name),
+                                      f"{name} is not one of this stage's controllers")
+            for i, c in enumerate(stage.controllers):
+                if c in LEARNED_CONTROLLERS and c not in trained and c not in stage.policies:
+                    raise _FieldError(("stages", stage_name, "controllers", i),
+                                      f"{c} needs a trained policy: enable stages.train with {c} in its "
+                                      f"policies, or give stages.{stage_name}.policies.{c}")
+            if stage_name == "evaluate":
+                for i, c in enumerate(stage.controllers):
+                    allowed = CONTROLLER_ENVS.get(c, ENVS)
+                    if not set(allowed) & set(stage.envs.names):
+                        raise _FieldError(("stages", "evaluate", "controllers", i),
+                                          f"{c} runs only on the {allowed[0]}, which is not in stages.evaluate.envs")
+        return self
+
+    @property
+    def experiment(self) -> str:
+        return self.tracking.experiment or self.name
+
+
+# -- loading -----------------------------------------------------------------------------------
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that rejects a key given twice in one mapping (YAML keeps the last)."""
+
+
+def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: set = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r}", key_node.start_mark)
+        seen.add(key)
+    return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def field_path(loc: tuple) -> str:
+    """``('stages', 'evaluate', 'penetrations', 1)`` → ``stages.evaluate.penetrations[1]``."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    """The model class that holds the last key of ``loc`` (for listing the allowed keys)."""
+    model: type[BaseModel] | None = Sweep
+    for part in loc[:-1]:
+        if model is None or isinstance(part, int) or part not in model.model_fields:
+            return None
+        model = _find_model(model.model_fields[part].annotation)
+    return model
+
+
+def _find_model(annotation) -> type[BaseModel] | None:
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in typing.get_args(annotation):
+        found = _find_model(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def _describe(err: dict) -> str:
+    loc = tuple(err["loc"])
+    kind = err["type"]
+    if kind == "extra_forbidden":
+        model = _model_at(loc)
+        allowed = f" (allowed: {', '.join(model.model_fields)})" if model is not None else ""
+        return f"{field_path(loc)}: unknown key{allowed}"
+    if kind == "missing":
+        return f"{field_path(loc)}: required key is missing"
+    ctx_error = err.get("ctx", {}).get("error")
+    if isinstance(ctx_error, _FieldError):
+        return f"{field_path(ctx_error.loc)}: {ctx_error.message}"
+    msg = err["msg"].removeprefix("Value error, ")
+    if kind.endswith("_type") or kind.startswith(("literal", "greater", "less", "string_pattern", "too_")):
+        msg = f"{msg} (got {err.get('input')!r})"
+    return f"{field_path(loc)}: {msg}"
+
+
+def validation_errors(exc: ValidationError) -> list[str]:
+    """One line per problem, each naming the field by its path in the file."""
+    # a value inside a union (e.g. `ring: null | {...}`) reports once per branch; keep one
+    seen, out = set(), []
+    for err in exc.errors():
+        line = _describe(err)
+        key = line.split(":", 1)[0]
+        if key not in seen:
+            seen.add(key)
+            out.append(line)
+    return out
+
+
+def parse_sweep(data: object, source: str = "<sweep>") -> Sweep:
+    """Validate already loaded YAML data; raises :class:`SweepError` (one line)."""
+    if not isinstance(data, dict):
+        raise SweepError(f"{source}: a sweep file must be a mapping of keys (name, stages, ...), "
+                         f"got {type(data).__name__}")
+    try:
+        return Sweep.model_validate(data)
+    except ValidationError as e:
+        raise SweepError(f"{source}: " + "; ".join(validation_errors(e))) from None
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file; raises :class:`SweepError` with one line naming the field."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise SweepError(f"{path}: cannot read the sweep file ({e.strerror})") from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
+        where = f" line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise SweepError(f"{path}:{where}: invalid YAML: {problem}") from None
+    return parse_sweep(data, str(path))

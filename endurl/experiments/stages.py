@@ -1,0 +1,495 @@
+"""The stages of a sweep and their trials (PLATFORM.md, Sweep files; SPEC §4, §5, §6, §7).
+
+Each stage is registered by name in :data:`STAGES` as a :class:`StageSpec`:
+
+- ``plan(sweep)`` expands the stage's grid into :class:`Phase` objects (pure, no SUMO/Ray),
+  each a list of :class:`Trial` run by one registered trial function; a stage with several
+  phases runs them in order (the CSC collects data, then trains on it);
+- ``available(sweep)`` says why the stage cannot run yet (its code, or a controller it lists,
+  has not landed), or ``None``.
+
+A trial function ``fn(params, out_dir, context) -> {"metrics": {...}, "figures": {name: path}}``
+runs inside a Tune trial (its own process) and writes only into its own ``out_dir``; the
+driver (:mod:`endurl.experiments.sweep`) does the tracking (``context`` carries the tracking
+URI and experiment for the few trials that log a model run themselves, e.g. the CSC).
+Registered functions are looked up by name (:data:`TRIAL_FUNCTIONS`), never imported from a name the sweep file gives.
+
+Trial keys are readable (``ring-d85-fs-p20-s0``) plus a short hash of every parameter, so a
+changed budget or grid is a new trial, and an unchanged one is found again on resume.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from endurl.experiments.schema import CONTROLLER_ENVS, ENVS, RING_VEHICLES, STAGE_ORDER, Sweep, SweepError
+from endurl.sim.networks import BottleneckNetwork
+
+# Core metrics that a successful evaluation must give as finite numbers; NaN there means the
+# run went wrong (SUMO error, empty window) and the trial is recorded as failed.
+FINITE_METRICS = ("fuel_mpg", "throughput_veh_per_h", "mean_speed")
+NO_NAN_METRICS = ("ttc_worst_s", "drac_worst", "cav")
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One grid point: ``params`` is everything its trial function needs (JSON data)."""
+
+    stage: str
+    phase: str
+    function: str
+    key: str
+    params: dict
+    tags: dict[str, str]
+
+
+@dataclass
+class Phase:
+    """Trials run together; ``self_tracked`` trials log their own MLflow run (tagged with their
+    ``trial_key``) and return its id, so the driver does not open one for them."""
+
+    stage: str
+    name: str
+    trials: list[Trial]
+    self_tracked: bool = False
+
+
+@dataclass
+class StageSpec:
+    name: str
+    plan: Callable[[Sweep], list[Phase]]
+    available: Callable[[Sweep], str | None] = lambda sweep: None
+    heavy_plan: bool = False  # planning imports the stage's code: not done for a disabled stage
+    # trials that need not run (e.g. the model they feed is already trained): key → reason
+    reused: Callable[[Sweep, str], dict[str, str]] = lambda sweep, tracking_uri: {}
+
+
+@dataclass
+class StagePlan:
+    """What a stage will do in this sweep: ``status`` is run / disabled / absent / unavailable."""
+
+    name: str
+    status: str
+    note: str = ""
+    phases: list[Phase] = field(default_factory=list)
+
+    @property
+    def trials(self) -> list[Trial]:
+        return [t for p in self.phases for t in p.trials]
+
+
+# -- keys --------------------------------------------------------------------------------------
+def _num(x: float) -> str:
+    return f"{x:g}"
+
+
+def trial_key(readable: str, params: dict) -> str:
+    digest = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:8]
+    return f"{readable}-{digest}"
+
+
+def _level_tags(env: str, level: str, value: float) -> dict[str, str]:
+    return {"env": env, level: _num(value)}
+
+
+def _level_code(level: str, value: float) -> str:
+    return ("d" if level == "density" else "q") + _num(value)
+
+
+def penetration_code(p: float) -> str:
+    return "p" + _num(round(p * 100, 6))
+
+
+# -- evaluate ----------------------------------------------------------------------------------
+def _policy_param(sweep: Sweep, stage_cfg, controller: str) -> str | None:
+    if controller in stage_cfg.policies:
+        return stage_cfg.policies[controller]
+    if sweep.stages.train is not None and sweep.stages.train.enabled and controller in sweep.stages.train.policies:
+        return f"train:{controller}"
+    return None
+
+
+def plan_evaluate(sweep: Sweep) -> list[Phase]:
+    cfg = sweep.stages.evaluate
+    trials: list[Trial] = []
+    for env, level, value in cfg.envs.levels():
+        for controller in cfg.controllers:
+            if env not in CONTROLLER_ENVS.get(controller, ENVS):
+                continue  # RL+L is a ring controller, RL+G a bottleneck one (SPEC §3)
+            for p in cfg.penetrations:
+                for seed in cfg.seeds:
+                    params = {"env": env, level: value, "controller": controller, "penetration": p,
+                              "seed": seed, "protocol": cfg.protocol, "horizon_s": cfg.horizon_s,
+                              "steps_scale": cfg.steps_scale, "policy": _policy_param(sweep, cfg, controller)}
+                    tags = {"stage": "evaluate", **_level_tags(env, level, value), "controller": controller,
+                            "penetration": _num(p), "seed": str(seed), "protocol": cfg.protocol}
+                    readable = f"{env}-{_level_code(level, value)}-{controller}-{penetration_code(p)}-s{seed}"
+                    trials.append(Trial("evaluate", "evaluate", "evaluate", trial_key(readable, params), params, tags))
+    return [Phase("evaluate", "evaluate", trials)]
+
+
+def plan_stability(sweep: Sweep) -> list[Phase]:
+    """Controller × seed on the ring at the study density (paper Table I); each trial searches
+    the RV count upwards with ``protocol.min_stabilizing_rvs``."""
+    cfg = sweep.stages.stability
+    trials: list[Trial] = []
+    for controller in cfg.controllers:
+        for seed in cfg.seeds:
+            params = {"env": "ring", "density": cfg.density, "controller": controller, "seed": seed,
+                      "protocol": "stability", "rvs_from": cfg.min_rvs, "rvs_to": cfg.max_rvs,
+                      "horizon_s": cfg.horizon_s,
+                      "steps_scale": cfg.steps_scale, "policy": _policy_param(sweep, cfg, controller)}
+            tags = {"stage": "stability", "env": "ring", "density": _num(cfg.density), "controller": controller,
+                    "seed": str(seed), "protocol": "stability"}
+            readable = f"stability-{_level_code('density', cfg.density)}-{controller}-s{seed}"
+            trials.append(Trial("stability", "stability", "stability", trial_key(readable, params), params, tags))
+    return [Phase("stability", "stability", trials)]
+
+
+# -- csc ---------------------------------------------------------------------------------------
+def csc_configs(sweep: Sweep) -> dict:
+    """The ``endurl.csc`` configuration (``CSCConfig``) of each environment of the csc stage."""
+    from endurl.csc.train import CSCConfig
+
+    cfg = sweep.stages.csc
+    out = {}
+    for env in cfg.envs:
+        over: dict = {}
+        levels = cfg.densities if env == "ring" else cfg.inflows
+        if levels:
+            over["conditions"] = tuple(levels)
+        if cfg.seeds:
+            over["seeds"] = tuple(cfg.seeds)
+        if cfg.epochs:
+            over["epochs"] = cfg.epochs
+        try:
+            out[env] = CSCConfig.preset(env, cfg.preset, **over)
+        except ValueError as e:
+            raise SweepError(f"stages.csc ({env}, preset {cfg.preset}): {e}") from None
+    return out
+
+
+def plan_csc(sweep: Sweep) -> list[Phase]:
+    """Collection runs (condition × seed of each CSC) as trials, then one training trial per
+    environment that trains on its runs' files and logs the CSC's MLflow run itself.
+
+    The trials' own runs carry ``csc_config_key``, never ``config_key``: that tag (with
+    ``stage=csc``) is how ``endurl.csc`` finds a trained CSC to reuse."""
+    collect: list[Trial] = []
+    fit: list[Trial] = []
+    for env, config in csc_configs(sweep).items():
+        level = "density" if env == "ring" else "inflow"
+        conf = config.to_dict()
+        runs = []
+        for condition, seed in config.runs():
+            params = {"env": env, level: condition, "seed": seed, "config": conf}
+            tags = {"stage": "csc", "phase": "collect", **_level_tags(env, level, condition), "seed": str(seed),
+                    "csc_config_key": config.key()}
+            readable = f"csc-{env}-{_level_code(level, condition)}-s{seed}"
+            t = Trial("csc", "collect", "csc_collect", trial_key(readable, params), params, tags)
+            collect.append(t)
+            runs.append(t.key)
+        params = {"env": env, "config": conf, "collection_trials": runs, "reuse": sweep.stages.csc.reuse}
+        tags = {"stage": "csc", "phase": "train", "env": env, "csc_config_key": config.key()}
+        fit.append(Trial("csc", "train", "csc_train", trial_key(f"csc-{env}-train", params), params, tags))
+    return [Phase("csc", "collect", collect), Phase("csc", "train", fit, self_tracked=True)]
+
+
+def csc_reused(sweep: Sweep, tracking_uri: str) -> dict[str, str]:
+    """Collection trials not needed because their CSC is already in the store (``reuse``):
+    trial key → the CSC's model URI."""
+    if not sweep.stages.csc.reuse:
+        return {}
+    from endurl.csc.tracking import find_existing_csc
+
+    out: dict[str, str] = {}
+    configs = csc_configs(sweep)
+    for phase in plan_csc(sweep):
+        for t in phase.trials:
+            if phase.name == "collect":
+                uri = find_existing_csc(tracking_uri, t.params["env"], configs[t.params["env"]].key())
+                if uri is not None:
+                    out[t.key] = uri
+    return out
+
+
+def plan_train(sweep: Sweep) -> list[Phase]:
+    cfg = sweep.stages.train
+    trials: list[Trial] = []
+    for policy in cfg.policies:
+        for env in cfg.envs:
+            if env not in CONTROLLER_ENVS.get(policy, ENVS):
+                continue
+            for p in cfg.penetrations:
+                params = {"policy": policy, "env": env, "penetration": p, "iterations": cfg.iterations,
+                          "num_env_runners": cfg.num_env_runners, "seed": cfg.seed, "reuse": cfg.reuse}
+                if cfg.time_budget_s is not None:  # only when given: other sweeps keep their trial keys
+                    params["time_budget_s"] = cfg.time_budget_s
+                if cfg.ppo is not None:
+                    params.update({k: v for k, v in cfg.ppo.model_dump().items() if v is not None})
+                tags = {"stage": "train", "env": env, "controller": policy, "penetration": _num(p),
+                        "seed": str(cfg.seed)}
+                readable = f"train-{env}-{policy}-{penetration_code(p)}"
+                trials.append(Trial("train", "train", "train_policy", trial_key(readable, params), params, tags))
+    return [Phase("train", "train", trials, self_tracked=True)]  # train_policy_trial logs its own run
+
+
+# -- availability ------------------------------------------------------------------------------
+def _needs(module: str, *names: str) -> Callable[[Sweep], str | None]:
+    def check(sweep: Sweep) -> str | None:
+        try:
+            mod = importlib.import_module(module)
+        except ImportError as e:
+            return f"not implemented yet ({module} cannot be imported: {e})"
+        missing = []
+        for n in names:
+            try:
+                getattr(mod, n)
+            except Exception as e:  # a lazy attribute whose module is not there yet raises ImportError
+                missing.append(n if isinstance(e, AttributeError) else f"{n} ({type(e).__name__}: {e})")
+        if missing:
+            return f"not implemented yet ({module} has no {', '.join(missing)})"
+        return None
+
+    return check
+
+
+def _protocol_and_controllers(stage: str) -> Callable[[Sweep], str | None]:
+    """The protocol must exist and know every controller the stage lists."""
+    protocol = _needs("endurl.experiments.protocol", "evaluate", "min_stabilizing_rvs")
+
+    def check(sweep: Sweep) -> str | None:
+        reason = protocol(sweep)
+        if reason:
+            return reason
+        from endurl.experiments.controllers import controller_names
+
+        missing = [c for c in getattr(sweep.stages, stage).controllers if c not in controller_names()]
+        if missing:
+            return (f"controller(s) {', '.join(missing)} not implemented yet "
+                    f"(endurl.experiments.controllers knows {', '.join(controller_names())})")
+        return None
+
+    return check
+
+
+STAGES: dict[str, StageSpec] = {
+    "csc": StageSpec("csc", plan_csc, _needs("endurl.csc.pipeline", "collect_to_parquet", "train_and_log"),
+                     heavy_plan=True, reused=csc_reused),
+    "train": StageSpec("train", plan_train, _needs("endurl.rl", "train_policy")),
+    "evaluate": StageSpec("evaluate", plan_evaluate, _protocol_and_controllers("evaluate")),
+    "stability": StageSpec("stability", plan_stability, _protocol_and_controllers("stability")),
+    "report": StageSpec("report", lambda sweep: []),
+}
+assert tuple(STAGES) == STAGE_ORDER
+
+
+def build_plan(sweep: Sweep, check_available: bool = True) -> list[StagePlan]:
+    """Every stage of ``sweep`` in order, with its trials (pure; imports stage code only to
+    check it). Raises :class:`SweepError` when a stage's own configuration check refuses it."""
+    out: list[StagePlan] = []
+    for name in STAGE_ORDER:
+        cfg = getattr(sweep.stages, name)
+        spec = STAGES[name]
+        if cfg is None:
+            out.append(StagePlan(name, "absent", "not in the sweep file"))
+            continue
+        if not cfg.enabled:
+            phases = [] if spec.heavy_plan else spec.plan(sweep)
+            out.append(StagePlan(name, "disabled", "enabled: false", phases))
+            continue
+        reason = spec.available(sweep) if check_available else None
+        phases = []
+        if reason is None or not spec.heavy_plan:
+            try:
+                phases = spec.plan(sweep)
+            except ImportError as e:
+                reason = reason or f"not implemented yet ({e})"
+        out.append(StagePlan(name, "unavailable" if reason else "run", reason or "", phases))
+    return out
+
+
+# -- trial functions (run inside a Tune trial, one process each) ---------------------------------
+def _plain(value):
+    """JSON-able metric value: numpy scalars to Python, NaN kept as float('nan')."""
+    if hasattr(value, "item") and not isinstance(value, (str, bytes)):
+        value = value.item()
+    if isinstance(value, (bool, int, float, str)) or value is None:
+        return value
+    return str(value)
+
+
+def check_metrics(metrics: dict) -> None:
+    """Raise if a core metric is missing or NaN (the trial is then recorded as failed)."""
+    bad = [k for k in FINITE_METRICS if not isinstance(metrics.get(k), (int, float))
+           or not math.isfinite(metrics[k])]
+    bad += [k for k in NO_NAN_METRICS if isinstance(metrics.get(k), float) and math.isnan(metrics[k])]
+    if bad:
+        raise FloatingPointError("metrics not finite: " + ", ".join(f"{k}={metrics.get(k)!r}" for k in bad))
+
+
+def budget_options(env: str, steps_scale: float, horizon_s: float) -> dict:
+    """``protocol.evaluate`` budget options for a stage: its horizon, and every step budget of
+    SPEC §7 (warm-up, bottleneck fill, window, horizon) times ``steps_scale``.
+
+    The bottleneck's fill is kept long enough for the WAR response window after the warm-up.
+    ``steps_scale`` < 1 is for smoke runs and tests; it changes the physics of the protocol.
+    """
+    from endurl.experiments import protocol as P
+
+    opts: dict = {"stabilization_horizon_s": horizon_s * steps_scale}
+    if steps_scale == 1.0:
+        return opts
+    if env == "ring":
+        opts["warmup_steps"] = max(1, round(P.RING_WARMUP_STEPS * steps_scale))
+    else:
+        warmup = max(1, round(P.BOTTLENECK_WARMUP_STEPS * steps_scale))
+        response_steps = round(P.RESPONSE_S / BottleneckNetwork.step_length_s)
+        opts["warmup_steps"] = warmup
+        opts["fill_steps"] = max(round(P.BOTTLENECK_FILL_STEPS * steps_scale), warmup + response_steps)
+    opts["window_s"] = P.WINDOW_S * steps_scale
+    return opts
+
+
+def _policy_options(params: dict, context: dict | None = None) -> dict:
+    """The learned controllers' options: the policy, and where ``train:<name>`` is looked up."""
+    if not params.get("policy"):
+        return {}
+    out = {"policy": params["policy"]}
+    if str(params["policy"]).startswith("train:") and context and context.get("trials_dir"):
+        out["trials_dir"] = context["trials_dir"]
+    return out
+
+
+def evaluate_trial(params: dict, out_dir: Path, context: dict) -> dict:
+    """One evaluation run of SPEC §7 (``protocol.evaluate``), figures into ``out_dir``."""
+    from endurl.experiments.protocol import evaluate
+
+    options = {**budget_options(params["env"], params["steps_scale"], params["horizon_s"]),
+               **_policy_options(params, context)}
+    result = evaluate(params["env"], params["controller"], params["penetration"], params["seed"],
+                      density=params.get("density"), inflow=params.get("inflow"),
+                      protocol=params["protocol"], out_dir=out_dir, **options)
+    metrics = {k: _plain(v) for k, v in result.metrics.items()}
+    check_metrics(metrics)
+    (out_dir / "summary.json").write_text(json.dumps(result.summary(), indent=1, default=str))
+    return {"metrics": metrics, "figures": {k: str(v) for k, v in (result.figures or {}).items()}}
+
+
+def stability_trial(params: dict, out_dir: Path, context: dict) -> dict:
+    """The minimum-RV search of SPEC §6 Table I for one controller and seed.
+
+    The figures in ``out_dir`` are those of the last run tried: the stabilising one when found.
+    (While ``min_stabilizing_rvs`` takes no ``out_dir``, that run is repeated once, seeded, with
+    figures.)
+    """
+    import inspect
+
+    from endurl.experiments.protocol import evaluate, min_stabilizing_rvs
+
+    options = {**budget_options("ring", params["steps_scale"], params["horizon_s"]),
+               **_policy_options(params, context)}
+    takes_out_dir = "out_dir" in inspect.signature(min_stabilizing_rvs).parameters
+    study = min_stabilizing_rvs(params["controller"], density=params["density"], seed=params["seed"],
+                                max_rvs=params["rvs_to"], min_rvs=params["rvs_from"],
+                                **({"out_dir": out_dir} if takes_out_dir else {}), **options)
+    if not takes_out_dir and study.tried:
+        n = study.tried[-1]["n_rv"]
+        evaluate("ring", params["controller"], n / RING_VEHICLES, params["seed"], density=params["density"],
+                 protocol="stability", out_dir=out_dir, n_rv=n, **options)
+    (out_dir / "study.json").write_text(json.dumps(study.to_dict(), indent=1, default=str))
+    metrics = {"min_rvs": study.min_rvs, "stable": study.min_rvs is not None,
+               "time_to_stabilize_s": study.time_to_stabilize_s, "stable_mean_speed": study.stable_mean_speed,
+               "war": study.war, "rvs_tried": len(study.tried),
+               "collisions": sum(int(t.get("collisions") or 0) for t in study.tried)}
+    figures = {p.stem: str(p) for p in sorted(out_dir.glob("*.png"))}
+    return {"metrics": {k: _plain(v) for k, v in metrics.items()}, "figures": figures}
+
+
+def csc_collect_trial(params: dict, out_dir: Path, context: dict) -> dict:
+    """One CSC collection run (SPEC §4) written to ``out_dir`` as parquet."""
+    import pyarrow.parquet as pq
+
+    from endurl.csc.pipeline import collect_to_parquet
+    from endurl.csc.train import CSCConfig
+
+    config = CSCConfig(**params["config"])
+    condition = params.get("density", params.get("inflow"))
+    path = collect_to_parquet(config, condition, params["seed"], out_dir)
+    return {"metrics": {"samples": pq.ParquetFile(path).metadata.num_rows}, "figures": {}}
+
+
+def csc_train_trial(params: dict, out_dir: Path, context: dict) -> dict:
+    """Train one CSC on its collection trials' files and log it (``endurl.csc``), or reuse the
+    CSC already in the store with the same configuration key."""
+    from endurl.csc.pipeline import train_and_log
+    from endurl.csc.tracking import find_existing_csc
+    from endurl.csc.train import CSCConfig
+
+    config = CSCConfig(**params["config"])
+    tags = {"trial_key": context["key"], "sweep": context["sweep"], "stage": "csc", "phase": "train"}
+    if params.get("reuse", True):
+        uri = find_existing_csc(context["tracking_uri"], config.env, config.key())
+        if uri is not None:
+            return {"metrics": {"reused": True}, "figures": {}, "run_id": None, "model_uri": uri}
+    trials_dir = Path(context["trials_dir"])
+    paths = [p for key in params["collection_trials"] for p in sorted((trials_dir / key).glob("*.parquet"))]
+    if len(paths) != len(params["collection_trials"]):
+        raise FileNotFoundError(f"CSC training: {len(paths)} sample files for {len(params['collection_trials'])} "
+                                f"collection runs in {trials_dir}")
+    outcome = train_and_log(config, paths, context["tracking_uri"], context["experiment"],
+                            artifact_root=context.get("artifact_root"), tags=tags)
+    metrics = {"test_accuracy": outcome.test_accuracy, "training_wall_s": outcome.training_wall_s, "reused": False}
+    (out_dir / "csc.json").write_text(json.dumps({"model_uri": outcome.model_uri, "run_id": outcome.run_id,
+                                                  "config_key": outcome.config_key,
+                                                  "class_counts": outcome.class_counts}, indent=1, default=str))
+    return {"metrics": {k: _plain(v) for k, v in metrics.items()}, "figures": {}, "run_id": outcome.run_id,
+            "model_uri": outcome.model_uri}
+
+
+def train_policy_trial(params: dict, out_dir: Path, context: dict) -> dict:
+    """One PPO policy (SPEC §5) through ``endurl.rl.train.train_policy``: reused from the policy
+    cache or trained, and logged as its own MLflow run (checkpoint, progress, curves; tags
+    stage=train, env, policy)."""
+    from endurl.rl.train import train_policy
+
+    tags = {"trial_key": context["key"], "sweep": context["sweep"]} if "key" in context else {}
+    out = train_policy(out_dir=out_dir, mlflow_tracking_uri=context.get("tracking_uri"),
+                       mlflow_experiment=context.get("experiment", "train"),
+                       mlflow_artifact_root=context.get("artifact_root"), mlflow_tags=tags, csc="auto", **params)
+    return {"metrics": {k: _plain(v) for k, v in out.metrics.items()},
+            "figures": {k: str(v) for k, v in out.figures.items()}, "run_id": out.metrics.get("mlflow_run_id")}
+
+
+TRIAL_FUNCTIONS: dict[str, Callable[[dict, Path, dict], dict]] = {
+    "evaluate": evaluate_trial,
+    "stability": stability_trial,
+    "csc_collect": csc_collect_trial,
+    "csc_train": csc_train_trial,
+    "train_policy": train_policy_trial,
+}
+
+
+class InjectedFailure(RuntimeError):
+    """Raised by a trial the driver marked to fail (``ENDURL_FAIL_TRIALS``, for testing the platform)."""
+
+
+def run_trial(config: dict) -> dict:
+    """The Tune trainable: run one trial in this (fresh) worker process and return its outputs."""
+    spec = config["trial"]
+    if spec.get("inject_failure"):
+        raise InjectedFailure(f"injected failure for trial {spec['key']} (ENDURL_FAIL_TRIALS)")
+    out_dir = Path(spec["out_dir"])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fn = TRIAL_FUNCTIONS[spec["function"]]
+    import time
+
+    t0 = time.perf_counter()
+    out = fn(spec["params"], out_dir, {**spec.get("context", {}), "key": spec["key"]})
+    return {"endurl": {**out, "metrics": out.get("metrics", {}), "figures": out.get("figures", {}),
+                       "wall_s": time.perf_counter() - t0}}

@@ -1,0 +1,482 @@
+"""Run a sweep: plan, resume, Ray Tune trials, MLflow tracking and the report (PLATFORM.md).
+
+The driver (this module, in the launcher's process) is the only writer of the records, of
+``runs.csv`` and of the MLflow store. For each stage, in order, and each of its phases:
+
+1. the trials whose record says ``finished`` are skipped (resume); failed and missing ones run;
+2. the rest run as one Ray Tune grid, one trial per grid point, ``cpus_per_trial`` each and as
+   many at a time as the cluster's CPUs allow;
+3. a Tune callback records every trial as it ends (record.json, MLflow run, runs.csv), so a
+   kill at any moment loses at most the trials that were running.
+
+**One process per trial.** libsumo holds one simulation per process (PITFALLS), so every
+trial runs in a fresh Ray actor: Tune's ``reuse_actors=False`` starts a new worker process
+per trial and ends it afterwards, and the protocol closes its simulation in ``finally``
+(``with Scenario``). This costs about 2 s of process start and imports per trial, and buys
+isolation: a trial that crashes SUMO (or leaks state) takes only its own process down and is
+recorded as failed.
+
+A failed trial (an exception, NaN core metrics, a dead worker) is recorded with its error and
+the sweep goes on; rerunning the sweep retries it. ``ENDURL_FAIL_TRIALS`` (comma-separated
+glob patterns over trial keys) makes matching trials fail on purpose, to test this path.
+"""
+from __future__ import annotations
+
+import fcntl
+import fnmatch
+import json
+import os
+import shutil
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from endurl.experiments.progress import Progress, format_duration
+from endurl.experiments.schema import Sweep, SweepError
+from endurl.experiments.stages import STAGES, StagePlan, Trial, build_plan
+from endurl.experiments.tracking import ResultStore, Tracker, record_files, remove_results
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+HEARTBEAT_S = 20.0
+FAIL_ENV = "ENDURL_FAIL_TRIALS"
+
+
+def results_dir(sweep: Sweep, root: Path = REPO_ROOT) -> Path:
+    base = Path(sweep.results_dir)
+    return (base if base.is_absolute() else root / base).resolve() / sweep.name
+
+
+def store_dir(sweep: Sweep, root: Path = REPO_ROOT) -> Path:
+    base = Path(sweep.tracking.store)
+    return (base if base.is_absolute() else root / base).resolve()
+
+
+def failing_patterns() -> list[str]:
+    return [p.strip() for p in os.environ.get(FAIL_ENV, "").split(",") if p.strip()]
+
+
+# -- the plan as text (--dry-run) ---------------------------------------------------------------
+def _breakdown(trials: list[Trial]) -> list[str]:
+    """``ring (density 84.615): idm 20, fs 20`` — trial counts per environment and controller."""
+    by: dict[str, dict] = {}
+    for t in trials:
+        env = t.tags.get("env", "-")
+        entry = by.setdefault(env, {"levels": {}, "counts": {}})
+        for kind in ("density", "inflow"):
+            if kind in t.tags:
+                entry["levels"].setdefault(kind, []).append(float(t.tags[kind])) \
+                    if float(t.tags[kind]) not in entry["levels"].get(kind, []) else None
+        what = t.tags.get("controller", "runs")
+        entry["counts"][what] = entry["counts"].get(what, 0) + 1
+    lines = []
+    for env, entry in by.items():
+        levels = ""
+        for kind, values in entry["levels"].items():
+            unit = "veh/km" if kind == "density" else "veh/h"
+            levels = (f" ({kind} {', '.join(f'{v:g}' for v in values)} {unit})" if len(values) <= 3 else
+                      f" ({len(values)} {kind} levels, {min(values):g}–{max(values):g} {unit})")
+        lines.append(f"{env}{levels}: " + ", ".join(f"{k} {v}" for k, v in entry["counts"].items()))
+    return lines
+
+
+def describe_plan(sweep: Sweep, plan: list[StagePlan], done: set[str], cpus: float | None,
+                  address: str | None) -> str:
+    """Stages, trial counts (and how many an earlier run already finished) and resources."""
+    lines = [f"sweep {sweep.name}: {sweep.description}".rstrip(": ")]
+    total = 0
+    for sp in plan:
+        n = len(sp.trials)
+        if sp.status == "absent":
+            lines.append(f"  {sp.name:<10} absent")
+            continue
+        if sp.status == "disabled":
+            lines.append(f"  {sp.name:<10} skipped (enabled: false){f', would be {n} trials' if n else ''}")
+            continue
+        if sp.name == "report":
+            lines.append(f"  {sp.name:<10} runs after the trials: runs.csv, table.md/csv, stabilization.md, figures")
+            continue
+        finished = sum(t.key in done for t in sp.trials)
+        status = "" if sp.status == "run" else f"  NOT AVAILABLE: {sp.note}"
+        lines.append(f"  {sp.name:<10} {n} trials ({finished} done, {n - finished} to run){status}")
+        for ph in sp.phases:
+            lines.append(f"      {ph.name:<10} {len(ph.trials):>4} trials")
+            lines += [f"          {line}" for line in _breakdown(ph.trials)]
+        total += n - finished
+    where = f"Ray cluster at {address}" if address else "local Ray"
+    per = sweep.ray.cpus_per_trial
+    conc = sweep.ray.max_concurrent_trials or (max(1, int(cpus // per)) if cpus else None)
+    lines.append(f"  {total} trials to run on {where}, {per:g} CPU each, "
+                 f"{conc if conc else 'as many as the cluster has CPUs'} at a time"
+                 + (f" ({cpus:g} CPUs)" if cpus and not address else ""))
+    blocked = [sp for sp in plan if sp.status == "unavailable"]
+    if blocked:
+        lines.append("  this sweep cannot start yet: " + "; ".join(f"stages.{sp.name}: {sp.note}" for sp in blocked))
+    return "\n".join(lines)
+
+
+def unavailable_error(plan: list[StagePlan], source: str) -> SweepError | None:
+    blocked = [sp for sp in plan if sp.status == "unavailable"]
+    if not blocked:
+        return None
+    sp = blocked[0]
+    return SweepError(f"{source}: stages.{sp.name}: {sp.note}; set stages.{sp.name}.enabled: false to skip it")
+
+
+# -- locking -------------------------------------------------------------------------------------
+@contextmanager
+def sweep_lock(results: Path):
+    """One launcher per sweep at a time (a second one would write the same records)."""
+    results.parent.mkdir(parents=True, exist_ok=True)
+    path = results.parent / f".{results.name}.lock"
+    f = open(path, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        who = f.read().strip()
+        f.close()
+        raise SweepError(f"sweep {results.name!r} is already running ({who or 'another process'}; "
+                         f"lock {path})") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"pid {os.getpid()}")
+    f.flush()
+    try:
+        yield
+    finally:
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()
+
+
+# -- running ---------------------------------------------------------------------------------------
+def short_error(text: str) -> str:
+    """The exception line of a (remote) traceback: ``ValueError: ...``."""
+    lines = [ln.strip() for ln in (text or "").strip().splitlines() if ln.strip()]
+    for ln in reversed(lines):
+        head = ln.split(":", 1)[0]
+        if head and (head.endswith(("Error", "Exception", "Failure", "Interrupt")) or "Error" in head.split(".")[-1]):
+            return ln[:500]
+    return (lines[-1] if lines else "unknown error")[:500]
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _sigterm_as_interrupt() -> None:
+    """SIGTERM ends the sweep like Ctrl-C: running trials are marked KILLED, Ray is shut down,
+    finished trials stay recorded (the next run resumes)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+
+
+def _trial_error_text(trial) -> str:
+    """The traceback Tune wrote for a failed trial (its local error file, else its storage copy)."""
+    try:
+        path = Path(trial.error_file) if trial.error_file else None
+        if path is not None and path.is_file():
+            return path.read_text()
+    except Exception:
+        pass
+    try:
+        return str(trial.get_error() or "") or "unknown error (no traceback recorded)"
+    except Exception:
+        return "unknown error (no traceback recorded)"
+
+
+@dataclass
+class Driver:
+    sweep: Sweep
+    source: str
+    store: ResultStore
+    tracker: Tracker
+    echo: Callable[[str], None] = print
+    address: str | None = None
+    verbose: bool = False
+    records: dict[str, dict] = field(default_factory=dict)
+    ray_started: bool = False
+    concurrency: int = 1
+    plan: list[StagePlan] = field(default_factory=list)
+
+    # -- records --------------------------------------------------------------------------------
+    def all_trials(self) -> list[Trial]:
+        return [t for sp in self.plan if sp.status == "run" for t in sp.trials]
+
+    def write_runs_csv(self) -> None:
+        keys = [t.key for t in self.all_trials()]
+        self.store.write_runs_csv([self.records[k] for k in keys if k in self.records])
+
+    def make_record(self, t: Trial, status: str, **extra) -> dict:
+        return {"key": t.key, "stage": t.stage, "phase": t.phase, "function": t.function, "status": status,
+                "params": t.params, "tags": t.tags, "sweep": self.sweep.name,
+                "ended_at": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
+
+    def on_finished(self, t: Trial, run_id: str | None, result: dict, self_tracked: bool = False) -> None:
+        out_dir = self.store.out_dir(t.key)
+        figures = {}
+        for name, path in (result.get("figures") or {}).items():
+            p = Path(path).resolve()
+            if p.is_file() and out_dir in p.parents:
+                figures[name] = str(p.relative_to(out_dir))
+            elif path:
+                self.echo(f"  notice: figure {name} of {t.key} is not in its trial directory ({path}); not logged")
+        own_run = result.get("run_id") if self_tracked else None
+        if self_tracked and own_run is None:  # e.g. a reused model: the driver records the trial itself
+            run_id = self.tracker.start(t.key, t.tags, t.key, self.tracker.runs().get(t.key))
+        extra = {"model_uri": result["model_uri"]} if result.get("model_uri") else {}
+        rec = self.make_record(t, "finished", metrics=result.get("metrics") or {}, figures=figures,
+                               wall_s=result.get("wall_s"), run_id=own_run or run_id, **extra)
+        self.store.write(rec)
+        self.records[t.key] = rec
+        self.write_runs_csv()
+        if run_id and not own_run:
+            self.tracker.finish(run_id, rec, record_files(self.store, rec))
+
+    def on_failed(self, t: Trial, run_id: str | None, error_text: str) -> None:
+        if run_id is None:  # a self-tracked trial: the driver records its failure
+            run_id = self.tracker.start(t.key, t.tags, t.key, self.tracker.runs().get(t.key))
+        rec = self.make_record(t, "failed", metrics={}, figures={}, error=short_error(error_text),
+                               traceback=error_text[-20000:], run_id=run_id)
+        out_dir = self.store.out_dir(t.key)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "error.txt").write_text(error_text)
+        self.store.write(rec)
+        self.records[t.key] = rec
+        self.write_runs_csv()
+        if run_id:
+            self.tracker.fail(run_id, rec, [out_dir / "error.txt"])
+
+    # -- Ray ------------------------------------------------------------------------------------
+    def ensure_ray(self) -> None:
+        if self.ray_started:
+            return
+        os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
+        os.environ.setdefault("TUNE_DISABLE_SIGINT_HANDLER", "1")
+        os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
+        os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "1e9")
+        import logging
+
+        import ray
+
+        # Tune's result analysis looks for the result files of the loggers switched off above, and
+        # Tune logs every failed trial's traceback: the Recorder below reports both its own way
+        logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
+        logging.getLogger("ray.tune.execution.tune_controller").setLevel(logging.CRITICAL)
+        logging.getLogger("ray.tune.tune").setLevel(logging.CRITICAL)
+
+        t0 = time.perf_counter()
+        common = dict(log_to_driver=self.verbose, logging_level=logging.WARNING)
+        if self.address:
+            ray.init(address=self.address, **common)
+        else:
+            ray.init(num_cpus=self.sweep.ray.num_cpus or os.cpu_count(), include_dashboard=False, **common)
+        self.ray_started = True
+        _sigterm_as_interrupt()  # ray.init installs a handler that aborts with a stack dump
+        cpus = ray.cluster_resources().get("CPU", 1.0)
+        per = self.sweep.ray.cpus_per_trial
+        self.concurrency = self.sweep.ray.max_concurrent_trials or max(1, int(cpus // per))
+        where = f"cluster at {self.address}" if self.address else "local Ray"
+        self.echo(f"Ray: {where}, {cpus:g} CPUs, {self.concurrency} trial(s) at a time "
+                  f"({time.perf_counter() - t0:.1f} s to start)")
+
+    def shutdown(self) -> None:
+        if self.ray_started:
+            import ray
+
+            ray.shutdown()
+            self.ray_started = False
+
+    def run_phase(self, stage: str, phase: str, trials: list[Trial], previous: int, total: int,
+                  self_tracked: bool = False) -> None:
+        from ray import tune
+
+        from endurl.experiments.stages import run_trial
+
+        self.ensure_ray()
+        by_key = {t.key: t for t in trials}
+        patterns = failing_patterns()
+        context = {"sweep": self.sweep.name, "tracking_uri": self.tracker.uri, "experiment": self.sweep.experiment,
+                   "artifact_root": self.tracker.artifact_root, "trials_dir": str(self.store.trials_dir)}
+        payload = [{"key": t.key, "function": t.function, "params": t.params, "context": context,
+                    "out_dir": str(self.store.out_dir(t.key)),
+                    "inject_failure": any(fnmatch.fnmatchcase(t.key, p) for p in patterns)} for t in trials]
+        progress = Progress(f"{stage}" if stage == phase else f"{stage}/{phase}", total, self.concurrency, previous)
+        runs = self.tracker.runs()
+        driver = self
+
+        class Recorder(tune.Callback):
+            """Records each trial the moment it starts and ends (runs in the driver)."""
+
+            def __init__(self) -> None:
+                self.run_ids: dict[str, str] = {}
+                self.last_print = time.monotonic()
+
+            def _key(self, trial) -> str:
+                return trial.config["trial"]["key"]
+
+            def _print(self, force: bool = False) -> None:
+                now = time.monotonic()
+                if force or now - self.last_print >= HEARTBEAT_S:
+                    self.last_print = now
+                    driver.echo(progress.line(now))
+
+            def on_trial_start(self, iteration, trials, trial, **info):
+                key = self._key(trial)
+                progress.start(key, time.monotonic())
+                if self_tracked:
+                    return
+                try:
+                    self.run_ids[key] = driver.tracker.start(key, by_key[key].tags, key, runs.get(key))
+                except Exception as e:  # tracking trouble must not stop the sweep; reconciled next run
+                    driver.echo(f"  warning: MLflow could not open the run of {key}: {e}")
+
+            def on_trial_complete(self, iteration, trials, trial, **info):
+                key = self._key(trial)
+                result = (trial.last_result or {}).get("endurl")
+                try:
+                    if result is None:
+                        driver.on_failed(by_key[key], self.run_ids.get(key),
+                                         "RuntimeError: the trial returned no result")
+                    else:
+                        driver.on_finished(by_key[key], self.run_ids.get(key), result, self_tracked)
+                except Exception as e:
+                    driver.echo(f"  warning: recording {key} failed: {e} (it is reconciled on the next run)")
+                progress.finish(key, time.monotonic(), ok=result is not None)
+                if result is None:
+                    driver.echo(f"  FAILED {key}: the trial returned no result")
+                self._print(force=True)
+
+            def on_trial_error(self, iteration, trials, trial, **info):
+                key = self._key(trial)
+                text = _trial_error_text(trial)
+                try:
+                    driver.on_failed(by_key[key], self.run_ids.get(key), str(text))
+                except Exception as e:
+                    driver.echo(f"  warning: recording the failure of {key} failed: {e}")
+                progress.finish(key, time.monotonic(), ok=False)
+                driver.echo(f"  FAILED {key}: {short_error(str(text))}")
+                self._print(force=True)
+
+            def on_step_end(self, iteration, trials, **info):
+                self._print()
+
+            def interrupted(self) -> None:
+                for key, run_id in self.run_ids.items():
+                    if key in progress.started_at:
+                        try:
+                            driver.tracker.client.set_terminated(run_id, status="KILLED")
+                        except Exception:
+                            pass
+
+        recorder = Recorder()
+        tune_dir = self.store.dir / ".tune"
+        shutil.rmtree(tune_dir, ignore_errors=True)
+        tuner = tune.Tuner(
+            tune.with_resources(run_trial, {"cpu": self.sweep.ray.cpus_per_trial}),
+            param_space={"trial": tune.grid_search(payload)},
+            tune_config=tune.TuneConfig(max_concurrent_trials=self.concurrency, reuse_actors=False,
+                                        trial_name_creator=lambda tr: tr.config["trial"]["key"],
+                                        trial_dirname_creator=lambda tr: tr.config["trial"]["key"][:120]),
+            run_config=tune.RunConfig(name=f"{stage}-{phase}", storage_path=str(tune_dir), verbose=0,
+                                      callbacks=[recorder], failure_config=tune.FailureConfig(max_failures=0)),
+        )
+        self.echo(progress.line(time.monotonic()))
+        try:
+            tuner.fit()
+        except KeyboardInterrupt:
+            recorder.interrupted()
+            raise
+        finally:
+            shutil.rmtree(tune_dir, ignore_errors=True)
+
+    # -- the sweep -----------------------------------------------------------------------------
+    def run(self) -> int:
+        """Run every stage; returns the number of failed trials of this sweep."""
+        trials = self.all_trials()
+        keys = [t.key for t in trials]
+        self.records = self.store.load_all(keys)
+        fixed = self.tracker.reconcile(self.store, keys)
+        if fixed:
+            self.echo(f"resume: logged {fixed} recorded trial(s) that MLflow was missing")
+        self.records = self.store.load_all(keys)
+        self.write_runs_csv()
+        for sp in self.plan:
+            if sp.status in ("absent", "disabled"):
+                self.echo(f"[{sp.name}] skipped ({sp.note})")
+                continue
+            if sp.name == "report":
+                self.report()
+                continue
+            reused = STAGES[sp.name].reused(self.sweep, self.tracker.uri)
+            for ph in sp.phases:
+                done = {t.key for t in ph.trials if self.records.get(t.key, {}).get("status") == "finished"}
+                label = sp.name if sp.name == ph.name else f"{sp.name}/{ph.name}"
+                skip = [t for t in ph.trials if t.key in reused and t.key not in done]
+                if skip:
+                    self.echo(f"[{label}] {len(skip)} trial(s) not needed: reusing "
+                              f"{', '.join(sorted(set(reused[t.key] for t in skip)))}")
+                done |= {t.key for t in skip}
+                todo = [t for t in ph.trials if t.key not in done]
+                if not ph.trials:
+                    self.echo(f"[{label}] no trials")
+                    continue
+                if not todo:
+                    if len(skip) < len(ph.trials):
+                        self.echo(f"[{label}] all {len(ph.trials)} trials finished earlier")
+                    continue
+                retry = sum(self.records.get(t.key, {}).get("status") == "failed" for t in todo)
+                self.echo(f"[{label}] {len(todo)} of {len(ph.trials)} trials to run"
+                          + (f" ({retry} failed before, retried)" if retry else ""))
+                self.run_phase(sp.name, ph.name, todo, len(done), len(ph.trials), ph.self_tracked)
+        failed = [k for k in keys if self.records.get(k, {}).get("status") == "failed"]
+        return len(failed)
+
+    def report(self) -> None:
+        from endurl.experiments.reports import write_report
+
+        cfg = self.sweep.stages.report
+        recs = [self.records[t.key] for t in self.all_trials() if t.key in self.records]
+        out = write_report(self.sweep.name, recs, self.store.dir, self.store.trials_dir, figures=cfg.figures)
+        files = [self.store.dir / "runs.csv", *out["files"]]
+        (self.store.dir / "sweep.json").write_text(json.dumps(self.sweep.model_dump(), indent=1))
+        files.append(self.store.dir / "sweep.json")
+        copies = self.store.dir / "figures" / "runs"  # per-run figures: already in their own runs
+        logged = [f for f in files if Path(f).parent != copies]
+        self.tracker.log_report(logged, {k: float(v) for k, v in out["summary"].items()})
+        self.echo(f"[report] {self.store.dir}: runs.csv, table.md, stabilization.md, "
+                  f"{sum(Path(f).suffix == '.png' for f in out['files'])} figures; logged as the 'report' run")
+
+
+def run_sweep(sweep: Sweep, source: str, root: Path = REPO_ROOT, address: str | None = None, fresh: bool = False,
+              verbose: bool = False, echo: Callable[[str], None] = print) -> int:
+    """Validate availability, then run ``sweep``; returns the number of failed trials."""
+    t0 = time.perf_counter()
+    plan = build_plan(sweep)
+    err = unavailable_error(plan, source)
+    if err is not None:
+        raise err
+    results = results_dir(sweep, root)
+    with sweep_lock(results):
+        tracker = Tracker(store_dir(sweep, root), sweep.experiment, sweep.name)
+        if fresh:
+            n = tracker.delete_runs()
+            remove_results(results)
+            echo(f"--fresh: removed {results} and deleted {n} MLflow run(s) of experiment {sweep.experiment!r}")
+        results.mkdir(parents=True, exist_ok=True)
+        driver = Driver(sweep, source, ResultStore(results), tracker, echo, address, verbose, plan=plan)
+        echo(f"sweep {sweep.name}: results in {results}, MLflow experiment {sweep.experiment!r} at {tracker.uri}")
+        try:
+            failed = driver.run()
+        finally:
+            driver.shutdown()
+    wall = time.perf_counter() - t0
+    status = f"{failed} trial(s) FAILED (see table.md; rerun to retry them)" if failed else "all trials finished"
+    echo(f"sweep {sweep.name} done in {format_duration(wall)}: {status}")
+    sys.stdout.flush()
+    return failed

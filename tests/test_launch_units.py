@@ -1,0 +1,178 @@
+"""Pure logic of the sweep platform: progress/ETA, result records, report tables (no SUMO, no Ray)."""
+from __future__ import annotations
+
+import json
+import math
+
+import pandas as pd
+import pytest
+
+from endurl.experiments.progress import Progress, format_duration
+from endurl.experiments.reports import format_cell, main_table, stabilization_table, summarize, write_report
+from endurl.experiments.schema import parse_sweep
+from endurl.experiments.stages import budget_options, build_plan, check_metrics
+from endurl.experiments.sweep import describe_plan, short_error
+from endurl.experiments.tracking import ResultStore
+
+
+# -- progress -------------------------------------------------------------------------------
+def test_format_duration():
+    assert format_duration(None) == "?"
+    assert format_duration(7.4) == "7s"
+    assert format_duration(75) == "1m15s"
+    assert format_duration(3700) == "1h01m"
+
+
+def test_progress_counts_and_eta():
+    p = Progress("evaluate", total=10, concurrency=2, previous=2)
+    p.start("a", 0.0)
+    p.start("b", 0.0)
+    assert p.eta_s(1.0) is None  # nothing finished yet: no estimate
+    p.finish("a", 10.0, ok=True)
+    p.finish("b", 20.0, ok=False)
+    p.start("c", 20.0)
+    p.start("d", 20.0)
+    # remaining = 10 - 2 - 1 - 1 = 6 trials, mean duration (10 + 20)/2 = 15 s, 2 at a time:
+    # ceil(6/2) = 3 waves · 15 s = 45 s, minus (5 + 5)/2 = 5 s already spent by c and d → 40 s
+    assert p.eta_s(25.0) == pytest.approx(40.0)
+    assert p.line(25.0) == "[evaluate] 3/10 done (2 from an earlier run), 2 running, 1 failed, ETA 40s"
+
+
+# -- records and runs.csv -----------------------------------------------------------------------
+def _record(key, status="finished", **metrics):
+    return {"key": key, "stage": "evaluate", "phase": "evaluate", "status": status,
+            "params": {"env": "ring", "density": 85.0, "controller": "fs", "penetration": 0.05, "seed": 0},
+            "tags": {}, "metrics": metrics, "run_id": "r-" + key}
+
+
+def test_result_store_keeps_one_record_per_trial(tmp_path):
+    store = ResultStore(tmp_path)
+    store.write(_record("a", "failed"))
+    store.write(_record("a", fuel_mpg=10.0))  # the retry replaces the failed record
+    store.write(_record("b", fuel_mpg=12.0))
+    (store.out_dir("c")).mkdir(parents=True)
+    store.record_path("c").write_text("{half a json")  # a torn record counts as missing
+    recs = store.load_all(["a", "b", "c"])
+    assert set(recs) == {"a", "b"} and store.finished(["a", "b", "c"]) == {"a", "b"}
+    path = store.write_runs_csv(list(recs.values()))
+    df = pd.read_csv(path)
+    assert list(df["key"]) == ["a", "b"] and list(df["status"]) == ["finished", "finished"]
+    assert list(df.columns[:5]) == ["stage", "env", "controller", "penetration", "density"]
+    assert not list(tmp_path.glob(".*"))  # no temporary files left behind
+
+
+# -- report tables ------------------------------------------------------------------------------
+def test_summarize_and_format_cells():
+    s = summarize([1.0, 2.0, 3.0], "fuel_mpg")
+    assert (s["mean"], s["std"], s["n"]) == (2.0, 1.0, 3)  # sample std of 1, 2, 3 is 1
+    assert format_cell(s, "fuel_mpg", 2) == "2.00 ± 1.00 (3)"
+    assert format_cell(summarize([4.0], "x"), "x", 1) == "4.0 (1)"
+    assert format_cell(summarize([math.inf, math.inf], "ttc_worst_s"), "ttc_worst_s", 2) == "∞ (2)"
+    assert format_cell(summarize([math.inf, 3.0, 5.0], "ttc_worst_s"), "ttc_worst_s", 1) == "4.0 ± 1.4 (3) [1 ∞]"
+    war = summarize([None, None], "war", stable=[False, False])
+    assert format_cell(war, "war", 2) == "Unstable (2)"
+    war = summarize([0.5, None], "war", stable=[True, False])
+    assert format_cell(war, "war", 2) == "0.50 (1 of 2, 1 Unstable)"
+    assert format_cell(summarize([None], "war", stable=[None]), "war", 2) == "n/a (1)"
+
+
+def _frame(rows):
+    base = {"ttc_worst_s": 5.0, "drac_worst": 0.1, "fuel_mpg": 10.0, "throughput_veh_per_h": 1000.0,
+            "cav": 0.2, "war": 0.5, "stable": True}
+    return pd.DataFrame([{**base, **r} for r in rows])
+
+
+def test_main_table_layout_and_row_merges():
+    df = _frame([
+        {"env": "ring", "density": 84.615, "controller": "fs", "penetration": 0.05, "seed": 0, "fuel_mpg": 9.0},
+        {"env": "ring", "density": 84.615, "controller": "fs", "penetration": 0.05, "seed": 1, "fuel_mpg": 11.0},
+        {"env": "ring", "density": 84.615, "controller": "rl_local", "penetration": 0.05, "seed": 0},
+        {"env": "bottleneck", "inflow": 3600.0, "controller": "rl_global", "penetration": 0.05, "seed": 0,
+         "throughput_veh_per_h": 1700.0},
+        # EnduRL: safety cells from the safety RV, efficiency cells from the efficiency RV
+        {"env": "ring", "density": 84.615, "controller": "endurl_safety", "penetration": 0.05, "seed": 0,
+         "ttc_worst_s": 42.0, "fuel_mpg": 1.0},
+        {"env": "ring", "density": 84.615, "controller": "endurl_efficiency", "penetration": 0.05, "seed": 0,
+         "ttc_worst_s": 1.0, "fuel_mpg": 20.0},
+    ])
+    table, long = main_table(df)
+    assert list(table["Controller"]) == ["FS", "RL+L / RL+G", "EnduRL"]
+    assert table.columns[:3].tolist() == ["Penetration", "Controller", "Ring 84.6 veh/km: TTC (s)"]
+    fs = table.iloc[0]
+    assert fs["Ring 84.6 veh/km: FE (mpg)"] == "10.00 ± 1.41 (2)"  # sample std of 9, 11 = √2
+    assert fs["Bottleneck 3600 veh/h: FE (mpg)"] == ""
+    rl = table.iloc[1]
+    assert rl["Ring 84.6 veh/km: TTC (s)"] == "5.00 (1)"
+    assert rl["Bottleneck 3600 veh/h: Throughput (veh/h)"] == "1700 (1)"
+    endurl = table.iloc[2]
+    assert endurl["Ring 84.6 veh/km: TTC (s)"] == "42.00 (1)" and endurl["Ring 84.6 veh/km: FE (mpg)"] == "20.00 (1)"
+    assert (table["Penetration"] == "5 %").all()
+
+
+def test_stabilization_table_minimum_rvs():
+    df = pd.DataFrame([
+        {"controller": "idm", "seed": 0, "min_rvs": None, "rvs_from": 1, "rvs_to": 13},
+        {"controller": "bcm", "seed": 0, "min_rvs": 3, "time_to_stabilize_s": 100.0, "stable_mean_speed": 5.0,
+         "rvs_from": 1, "rvs_to": 13},
+        {"controller": "bcm", "seed": 1, "min_rvs": 4, "time_to_stabilize_s": 200.0, "stable_mean_speed": 5.2,
+         "rvs_from": 1, "rvs_to": 13},
+        {"controller": "lacc", "seed": 0, "min_rvs": None, "rvs_from": 1, "rvs_to": 5},
+    ])
+    t = stabilization_table(df).set_index("Controller")
+    assert t.loc["IDM", "Min. RVs"] == "never stable"
+    assert t.loc["BCM", "Min. RVs"] == "3–4"
+    assert t.loc["BCM", "Time to stabilise (s)"] == "150.0 ± 70.7 (2)"
+    assert t.loc["BCM", "Seeds stable"] == "2/2"
+    assert t.loc["LACC", "Min. RVs"] == "not stable with ≤ 5"
+
+
+def test_write_report_lists_failures(tmp_path):
+    ok = _record("ring-a", fuel_mpg=10.0, ttc_worst_s=5.0, drac_worst=0.1, throughput_veh_per_h=1.0, cav=0.1,
+                 war=0.2, stable=True)
+    bad = {**_record("ring-b", "failed"), "error": "FloatingPointError: metrics not finite: fuel_mpg=nan"}
+    out = write_report("t", [ok, bad], tmp_path, tmp_path / "trials", figures=False)
+    md = (tmp_path / "table.md").read_text()
+    assert "| 5 % | FS |" in md
+    assert "1 failed trial(s)" in md and "`ring-b`: FloatingPointError" in md
+    assert out["summary"] == {"evaluate_finished": 1, "evaluate_failed": 1, "stability_finished": 0,
+                              "stability_failed": 0}
+
+
+# -- trials -------------------------------------------------------------------------------------
+def test_nan_core_metrics_fail_the_trial():
+    check_metrics({"fuel_mpg": 1.0, "throughput_veh_per_h": 2.0, "mean_speed": 3.0, "ttc_worst_s": math.inf})
+    with pytest.raises(FloatingPointError, match="fuel_mpg=nan"):
+        check_metrics({"fuel_mpg": math.nan, "throughput_veh_per_h": 2.0, "mean_speed": 3.0})
+    with pytest.raises(FloatingPointError, match="cav"):
+        check_metrics({"fuel_mpg": 1.0, "throughput_veh_per_h": 2.0, "mean_speed": 3.0, "cav": math.nan})
+
+
+def test_budget_options_scale_every_budget():
+    from endurl.experiments import protocol as P
+
+    assert budget_options("ring", 1.0, 1200.0) == {"stabilization_horizon_s": 1200.0}
+    ring = budget_options("ring", 0.1, 1200.0)
+    assert ring == {"stabilization_horizon_s": 120.0, "warmup_steps": round(P.RING_WARMUP_STEPS * 0.1),
+                    "window_s": P.WINDOW_S * 0.1}
+    bn = budget_options("bottleneck", 0.1, 1200.0)
+    # the fill must leave the 30 s (60 steps) WAR response window after the warm-up
+    assert bn["warmup_steps"] == 10 and bn["fill_steps"] == 10 + 60
+
+
+def test_short_error_takes_the_exception_line():
+    tb = ("Traceback (most recent call last):\n  File \"x.py\", line 1\nray.exceptions.RayTaskError(ValueError): "
+          "ray::f()\n  File \"y.py\"\nValueError: penetration: must be in [0, 1), got 2\n")
+    assert short_error(tb) == "ValueError: penetration: must be in [0, 1), got 2"
+
+
+def test_dry_run_text_counts_done_trials():
+    sweep = parse_sweep({"name": "t", "stages": {"evaluate": {"envs": {"ring": {}}, "controllers": ["fs"],
+                                                               "penetrations": [0.05], "seeds": [0, 1]},
+                                                  "train": {"enabled": False, "policies": ["endurl_safety"]}}})
+    plan = build_plan(sweep, check_available=False)
+    done = {plan[2].trials[0].key}
+    text = describe_plan(sweep, plan, done, cpus=2.0, address=None)
+    assert "evaluate   2 trials (1 done, 1 to run)" in text
+    assert "train      skipped (enabled: false)" in text
+    assert "1 trials to run on local Ray, 1 CPU each, 2 at a time" in text
+    assert json.dumps(sweep.model_dump())  # the resolved sweep is JSON (results/<name>/sweep.json)

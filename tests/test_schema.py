@@ -1,0 +1,210 @@
+"""Sweep files: validation (one line naming the field), the plans of quick.yaml and paper.yaml."""
+from __future__ import annotations
+
+import copy
+import time
+
+import pytest
+import yaml
+
+from conftest import ROOT, run_job
+from endurl.experiments.schema import SweepError, load_sweep, parse_sweep
+from endurl.experiments.stages import build_plan, trial_key
+
+BASE = {
+    "name": "t",
+    "stages": {
+        "evaluate": {"envs": {"ring": {"densities": [85]}}, "controllers": ["idm", "fs"],
+                     "penetrations": [0.05, 0.2], "seeds": [0, 1]},
+    },
+}
+
+
+def with_(path: str, value):
+    """BASE with the dotted ``path`` set to ``value``."""
+    data = copy.deepcopy(BASE)
+    node = data
+    *parents, last = path.split(".")
+    for p in parents:
+        node = node.setdefault(p, {})
+    node[last] = value
+    return data
+
+
+def error_of(data) -> str:
+    with pytest.raises(SweepError) as e:
+        parse_sweep(data, "s.yaml")
+    msg = str(e.value)
+    assert "\n" not in msg
+    return msg
+
+
+def test_base_is_valid():
+    s = parse_sweep(BASE)
+    assert s.stages.evaluate.penetrations == [0.05, 0.2]
+    assert s.experiment == "t"
+
+
+@pytest.mark.parametrize("path, value, field, words", [
+    ("stages.evaluate.penetrations", [0.05, 1.5], "stages.evaluate.penetrations[1]", "(0, 1)"),
+    ("stages.evaluate.penetrations", [0.0], "stages.evaluate.penetrations[0]", "(0, 1)"),
+    ("stages.evaluate.envs", {"ring": {"densities": [250]}}, "stages.evaluate.envs.ring.densities[0]", "jam density"),
+    ("stages.evaluate.envs", {"ring": {"densities": [200]}}, "stages.evaluate.envs.ring.densities[0]", "jam density"),
+    ("stages.evaluate.colour", "red", "stages.evaluate.colour", "unknown key"),
+    ("stages.evaluat", {}, "stages.evaluat", "unknown key"),
+    ("stages.evaluate.seeds", ["a"], "stages.evaluate.seeds[0]", "integer"),
+    ("stages.evaluate.seeds", [0, 0], "stages.evaluate.seeds", "duplicate"),
+    ("stages.evaluate.seeds", [True], "stages.evaluate.seeds[0]", "integer"),
+    ("stages.evaluate.penetrations", "0.2", "stages.evaluate.penetrations", "list"),
+    ("stages.evaluate.controllers", ["fs", "magic"], "stages.evaluate.controllers[1]", "'idm'"),
+    ("stages.evaluate.steps_scale", 0, "stages.evaluate.steps_scale", "greater than 0"),
+    ("stages.evaluate.envs", {}, "stages.evaluate.envs", "at least one environment"),
+    ("stages.evaluate.envs", {"bottleneck": {"inflows": [-5]}}, "stages.evaluate.envs.bottleneck.inflows[0]",
+     "greater"),
+    ("stages.stability", {"min_rvs": 5, "max_rvs": 3}, "stages.stability.min_rvs", "max_rvs"),
+    ("stages.stability", {"max_rvs": 22}, "stages.stability.max_rvs", "21"),
+    ("ray.num_cpus", 0, "ray.num_cpus", "greater than or equal to 1"),
+    ("name", "my sweep", "name", "letters"),
+])
+def test_bad_values_name_the_field(path, value, field, words):
+    msg = error_of(with_(path, value))
+    assert msg.startswith(f"s.yaml: {field}: "), msg
+    assert words in msg
+
+
+def test_unknown_key_lists_the_allowed_ones():
+    msg = error_of(with_("stages.evaluate.seed", [0]))
+    assert "allowed: enabled, protocol, envs, controllers, penetrations, seeds" in msg
+
+
+def test_missing_required_key():
+    data = copy.deepcopy(BASE)
+    del data["stages"]["evaluate"]["controllers"]
+    assert error_of(data) == "s.yaml: stages.evaluate.controllers: required key is missing"
+
+
+def test_learned_controller_needs_a_policy():
+    msg = error_of(with_("stages.evaluate.controllers", ["fs", "endurl_safety"]))
+    assert msg.startswith("s.yaml: stages.evaluate.controllers[1]: endurl_safety needs a trained policy")
+    # with the train stage producing it, or an explicit policy, the sweep is valid
+    ok = with_("stages.evaluate.controllers", ["fs", "endurl_safety"])
+    ok["stages"]["train"] = {"policies": ["endurl_safety"]}
+    parse_sweep(ok)
+    ok["stages"]["train"]["enabled"] = False
+    assert "needs a trained policy" in error_of(ok)
+    ok = with_("stages.evaluate.controllers", ["fs", "endurl_safety"])
+    ok["stages"]["evaluate"]["policies"] = {"endurl_safety": "/some/checkpoint"}
+    parse_sweep(ok)
+    ok["stages"]["evaluate"]["policies"] = {"rl_global": "x"}
+    assert "stages.evaluate.policies.rl_global: rl_global is not one of" in error_of(ok)
+
+
+def test_rl_baselines_drive_their_own_network():
+    data = with_("stages.evaluate.controllers", ["rl_global"])
+    data["stages"]["evaluate"]["policies"] = {"rl_global": "x"}
+    assert "rl_global runs only on the bottleneck" in error_of(data)
+    assert "does not drive the ring" in error_of(with_("stages.stability", {"controllers": ["rl_global"]}))
+
+
+def test_yaml_problems_are_one_line(tmp_path):
+    cases = {
+        "dup.yaml": "name: a\nname: b\nstages: {}\n",
+        "syntax.yaml": "name: [a\nstages: {}\n",
+        "code.yaml": "name: !!python/object/apply:os.system ['echo hi']\nstages: {}\n",
+        "list.yaml": "- a\n- b\n",
+    }
+    expect = {"dup.yaml": "duplicate key 'name'", "syntax.yaml": "invalid YAML",
+              "code.yaml": "invalid YAML", "list.yaml": "must be a mapping"}
+    for name, text in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(SweepError) as e:
+            load_sweep(tmp_path / name)
+        assert "\n" not in str(e.value) and expect[name] in str(e.value), str(e.value)
+
+
+def test_quick_and_paper_validate_and_quick_has_every_stage():
+    quick = load_sweep(ROOT / "tune_configs" / "quick.yaml")
+    raw = yaml.safe_load((ROOT / "tune_configs" / "quick.yaml").read_text())
+    assert set(raw["stages"]) == {"csc", "train", "evaluate", "stability", "report"}
+    plan = {sp.name: sp for sp in build_plan(quick, check_available=False)}
+    assert all(plan[s].status in ("run", "disabled") for s in plan)
+    assert len(plan["evaluate"].trials) == 2 * 5 * 2 * 2
+    load_sweep(ROOT / "tune_configs" / "paper.yaml")
+
+
+def test_paper_grid_has_the_papers_cells():
+    """SPEC §7: 2 envs × 7 controllers × 4 rates × 5 seeds, plus IDM, plus Table I."""
+    paper = load_sweep(ROOT / "tune_configs" / "paper.yaml")
+    plan = {sp.name: sp for sp in build_plan(paper, check_available=False)}
+    ev = plan["evaluate"].trials
+    cells = {(t.params["env"], t.params["controller"], t.params["penetration"]) for t in ev}
+    seeds = {t.params["seed"] for t in ev}
+    assert seeds == {0, 1, 2, 3, 4}
+    assert {p for _, _, p in cells} == {0.05, 0.2, 0.4, 0.6}
+    for env, rl in (("ring", "rl_local"), ("bottleneck", "rl_global")):
+        ctrl = {c for e, c, _ in cells if e == env}
+        assert ctrl - {"idm"} == {"fs", "piws", "bcm", "lacc", rl, "endurl_safety", "endurl_efficiency"}
+        assert "idm" in ctrl
+    assert len(ev) == 2 * 7 * 4 * 5 + 2 * 4 * 5
+    assert len({t.key for t in ev}) == len(ev)
+    st = plan["stability"].trials
+    assert {t.params["density"] for t in st} == {81.0}
+    assert {"idm", "fs", "piws", "bcm", "lacc"} <= {t.params["controller"] for t in st}
+
+
+def test_trial_keys_are_readable_stable_and_change_with_any_parameter():
+    s = parse_sweep(BASE)
+    keys = [t.key for t in build_plan(s, check_available=False)[2].trials]
+    assert keys[0].startswith("ring-d85-idm-p5-s0-")
+    assert keys == [t.key for t in build_plan(parse_sweep(BASE), check_available=False)[2].trials]
+    scaled = [t.key for t in build_plan(parse_sweep(with_("stages.evaluate.steps_scale", 0.5)),
+                                        check_available=False)[2].trials]
+    assert not set(keys) & set(scaled)
+    assert trial_key("x", {"a": 1, "b": 2}) == trial_key("x", {"b": 2, "a": 1})
+
+
+def test_stage_not_implemented_is_refused_before_anything_starts(tmp_path, monkeypatch):
+    """An enabled stage whose code has not landed stops the sweep before any directory, store or Ray."""
+    from endurl.experiments import stages
+    from endurl.experiments.sweep import run_sweep
+
+    data = with_("stages.train", {"policies": ["endurl_safety"], "envs": ["ring"]})
+    data["results_dir"] = str(tmp_path / "results")
+    data["tracking"] = {"store": str(tmp_path / "mlruns")}
+    monkeypatch.setattr(stages.STAGES["train"], "available", lambda sweep: "not implemented yet (endurl.rl has no x)")
+    with pytest.raises(SweepError) as e:
+        run_sweep(parse_sweep(data), "s.yaml")
+    assert str(e.value) == ("s.yaml: stages.train: not implemented yet (endurl.rl has no x); "
+                            "set stages.train.enabled: false to skip it")
+    assert not (tmp_path / "results").exists() and not (tmp_path / "mlruns").exists()
+    data["stages"]["train"]["enabled"] = False  # ... and skipped cleanly when disabled
+    data["stages"]["evaluate"]["controllers"] = ["fs"]
+    plan = {sp.name: sp for sp in build_plan(parse_sweep(data))}
+    assert plan["train"].status == "disabled"
+
+
+@pytest.mark.parametrize("edit, field", [
+    ("stages.evaluate.unknown_key", "stages.evaluate.unknown_key: unknown key"),
+    ("density", "stages.evaluate.envs.ring.densities[0]: density 250 veh/km"),
+    ("penetration", "stages.evaluate.penetrations[0]: penetration must be in (0, 1)"),
+])
+def test_launcher_rejects_bad_sweeps_fast_with_one_line(tmp_path, edit, field):
+    """Issue 5, must show 5: under 5 s, one line naming the field, nothing produced."""
+    data = copy.deepcopy(BASE)
+    if edit == "density":
+        data["stages"]["evaluate"]["envs"]["ring"]["densities"] = [250]
+    elif edit == "penetration":
+        data["stages"]["evaluate"]["penetrations"] = [1.5]
+    else:
+        data["stages"]["evaluate"]["unknown_key"] = 1
+    data["results_dir"] = str(tmp_path / "results")
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    t0 = time.perf_counter()
+    r = run_job("jobs/launch.py", str(path), timeout=30)
+    wall = time.perf_counter() - t0
+    assert r.returncode == 2 and r.stdout == ""
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and field in lines[0], r.stderr
+    assert wall < 5.0
+    assert not (tmp_path / "results").exists()

@@ -1,0 +1,36 @@
+# The paper's study (SPEC §7): the main table on {Ring 85 veh/km (the 260 m ring), Bottleneck
+# 3600 veh/h} x {IDM, FS, PIwS, BCM, LACC, RL+L / RL+G, EnduRL safety+stability, EnduRL
+# efficiency} x {5, 20, 40, 60 %} x 5 seeds, the stabilisation study of Table I (ring at
+# 81 veh/km), the CSC (SPEC §4) and the PPO policies (SPEC §5). Hours on a cluster:
+#   ray start --head --port 6379 ...; python jobs/launch.py tune_configs/paper.yaml --address 127.0.0.1:6379
+name: paper
+description: EnduRL paper study - main table, stabilisation study, CSC, policies
+tracking:
+  store: mlruns
+results_dir: results
+ray:
+  cpus_per_trial: 1
+stages:
+  csc:
+    preset: paper              # SPEC §4 data (ring 70-140 veh/km, bottleneck 3000-4500 veh/h) and budgets
+    envs: [ring, bottleneck]
+  train:
+    policies: [endurl_safety, endurl_efficiency, rl_local, rl_global]
+    envs: [ring, bottleneck]
+    penetrations: [0.05, 0.2, 0.4, 0.6]
+    iterations: 1000
+    num_env_runners: 4
+  evaluate:
+    envs:
+      ring: {densities: [84.615]}      # 22000 / 84.615 = 260 m (SPEC §1.1)
+      bottleneck: {inflows: [3600]}
+    controllers: [idm, fs, piws, bcm, lacc, rl_local, rl_global, endurl_safety, endurl_efficiency]
+    penetrations: [0.05, 0.2, 0.4, 0.6]
+    seeds: [0, 1, 2, 3, 4]
+  stability:
+    density: 81
+    controllers: [idm, fs, piws, bcm, lacc, endurl_safety]
+    max_rvs: 13
+    seeds: [0, 1, 2, 3, 4]
+  report:
+    figures: true
