@@ -8,6 +8,7 @@ measured after the road has filled. Each measurement runs in a fresh process.
 
     python jobs/bench.py            # readable table
     python jobs/bench.py --json     # one JSON object
+    python jobs/bench.py --training 120   # + PPO training throughput of the ring leader (endurl.rl.bench)
 """
 from __future__ import annotations
 
@@ -91,19 +92,61 @@ def bench_core() -> dict:
     return out
 
 
+def _training(seconds: float, queue) -> None:
+    from endurl.rl.bench import bench_training, profile_env_step
+
+    queue.put({"env_step_profile": profile_env_step(), **bench_training(seconds)})
+
+
+def bench_rl_training(seconds: float) -> dict:
+    """PPO training env steps/s of the ring leader (issue 7), in a fresh process."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_training, args=(seconds, q))
+    p.start()
+    out = q.get(timeout=seconds + 900)
+    p.join()
+    return out
+
+
+def bench_csc() -> dict:
+    """µs per RV-step of the CSC at run time (zone observation + classification, SPEC §4)."""
+    from endurl.csc.bench import bench_csc_inference
+
+    return {f"us_per_rv_step_{n}_rv": round(bench_csc_inference(n), 2) for n in (1, 4, 13)}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--training", type=float, metavar="SECONDS", default=None,
+                    help="also measure PPO training throughput of the ring leader for SECONDS")
+    ap.add_argument("--only", choices=("core", "csc"), help="run one part only")
     args = ap.parse_args(argv)
-    result = bench_core()
+    result = bench_core() if args.only in (None, "core") else {}
+    if args.only in (None, "csc"):
+        result["csc"] = bench_csc()
+    if args.training:
+        result["ring_leader_training"] = bench_rl_training(args.training)
     if args.json:
         print(json.dumps(result))
         return 0
     print(f"{'scenario':<12}{'raw SUMO':>12}{'platform':>12}{'TraCI':>12}{'vs raw':>9}{'vs TraCI':>10}")
     for name, r in result.items():
+        if name not in SCENARIOS:
+            continue
         print(f"{name:<12}{r['raw_steps_per_s']:>12.0f}{r['platform_steps_per_s']:>12.0f}"
               f"{r['traci_steps_per_s']:>12.0f}{r['vs_raw']:>9.2f}{r['vs_traci']:>10.1f}")
     print("(steps per second; vs raw = platform / raw, vs TraCI = platform / TraCI)")
+    if "csc" in result:
+        print("CSC inference, µs per RV-step: " + ", ".join(f"{k.split('_')[-2]} RVs {v}" for k, v in result["csc"].items()))
+    if args.training:
+        t = result["ring_leader_training"]
+        print(f"PPO training, ring leader: {t['env_steps_per_s']:.0f} env steps/s over {t['wall_s']:.0f} s "
+              f"({t['env_steps']} steps, {t['num_envs_per_env_runner']} sub-envs, load {t['load_average_1min_before']}); "
+              f"reference {t['reference_steps_per_s']:.0f} steps/s → ratio {t['ratio_to_reference']:.2f}")
+        prof = t["env_step_profile"]
+        print("  one env step (µs): " + ", ".join(f"{k[:-3]} {v}" for k, v in prof.items() if k.endswith("_us")))
     return 0
 
 

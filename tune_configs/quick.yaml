@@ -12,9 +12,9 @@ ray:
 stages:
   csc:
     # Congestion Stage Classifier (SPEC §4), endurl.csc's "quick" preset (a few minutes):
-    # collection runs as trials, then one training per environment. Off until issue 6 is
-    # merged; then set enabled: true. A CSC with the same configuration is reused.
-    enabled: false
+    # collection runs as trials, then one training per environment. A CSC with the same
+    # configuration is reused by later sweeps.
+    enabled: true
     preset: quick
     envs: [ring, bottleneck]
   train:
