@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from endurl.csc.pipeline import obtain_csc
+    from endurl.experiments.csc_pipeline import obtain_csc
     from endurl.csc.tracking import default_artifact_root, default_tracking_uri
 
     tracking_uri = args.tracking_uri or default_tracking_uri(ROOT)

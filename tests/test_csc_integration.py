@@ -109,7 +109,7 @@ def test_forming_is_reported_before_the_leader_brakes(quick_ring):
 
 COLLECT = r"""
 import json, sys
-from endurl.csc.dataset import collect_run
+from endurl.envs.csc_collection import collect_run
 df = collect_run(sys.argv[1], float(sys.argv[2]), 0, int(sys.argv[3]), record_from=int(sys.argv[4]))
 df.to_parquet(sys.argv[5], index=False)
 """

@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from endurl.csc.labels import ENVS, N_STAGES, STAGE_NAMES, CongestionStage
-from endurl.csc.observation import OBS_SIZE, PAD, SPEED_SCALE_MPS, observation_labels, zone_observations
+from endurl.csc.observation import OBS_SIZE, PAD, SPEED_SCALE_MPS, observation_labels
 
 HORIZON_STEPS = 10  # SPEC §4: predict the stage of t+10 from the input at t
 OBS_COLUMNS = [f"obs_{i:02d}" for i in range(OBS_SIZE)]
@@ -52,41 +52,6 @@ def make_network(env: str, density_or_inflow: float, penetration: float = 0.0):
 
 def run_id_for(env: str, density_or_inflow: float, seed: int) -> str:
     return f"{env}-{density_or_inflow:g}-s{seed}"
-
-
-def collect_run(env: str, density_or_inflow: float, seed: int, steps: int, *, record_from: int = 0,
-                observer_stride: int = 1, horizon: int = HORIZON_STEPS, run_id: str | None = None) -> pd.DataFrame:
-    """Samples of one real simulation in this process (libsumo: one per process).
-
-    All vehicles drive IDM + noise (SPEC §2.1) for ``steps`` steps from SUMO's start (the ring
-    from rest, uniformly spread: the start-up, the free flow and the waves are all in the data);
-    every vehicle is an observer from step ``record_from`` on. Only every ``observer_stride``-th
-    step becomes a sample (the labels still use every step). Columns: :data:`SAMPLE_COLUMNS`.
-    """
-    # The simulation core (network + IDM drivers) lives in ``endurl.envs.scenario``; it is
-    # imported here, at call time only, so that ``endurl.csc`` stays importable by ``envs``.
-    from endurl.envs.scenario import Scenario
-
-    if steps <= horizon:
-        raise ValueError(f"steps: must exceed the horizon ({horizon}), got {steps}")
-    if not (0 <= record_from < steps - horizon):
-        raise ValueError(f"record_from: must be in [0, {steps - horizon}), got {record_from}")
-    if observer_stride < 1:
-        raise ValueError(f"observer_stride: must be at least 1, got {observer_stride}")
-    network = make_network(env, density_or_inflow)
-    ring_length = network.length_m if env == "ring" else None
-    run_id = run_id or run_id_for(env, density_or_inflow, seed)
-    codes: dict[str, int] = {}
-    chunks = []
-    with Scenario(network, 0.0, seed=seed) as scenario:
-        for k in range(steps):
-            state = scenario.step()
-            if k < record_from or state.n == 0:
-                continue
-            obs = zone_observations(state, np.arange(state.n), ring_length)
-            code = np.fromiter((codes.setdefault(v, len(codes)) for v in state.ids), np.int64, state.n)
-            chunks.append((k, code, obs))
-    return samples_frame(chunks, list(codes), env, density_or_inflow, seed, run_id, horizon, observer_stride)
 
 
 def samples_frame(chunks, names: list[str], env: str, condition: float, seed: int, run_id: str,

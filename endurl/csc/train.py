@@ -1,6 +1,6 @@
 """Training the CSC (SPEC §4): held-out split by run, balancing, budgets, best checkpoint.
 
-``train_csc`` takes the samples of several runs (:func:`endurl.csc.dataset.collect_run`) and
+``train_csc`` takes the samples of several runs (:func:`endurl.envs.csc_collection.collect_run`) and
 returns the best-validation network and its held-out test accuracy. :class:`CSCConfig`
 describes a whole CSC (data grid + budget); its :meth:`CSCConfig.key` is how later stages
 find an existing CSC instead of retraining one (:func:`endurl.csc.tracking.find_existing_csc`).

@@ -279,7 +279,7 @@ def _protocol_and_controllers(stage: str) -> Callable[[Sweep], str | None]:
 
 
 STAGES: dict[str, StageSpec] = {
-    "csc": StageSpec("csc", plan_csc, _needs("endurl.csc.pipeline", "collect_to_parquet", "train_and_log"),
+    "csc": StageSpec("csc", plan_csc, _needs("endurl.experiments.csc_pipeline", "collect_to_parquet", "train_and_log"),
                      heavy_plan=True, reused=csc_reused),
     "train": StageSpec("train", plan_train, _needs("endurl.rl", "train_policy")),
     "evaluate": StageSpec("evaluate", plan_evaluate, _protocol_and_controllers("evaluate")),
@@ -415,7 +415,7 @@ def csc_collect_trial(params: dict, out_dir: Path, context: dict) -> dict:
     """One CSC collection run (SPEC §4) written to ``out_dir`` as parquet."""
     import pyarrow.parquet as pq
 
-    from endurl.csc.pipeline import collect_to_parquet
+    from endurl.experiments.csc_pipeline import collect_to_parquet
     from endurl.csc.train import CSCConfig
 
     config = CSCConfig(**params["config"])
@@ -427,7 +427,7 @@ def csc_collect_trial(params: dict, out_dir: Path, context: dict) -> dict:
 def csc_train_trial(params: dict, out_dir: Path, context: dict) -> dict:
     """Train one CSC on its collection trials' files and log it (``endurl.csc``), or reuse the
     CSC already in the store with the same configuration key."""
-    from endurl.csc.pipeline import train_and_log
+    from endurl.experiments.csc_pipeline import train_and_log
     from endurl.csc.tracking import find_existing_csc
     from endurl.csc.train import CSCConfig
 

@@ -15,7 +15,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from endurl.csc.dataset import collect_run, read_samples, run_id_for, write_samples
+from endurl.csc.dataset import read_samples, run_id_for, write_samples
+from endurl.envs.csc_collection import collect_run
 from endurl.csc.train import CSCConfig, train_csc
 
 
