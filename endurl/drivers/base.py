@@ -7,7 +7,7 @@ leave the bottleneck.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -19,6 +19,8 @@ class RVInputs:
     """Local view of every RV in one step (arrays aligned with ``ids``).
 
     Gaps are bumper-to-bumper; without a leader/follower the gap is inf and the speed nan.
+    ``state`` is the whole step (``endurl.sim.session.VehicleState``) for controllers that sense
+    beyond their neighbours (a learned RV's CSC zone, a platoon); classic laws ignore it.
     """
 
     ids: list[str]
@@ -28,6 +30,7 @@ class RVInputs:
     follower_speed: np.ndarray
     follower_gap: np.ndarray
     dt: float
+    state: Any = None
 
     @property
     def n(self) -> int:

@@ -105,7 +105,7 @@ class Scenario:
         return RVInputs(
             ids=[s.ids[i] for i in rv], speed=s.speed_mps[rv], leader_speed=s.leader_speed_mps[rv],
             gap=s.gap_m[rv], follower_speed=s.follower_speed_mps[rv], follower_gap=s.follower_gap_m[rv],
-            dt=self.dt,
+            dt=self.dt, state=s,
         )
 
     def human_accelerations(self, state: VehicleState, override: StepOverride | None = None) -> np.ndarray:

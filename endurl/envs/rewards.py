@@ -1,0 +1,108 @@
+"""Rewards of the EnduRL robot vehicles (SPEC §5) and of the RL+L baseline (SPEC §3).
+
+Pure numpy, vectorised over RVs: ``accel`` and ``stage`` may be scalars or arrays of the same
+shape (one entry per RV), ``stage`` holds :class:`endurl.csc.labels.CongestionStage` values.
+
+Choices where SPEC is silent (written down once, here):
+
+- ``a_n`` is the acceleration the RV commanded this step (the policy's action bounded to
+  ±3 m/s²): the agent is rewarded for what it chose. (Tried and measured: SUMO's *realised*
+  acceleration, as the reference's ``get_realized_accel``, made the safety+stability leader learn
+  to stop the ring — mean speed 0.002 m/s after 1.3 M steps: with every wave-induced braking
+  charged, standing still is the best it finds.)
+- ``c`` is the CSC output in the observation the action was chosen from (the stage the agent
+  acted upon).
+- Ring ``v*`` uses the speeds after the step (the outcome of the action).
+- Platoon followers (``λ6..λ9``): ``r_p`` is the follower's bumper-to-bumper gap (m) to the
+  vehicle ahead of it in the platoon and ``r_v = −|Δv|`` (m/s) its speed mismatch with that
+  vehicle, as in the reference code; with ``λ6 = −2``, ``λ7 = 4`` the best platoon is tight and
+  speed-matched: ``r = −2·gap − 4·|Δv| − 4·|a| + 10``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from endurl.csc.labels import CongestionStage
+
+# SPEC §5
+LAMBDA_1 = -10.0  # efficiency: accelerating while Congested
+LAMBDA_2 = -10.0  # efficiency: decelerating while Leaving
+LAMBDA_3 = -5.0  # safety+stability (ring): any acceleration while Forming
+LAMBDA_4 = -4.0  # safety+stability (bottleneck): speed while Forming/Congested/Undefined
+LAMBDA_5 = -20.0  # safety+stability (bottleneck): not braking while Forming/Congested/Undefined
+LAMBDA_6 = -2.0  # follower: gap to the platoon
+LAMBDA_7 = 4.0  # follower: (negative) speed mismatch with the platoon
+LAMBDA_8 = -4.0  # follower: |acceleration|
+LAMBDA_9 = 10.0  # follower: constant offset
+# SPEC §3 (Wu et al.)
+RL_LOCAL_SPEED_WEIGHT = 0.2
+RL_LOCAL_ACCEL_WEIGHT = 4.0
+
+REWARD_KINDS = ("safety", "efficiency")
+
+
+def check_reward_kind(kind: str) -> str:
+    if kind not in REWARD_KINDS:
+        raise ValueError(f"reward: unknown reward kind {kind!r} (choose from {', '.join(REWARD_KINDS)})")
+    return kind
+
+
+def ring_target_speed(speeds_mps) -> float:
+    """``v* = (4/(3n))·Σ v_i`` over all n vehicles of the ring (SPEC §5)."""
+    v = np.asarray(speeds_mps, dtype=float)
+    if v.size == 0:
+        raise ValueError("speeds_mps: the ring needs at least one vehicle")
+    return float(4.0 / (3.0 * v.size) * v.sum())
+
+
+def efficiency_reward(v_star, accel, stage):
+    """``0.75·v* − 2|a|``; Congested and ``a > 0``: ``+ min(−1, λ1|a|)``; Leaving and ``a < 0``:
+    ``+ λ2|a|`` (SPEC §5, ring and bottleneck)."""
+    a, c = np.asarray(accel, dtype=float), np.asarray(stage)
+    mag = np.abs(a)
+    r = 0.75 * np.asarray(v_star, dtype=float) - 2.0 * mag
+    r = r + ((c == CongestionStage.CONGESTED) & (a > 0)) * np.minimum(-1.0, LAMBDA_1 * mag)
+    return r + ((c == CongestionStage.LEAVING) & (a < 0)) * (LAMBDA_2 * mag)
+
+
+def safety_stability_ring_reward(v_star, accel, stage):
+    """``0.15·v* − 4|a|``; Forming: ``+ min(−1, λ3|a|)`` (SPEC §5, ring)."""
+    mag = np.abs(np.asarray(accel, dtype=float))
+    r = 0.15 * np.asarray(v_star, dtype=float) - 4.0 * mag
+    return r + (np.asarray(stage) == CongestionStage.FORMING) * np.minimum(-1.0, LAMBDA_3 * mag)
+
+
+def safety_stability_bottleneck_reward(v_star, speed, accel, stage):
+    """``0.5·v* − 4|a|``; Forming/Congested/Undefined: ``+ λ4·v_n``, and if also ``a ≥ 0``
+    ``+ min(−2, λ5|a|)`` (SPEC §5, bottleneck, where ``v* = v_n``)."""
+    a, c = np.asarray(accel, dtype=float), np.asarray(stage)
+    mag = np.abs(a)
+    r = 0.5 * np.asarray(v_star, dtype=float) - 4.0 * mag
+    risky = (c == CongestionStage.FORMING) | (c == CongestionStage.CONGESTED) | (c == CongestionStage.UNDEFINED)
+    r = r + risky * (LAMBDA_4 * np.asarray(speed, dtype=float))
+    return r + (risky & (a >= 0)) * np.minimum(-2.0, LAMBDA_5 * mag)
+
+
+def ring_leader_reward(kind: str, speeds_mps, accel, stage):
+    """The ring leader's reward of ``kind`` ("safety": safety+stability, "efficiency")."""
+    v_star = ring_target_speed(speeds_mps)
+    if check_reward_kind(kind) == "safety":
+        return safety_stability_ring_reward(v_star, accel, stage)
+    return efficiency_reward(v_star, accel, stage)
+
+
+def platoon_follower_reward(gap_m, speed_mismatch_mps, accel):
+    """``λ6·r_p + λ7·r_v + λ8·|a| + λ9`` with ``r_p`` the gap (m) to the vehicle ahead in the
+    platoon and ``r_v = −|Δv|`` (SPEC §5; signs: a tight, speed-matched platoon is best)."""
+    r_p = np.asarray(gap_m, dtype=float)
+    r_v = -np.abs(np.asarray(speed_mismatch_mps, dtype=float))
+    return LAMBDA_6 * r_p + LAMBDA_7 * r_v + LAMBDA_8 * np.abs(np.asarray(accel, dtype=float)) + LAMBDA_9
+
+
+def rl_local_reward(speeds_mps, rv_accel) -> float:
+    """RL+L (Wu et al., SPEC §3): ``0.2·mean(v_all) − 4·mean|a_RV|``."""
+    v = np.asarray(speeds_mps, dtype=float)
+    a = np.abs(np.asarray(rv_accel, dtype=float))
+    if v.size == 0 or a.size == 0:
+        raise ValueError("speeds_mps/rv_accel: need at least one vehicle and one RV")
+    return float(RL_LOCAL_SPEED_WEIGHT * v.mean() - RL_LOCAL_ACCEL_WEIGHT * a.mean())

@@ -1,0 +1,176 @@
+"""Ring environments of the learned RVs (SPEC §1.1, §3, §5) on the one simulation core
+(:class:`endurl.envs.scenario.Scenario`).
+
+- :class:`RingLeaderEnv`: the single EnduRL RV of the ring at 5 % (the platoon leader of higher
+  penetrations), both reward kinds ("safety": safety+stability, "efficiency").
+- :class:`RingLocalEnv`: RL+L (Wu et al., FLOW ``WaveAttenuationPOEnv``), one RV at 5 %.
+- The platoon followers' multi-agent env is :mod:`endurl.envs.ring_platoon`.
+
+An episode (SPEC §1.1): ``reset`` restarts SUMO with ``libsumo.load`` (no new process), spreads
+the 22 cars at speed 0 and runs the 2500-step warm-up with every car (RVs too) driving IDM +
+noise; then ``horizon_steps`` = 4500 steps of 0.1 s under the policy, after which the episode is
+truncated (never terminated: SUMO's safe-speed check prevents crashes; collisions and
+overrides are counted in ``info`` at the end). Each episode's SUMO/IDM seed is drawn from the
+env's seeded ``np_random``, so ``reset(seed=s)`` reproduces a whole sequence of episodes.
+
+Actions are accelerations in m/s², ``Box(−3, 3)`` (SPEC §5); RLlib maps its normalised
+[−1, 1] outputs onto that box. SUMO starts at the first ``reset``, not in the constructor, so
+building an env (e.g. to read its spaces) is free. One env per process (libsumo).
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
+from endurl.envs.observations import (leader_observation_space, leader_observations, make_stage_source,
+                                      rl_local_observation_space, rl_local_observations)
+from endurl.envs.rewards import check_reward_kind, ring_leader_reward, rl_local_reward
+from endurl.envs.scenario import Scenario
+from endurl.sim.networks import RingNetwork
+from endurl.sim.session import RV
+
+RING_WARMUP_STEPS = 2500  # SPEC §1.1
+RING_HORIZON_STEPS = 4500  # SPEC §1.1: RL training horizon after the warm-up
+RING_LENGTH_M = 260.0  # SPEC §1.1: the main ring (85 veh/km)
+SEED_BOUND = 2**31 - 1
+
+
+def _check_steps(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}: must be an integer ≥ {minimum}, got {value!r}")
+    return int(value)
+
+
+def action_space() -> gym.spaces.Box:
+    """One acceleration in m/s², bounded to ±3 (SPEC §3, §5)."""
+    return gym.spaces.Box(-RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2, shape=(1,), dtype=np.float32)
+
+
+class RingRun:
+    """One ring simulation with ``n_rv`` RVs: lazy start, warm-up, step counting (SPEC §1.1)."""
+
+    def __init__(self, ring_length_m: float = RING_LENGTH_M, n_rv: int = 1,
+                 warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS) -> None:
+        if isinstance(ring_length_m, bool) or not isinstance(ring_length_m, (int, float)):
+            raise ValueError(f"ring_length_m: must be a number, got {ring_length_m!r}")
+        self.network = RingNetwork(length_m=float(ring_length_m))
+        self.n_rv = _check_steps("n_rv", n_rv, 1)
+        if self.n_rv >= self.network.n_vehicles:
+            raise ValueError(f"n_rv: must be below the {self.network.n_vehicles} vehicles of the ring, got {n_rv}")
+        self.warmup_steps = _check_steps("warmup_steps", warmup_steps, 0)
+        self.horizon_steps = _check_steps("horizon_steps", horizon_steps, 1)
+        self.ring_length_m = self.network.length_m
+        self.scenario: Scenario | None = None
+        self.t = 0
+        self.rv_indices = np.zeros(0, dtype=np.int64)
+
+    @property
+    def state(self):
+        return self.scenario.state
+
+    def reset(self, seed: int):
+        """Restart with ``seed`` and run the all-IDM warm-up; returns the state after it."""
+        if self.scenario is None:
+            # ring_rv_count(n/22) == n for every n < 22
+            self.scenario = Scenario(self.network, self.n_rv / self.network.n_vehicles, seed=seed)
+        self.scenario.reset(seed)
+        step = self.scenario.step
+        for _ in range(self.warmup_steps):
+            step()
+        self.t = 0
+        self.rv_indices = np.flatnonzero(self.scenario.state.kind == RV)
+        return self.scenario.state
+
+    def step(self, rv_accel: np.ndarray):
+        """One 0.1 s step with the RVs' accelerations (aligned with ``rv_indices``)."""
+        state = self.scenario.step(rv_accel)
+        self.t += 1
+        return state
+
+    @property
+    def truncated(self) -> bool:
+        return self.t >= self.horizon_steps
+
+    def episode_info(self) -> dict:
+        return {"collisions": self.scenario.collisions, "overrides": self.scenario.overrides}
+
+    def close(self) -> None:
+        if self.scenario is not None:
+            self.scenario.close()
+            self.scenario = None
+
+
+class RingLeaderEnv(gym.Env):
+    """The EnduRL RV alone in the ring (5 %; SPEC §5): obs 9 = ``[v, Δx, Δv]`` ⊕ one-hot CSC.
+
+    ``reward``: "safety" (safety+stability) or "efficiency". ``csc``: a trained classifier, its
+    path or MLflow URI; None falls back to the ground-truth label of the zone now (flagged:
+    ``self.csc_source`` and ``info["csc_source"]`` at reset are "ground_truth_label").
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, reward: str = "safety", csc=None, ring_length_m: float = RING_LENGTH_M,
+                 warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS) -> None:
+        self.reward_kind = check_reward_kind(reward)
+        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps)
+        self.stage_source = make_stage_source(csc, "ring")
+        self.csc_source = self.stage_source.name
+        self.observation_space = leader_observation_space(self.run.ring_length_m)
+        self.action_space = action_space()
+        self._stage = np.zeros(1, dtype=np.int64)
+
+    def _observe(self, state) -> np.ndarray:
+        rv = self.run.rv_indices
+        self._stage = self.stage_source.stages(state, rv, self.run.ring_length_m)
+        return leader_observations(state, rv, self._stage)[0]
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        episode_seed = int(self.np_random.integers(SEED_BOUND))
+        state = self.run.reset(episode_seed)
+        return self._observe(state), {"csc_source": self.csc_source, "episode_seed": episode_seed}
+
+    def step(self, action):
+        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -RV_ACCEL_BOUND_MPS2,
+                          RV_ACCEL_BOUND_MPS2))
+        stage = self._stage  # the stage the action was chosen upon (rewards.py)
+        state = self.run.step(np.array([a]))
+        reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0]))
+        obs = self._observe(state)
+        truncated = self.run.truncated
+        return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})
+
+    def close(self) -> None:
+        self.run.close()
+
+
+class RingLocalEnv(gym.Env):
+    """RL+L (Wu et al., SPEC §3): one RV at 5 %, obs ``[v/15, Δv/15, headway/270]``, reward
+    ``0.2·mean(v_all) − 4·|a_RV|``."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
+                 horizon_steps: int = RING_HORIZON_STEPS) -> None:
+        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps)
+        self.observation_space = rl_local_observation_space()
+        self.action_space = action_space()
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        episode_seed = int(self.np_random.integers(SEED_BOUND))
+        state = self.run.reset(episode_seed)
+        return rl_local_observations(state, self.run.rv_indices)[0], {"episode_seed": episode_seed}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:1], -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2)
+        state = self.run.step(a)
+        reward = rl_local_reward(state.speed_mps, a)
+        truncated = self.run.truncated
+        obs = rl_local_observations(state, self.run.rv_indices)[0]
+        return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})
+
+    def close(self) -> None:
+        self.run.close()

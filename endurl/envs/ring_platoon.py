@@ -1,0 +1,113 @@
+"""The ring platoon of SPEC §1.1/§5 as an RLlib multi-agent env: a frozen leader policy and
+trained followers sharing one policy.
+
+At penetration p the ring holds one contiguous platoon of ``round(22·p)`` RVs (20 % → 4,
+40 % → 9, 60 % → 13). Its leader (the RV whose leader is an HV) is driven by the leader
+policy trained at 5 % (``leader_policy``: a callable from (n, 9) leader observations to (n,)
+accelerations, e.g. :func:`endurl.rl.policy.load_policy`), frozen; each follower is an agent
+``follower_j`` (j = 1 … k−1, its place behind the leader), all mapped to one shared follower
+policy. Follower observations have the same size at every p
+(:func:`endurl.envs.observations.follower_observations`), so a follower policy trained at 20 %
+runs at 40 % and 60 %. Reward of follower j (SPEC §5):
+``−2·gap_j − 4·|v_{j−1} − v_j| − 4·|a_j| + 10`` (:func:`endurl.envs.rewards.platoon_follower_reward`).
+
+The episode is that of :mod:`endurl.envs.ring` (warm-up 2500 steps all IDM, horizon 4500).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from ray.rllib.env.multi_agent_env import MultiAgentEnv
+
+from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
+from endurl.envs.observations import (follower_observation_space, follower_observations, leader_observations,
+                                      make_stage_source, platoon_order)
+from endurl.envs.rewards import platoon_follower_reward
+from endurl.envs.ring import (RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS, SEED_BOUND, RingRun,
+                              action_space)
+from endurl.envs.scenario import ring_rv_count, validate_penetration
+
+LeaderPolicy = Callable[[np.ndarray], np.ndarray]
+
+
+def follower_agent_ids(n_rv: int) -> list[str]:
+    return [f"follower_{j}" for j in range(1, n_rv)]
+
+
+class RingPlatoonEnv(MultiAgentEnv):
+    """Followers of a ring platoon (p > 5 %) behind a frozen leader policy (SPEC §5)."""
+
+    def __init__(self, leader_policy: LeaderPolicy | None = None, penetration: float = 0.2, csc=None,
+                 ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
+                 horizon_steps: int = RING_HORIZON_STEPS) -> None:
+        super().__init__()
+        if leader_policy is None or not callable(leader_policy):
+            raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
+                             "(a callable from (n, 9) observations to (n,) accelerations, e.g. "
+                             "endurl.rl.policy.load_policy(checkpoint))")
+        validate_penetration(penetration)
+        n_rv = ring_rv_count(penetration)
+        if n_rv < 2:
+            raise ValueError(f"penetration: {penetration:g} gives {n_rv} RV; a platoon with followers needs "
+                             f"at least 2 (p ≥ 0.07, e.g. 0.2)")
+        self.leader_policy = leader_policy
+        self.penetration = penetration
+        self.run = RingRun(ring_length_m, n_rv, warmup_steps, horizon_steps)
+        self.stage_source = make_stage_source(csc, "ring")
+        self.csc_source = self.stage_source.name
+        self.possible_agents = follower_agent_ids(n_rv)
+        self.agents = list(self.possible_agents)
+        obs_space = follower_observation_space(self.run.ring_length_m)
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        self.action_spaces = {a: action_space() for a in self.possible_agents}
+        self.members = np.zeros(0, dtype=np.int64)
+        self._slot = np.zeros(0, dtype=np.int64)
+        self.np_random = np.random.default_rng()
+
+    def _observe(self, state) -> dict[str, np.ndarray]:
+        obs = follower_observations(state, self.members, self.run.ring_length_m)
+        return {a: obs[i] for i, a in enumerate(self.possible_agents)}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.np_random = np.random.default_rng(seed)
+        episode_seed = int(self.np_random.integers(SEED_BOUND))
+        state = self.run.reset(episode_seed)
+        self.members = platoon_order(state)
+        if len(self.members) != self.run.n_rv:
+            raise RuntimeError(f"the {self.run.n_rv} RVs do not form one platoon ({len(self.members)} in a row)")
+        # position of each member (front first) in the RV accelerations Scenario.step takes
+        where = {int(i): k for k, i in enumerate(self.run.rv_indices)}
+        self._slot = np.array([where[int(i)] for i in self.members], dtype=np.int64)
+        self.agents = list(self.possible_agents)
+        info = {"csc_source": self.csc_source, "episode_seed": episode_seed}
+        return self._observe(state), {a: dict(info) for a in self.agents}
+
+    def leader_acceleration(self, state) -> float:
+        lead = self.members[:1]
+        stage = self.stage_source.stages(state, lead, self.run.ring_length_m)
+        return float(np.asarray(self.leader_policy(leader_observations(state, lead, stage))).reshape(-1)[0])
+
+    def step(self, action_dict: dict):
+        state = self.run.state
+        a = np.empty(len(self.members))
+        a[0] = self.leader_acceleration(state)
+        for j, agent in enumerate(self.possible_agents, start=1):
+            a[j] = np.asarray(action_dict[agent], dtype=np.float64).reshape(-1)[0]
+        np.clip(a, -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2, out=a)
+        rv_accel = np.empty(len(a))
+        rv_accel[self._slot] = a
+        state = self.run.step(rv_accel)
+        m = self.members
+        rewards = platoon_follower_reward(state.gap_m[m[1:]], state.speed_mps[m[:-1]] - state.speed_mps[m[1:]], a[1:])
+        done = self.run.truncated
+        obs = self._observe(state)
+        rew = {agent: float(rewards[i]) for i, agent in enumerate(self.possible_agents)}
+        infos = {agent: (self.run.episode_info() if done else {}) for agent in self.possible_agents}
+        if done:
+            self.agents = []
+        return obs, rew, {"__all__": False}, {"__all__": done}, infos
+
+    def close(self) -> None:
+        self.run.close()

@@ -1,0 +1,113 @@
+"""Training throughput of the ring leader (issue 7): environment steps per second of PPO
+training on this machine, and where the time goes.
+
+:func:`bench_training` trains the ring safety+stability leader (SPEC §5 configuration, full
+2500-step warm-up and 4500-step horizon) for about ``seconds`` and reports env steps/s over
+whole training iterations (sampling + learning, the warm-up inside ``reset`` included in the
+wall time but not counted as steps), split into sampling and learning time, against the
+reference 11.7 M steps in 16,007 s on 6 workers (≈ 730 steps/s). :func:`profile_env_step`
+times one env's step in parts (SUMO + IDM, CSC zone + stage, observation, reward) in this
+process. ``jobs/bench.py`` calls both in fresh processes.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+REFERENCE_STEPS = 11.7e6
+REFERENCE_SECONDS = 16007.0
+REFERENCE_STEPS_PER_S = REFERENCE_STEPS / REFERENCE_SECONDS  # ≈ 731
+
+
+def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int = 4, num_env_runners: int = 0,
+                   train_batch_size: int = 9000, controller: str = "endurl_safety", warmup_iterations: int = 1,
+                   csc=None) -> dict:
+    """PPO training throughput (env steps/s) of the ring leader over ``seconds`` of training
+    (after ``warmup_iterations`` untimed iterations that start the sub-envs)."""
+    import torch
+
+    from endurl.rl.config import TrainSpec, ppo_config
+    from endurl.rl.train import _ensure_ray
+
+    if not (isinstance(seconds, (int, float)) and seconds > 0):
+        raise ValueError(f"seconds: must be a positive number, got {seconds!r}")
+    torch.set_num_threads(1)
+    started = _ensure_ray()
+    spec = TrainSpec(controller, iterations=10**6, num_envs_per_env_runner=num_envs_per_env_runner,
+                     num_env_runners=num_env_runners, train_batch_size=train_batch_size, csc=csc)
+    algo = ppo_config(spec).build_algo()
+    try:
+        for _ in range(warmup_iterations):
+            algo.train()
+        steps = sample_s = learn_s = 0.0
+        iters = 0
+        load0 = os.getloadavg()[0]
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds or iters == 0:
+            r = algo.train()
+            steps += r["env_runners"]["num_env_steps_sampled"]
+            sample_s += r["timers"]["env_runner_sampling_timer"]
+            learn_s += r["timers"]["learner_update_timer"]
+            iters += 1
+        wall = time.perf_counter() - t0
+    finally:
+        algo.stop()
+        if started:
+            import ray
+
+            ray.shutdown()
+    rate = steps / wall
+    return {
+        "env_steps": int(steps), "wall_s": round(wall, 2), "iterations": iters,
+        "env_steps_per_s": round(rate, 1), "sampling_steps_per_s": round(steps / sample_s, 1) if sample_s else None,
+        "sample_fraction": round(sample_s / wall, 3), "learn_fraction": round(learn_s / wall, 3),
+        "num_envs_per_env_runner": num_envs_per_env_runner, "num_env_runners": num_env_runners,
+        "train_batch_size": train_batch_size, "cpus": os.cpu_count(),
+        "load_average_1min_before": round(load0, 2), "load_average_1min_after": round(os.getloadavg()[0], 2),
+        "reference_steps_per_s": round(REFERENCE_STEPS_PER_S, 1),
+        "ratio_to_reference": round(rate / REFERENCE_STEPS_PER_S, 2),
+    }
+
+
+def profile_env_step(steps: int = 3000, csc=None) -> dict:
+    """Microseconds per step of one ring-leader env, by part, in this process (one SUMO)."""
+    import numpy as np
+
+    from endurl.envs.observations import leader_observations
+    from endurl.envs.rewards import ring_leader_reward
+    from endurl.envs.ring import RingLeaderEnv
+
+    env = RingLeaderEnv(csc=csc, warmup_steps=500, horizon_steps=10**7)
+    env.reset(seed=0)
+    run, src = env.run, env.stage_source
+    rv = run.rv_indices
+    a = np.array([0.0])
+    parts = {"sumo_and_idm": 0.0, "csc_stage": 0.0, "observation": 0.0, "reward": 0.0}
+    clock = time.perf_counter
+    try:
+        t_all = clock()
+        for _ in range(steps):
+            t = clock()
+            state = run.step(a)
+            t1 = clock()
+            stage = src.stages(state, rv, run.ring_length_m)
+            t2 = clock()
+            leader_observations(state, rv, stage)
+            t3 = clock()
+            ring_leader_reward("safety", state.speed_mps, 0.0, stage[0])
+            t4 = clock()
+            parts["sumo_and_idm"] += t1 - t
+            parts["csc_stage"] += t2 - t1
+            parts["observation"] += t3 - t2
+            parts["reward"] += t4 - t3
+        total = clock() - t_all
+        t = clock()
+        for _ in range(steps):
+            env.step(a)
+        env_step = clock() - t
+    finally:
+        env.close()
+    out = {f"{k}_us": round(v / steps * 1e6, 1) for k, v in parts.items()}
+    out.update(total_us=round(total / steps * 1e6, 1), env_step_us=round(env_step / steps * 1e6, 1),
+               csc_source=src.name, steps=steps)
+    return out

@@ -1,0 +1,232 @@
+"""What to train and the RLlib PPO configuration of SPEC §5.
+
+:class:`TrainSpec` names one policy (controller × env × penetration) and its budget; it is
+validated on construction (``ValueError`` naming the field). :func:`ppo_config` turns it into
+RLlib's ``PPOConfig`` (new API stack) with SPEC §5's hyperparameters: lr 5e-5, γ 0.999, GAE λ
+0.97, KL target 0.02, entropy coefficient 0.1 → 0.01 (linear over the budget), value-function
+clip 20, 2 SGD epochs per batch, tanh MLPs (ring leader and follower [64, 32, 16], RL+L
+[32, 32, 32]), separate policy and value networks (``model_config`` as a plain dict:
+``DefaultModelConfig`` would turn on ``vf_share_layers``).
+
+Roles: ``leader`` (EnduRL at 5 %: the single ring RV, the platoon leader above 5 %),
+``follower`` (EnduRL above 5 %: the platoon followers, multi-agent, one shared policy, behind
+the frozen 5 % leader), ``local`` (RL+L: one RV; above 5 % every RV runs the 5 % policy).
+
+Choices where SPEC is silent: train batch 9000 steps (two 4500-step episodes) per iteration,
+minibatch 128 (RLlib 0.8's default, which the reference ran: at lr 5e-5 the number of updates
+per batch sets how fast the policy moves), PPO clip 0.3 (RLlib's default), sub-envs in their own processes
+(:mod:`endurl.rl.envs`, 16 per env runner: measured fastest on 2 cores), one env runner in the
+training process by default (``num_env_runners = 0``: no sample transfer between processes;
+``num_env_runners ≥ 1`` uses remote runners). The multi-agent platoon env is not vectorised by
+RLlib: followers sample one env in the training process (≈ 300 steps/s on the shared 2 cores)
+unless ``num_env_runners`` adds remote runners.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field
+
+from endurl.envs.observations import FOLLOWER_OBS_SIZE, LEADER_OBS_SIZE, RL_LOCAL_OBS_SIZE
+from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS
+
+CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local")
+# bumped whenever an env or reward changes what a role's policy learns, so the policy cache never
+# hands back a policy trained on other code (leader 2 was the realised-acceleration reward, since
+# withdrawn); a follower's key also holds its leader's key
+FORMAT = {"leader": 1, "follower": 1, "local": 1}
+REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
+LEADER_PENETRATION = 0.05  # SPEC §1.1: one RV; the leader policy of every platoon
+ENVS = ("ring",)
+
+# SPEC §5
+PPO_HYPERPARAMETERS = {
+    "lr": 5e-5,
+    "gamma": 0.999,
+    "lambda_": 0.97,
+    "kl_target": 0.02,
+    "vf_clip_param": 20.0,
+    "num_epochs": 2,
+}
+ENTROPY_START, ENTROPY_END = 0.1, 0.01
+HIDDEN = {"leader": (64, 32, 16), "follower": (64, 32, 16), "local": (32, 32, 32)}
+OBS_SIZE = {"leader": LEADER_OBS_SIZE, "follower": FOLLOWER_OBS_SIZE, "local": RL_LOCAL_OBS_SIZE}
+MODULE_ID = {"leader": "default_policy", "local": "default_policy", "follower": "follower"}
+ENV_KIND = {"leader": "ring_leader", "follower": "ring_platoon", "local": "ring_local"}
+# RLlib's multi-agent env runner holds one env; remote runners only when asked for (Ray runs its
+# workers at nice 15, so on a busy machine they starve: 80-126 steps/s with 4 remote runners
+# against ~300 with the local one, measured)
+MULTI_AGENT_ENV_RUNNERS = 0
+
+
+def _int(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name}: must be an integer ≥ {minimum}, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """One policy to train and its budget."""
+
+    controller: str
+    env: str = "ring"
+    penetration: float = LEADER_PENETRATION
+    iterations: int = 100
+    seed: int = 0
+    num_env_runners: int = 0
+    num_envs_per_env_runner: int = 16
+    train_batch_size: int = 9000
+    minibatch_size: int = 128
+    csc: str | None = None  # path/URI of a trained CSC; None: ground-truth-label fallback
+    ring_length_m: float = RING_LENGTH_M
+    warmup_steps: int = RING_WARMUP_STEPS
+    horizon_steps: int = RING_HORIZON_STEPS
+    checkpoint_every: int = 10
+    lr: float = PPO_HYPERPARAMETERS["lr"]
+    entropy_coeff: tuple[float, float] = (ENTROPY_START, ENTROPY_END)  # linear over the budget
+    extra: dict = field(default_factory=dict, compare=False, hash=False)
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"policy: unknown learned controller {self.controller!r} "
+                             f"(choose from {', '.join(CONTROLLERS)})")
+        if self.env not in ENVS:
+            raise ValueError(f"env: {self.controller} trains on {', '.join(ENVS)} here, got {self.env!r} "
+                             f"(the bottleneck comes with issue 8)")
+        p = self.penetration
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not (0 < p < 1) or not math.isfinite(p):
+            raise ValueError(f"penetration: must be in (0, 1), got {p!r}")
+        _int("iterations", self.iterations, 1)
+        _int("seed", self.seed, 0)
+        _int("num_env_runners", self.num_env_runners, 0)
+        _int("num_envs_per_env_runner", self.num_envs_per_env_runner, 1)
+        _int("train_batch_size", self.train_batch_size, 1)
+        _int("minibatch_size", self.minibatch_size, 1)
+        _int("warmup_steps", self.warmup_steps, 0)
+        _int("horizon_steps", self.horizon_steps, 1)
+        _int("checkpoint_every", self.checkpoint_every, 1)
+        if not (isinstance(self.lr, (int, float)) and not isinstance(self.lr, bool) and 0 < self.lr < 1):
+            raise ValueError(f"lr: must be in (0, 1), got {self.lr!r}")
+        ent = tuple(self.entropy_coeff) if isinstance(self.entropy_coeff, (list, tuple)) else ()
+        if len(ent) != 2 or not all(isinstance(e, (int, float)) and not isinstance(e, bool) and e >= 0 for e in ent):
+            raise ValueError(f"entropy_coeff: must be (start, end) with non-negative numbers, got {self.entropy_coeff!r}")
+        object.__setattr__(self, "entropy_coeff", (float(ent[0]), float(ent[1])))
+        if self.minibatch_size > self.train_batch_size:
+            raise ValueError(f"minibatch_size: must not exceed train_batch_size ({self.minibatch_size} > "
+                             f"{self.train_batch_size})")
+
+    @property
+    def role(self) -> str:
+        if self.controller == "rl_local":
+            return "local"
+        return "leader" if self.n_rv == 1 else "follower"
+
+    @property
+    def n_rv(self) -> int:
+        from endurl.envs.scenario import ring_rv_count
+
+        return ring_rv_count(self.penetration)
+
+    @property
+    def trained_penetration(self) -> float:
+        """RL+L is trained with one RV (Wu et al.); above 5 % its policy is shared by every RV."""
+        return LEADER_PENETRATION if self.role == "local" else self.penetration
+
+    def leader_spec(self) -> "TrainSpec":
+        """The frozen 5 % leader a follower policy trains behind (same kind, budget and seed)."""
+        return TrainSpec(**{**self.fields(), "penetration": LEADER_PENETRATION})
+
+    def fields(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if k != "extra"}
+
+    def key(self) -> str:
+        """Readable name + hash of everything that changes the trained policy (the reuse key)."""
+        data = {**self.fields(), "penetration": self.trained_penetration,
+                "hyper": {**PPO_HYPERPARAMETERS, "lr": self.lr}, "hidden": HIDDEN[self.role], "format": FORMAT[self.role]}
+        if self.role == "follower":
+            data["leader"] = self.leader_spec().key()
+        for k in ("checkpoint_every",):
+            data.pop(k)
+        digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
+        pct = f"{round(self.trained_penetration * 100, 6):g}"
+        return f"{self.env}-{self.controller}-{self.role}-p{pct}-{digest}"
+
+    def env_config(self, leader_policy_dir: str | None = None, csc_path: str | None = None) -> dict:
+        """The env's keyword arguments; ``csc_path`` is a local copy of ``csc`` (an MLflow URI
+        cannot be resolved inside the sub-env processes)."""
+        cfg = {"kind": ENV_KIND[self.role], "ring_length_m": float(self.ring_length_m),
+               "warmup_steps": self.warmup_steps, "horizon_steps": self.horizon_steps}
+        if self.role in ("leader", "follower"):
+            cfg["csc"] = csc_path or self.csc
+        if self.role == "leader":
+            cfg["reward"] = REWARD_OF[self.controller]
+        if self.role == "follower":
+            if leader_policy_dir is None:
+                raise ValueError("leader_policy_dir: a follower policy trains behind a leader policy")
+            cfg["leader_policy_dir"] = str(leader_policy_dir)
+            cfg["penetration"] = float(self.penetration)
+        return cfg
+
+
+def model_config(role: str) -> dict:
+    """Plain-dict RLModule config: tanh MLPs of SPEC §5, separate value network."""
+    hidden = list(HIDDEN[role])
+    return {"fcnet_hiddens": hidden, "fcnet_activation": "tanh", "head_fcnet_hiddens": [],
+            "vf_share_layers": False, "free_log_std": False}
+
+
+def entropy_schedule(total_env_steps: int, start: float = ENTROPY_START, end: float = ENTROPY_END) -> list[list[float]]:
+    """``start`` → ``end`` (SPEC §5: 0.1 → 0.01) linearly over the training budget."""
+    return [[0, start], [max(1, int(total_env_steps)), end]]
+
+
+def ppo_config(spec: TrainSpec, leader_policy_dir: str | None = None, csc_path: str | None = None,
+               remote_runners: bool = True):
+    """RLlib ``PPOConfig`` for ``spec`` (new API stack). ``remote_runners=False`` samples in this
+    process only (inside a Tune trial's placement group RLlib cannot place remote env runners)."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    from endurl.rl.envs import RLLIB_ENV_NAME, register_rllib_env
+
+    register_rllib_env()
+    role = spec.role
+    multi = role == "follower"
+    total = spec.iterations * spec.train_batch_size
+    cfg = (
+        PPOConfig()
+        .environment(env=RLLIB_ENV_NAME, env_config=spec.env_config(leader_policy_dir, csc_path),
+                     disable_env_checking=True)
+        .env_runners(
+            num_env_runners=(spec.num_env_runners or (MULTI_AGENT_ENV_RUNNERS if multi else 0)) if remote_runners else 0,
+            num_envs_per_env_runner=1 if multi else spec.num_envs_per_env_runner,
+            num_cpus_per_env_runner=0,  # sub-envs are processes of their own; never block on CPU bookkeeping
+            gym_env_vectorize_mode="sync" if multi else "vector_entry_point",
+            rollout_fragment_length="auto",
+            batch_mode="truncate_episodes",
+            sample_timeout_s=None,
+        )
+        .learners(num_learners=0)
+        .training(
+            **{**PPO_HYPERPARAMETERS, "lr": spec.lr},
+            use_kl_loss=True,
+            entropy_coeff=entropy_schedule(total, *spec.entropy_coeff),
+            train_batch_size_per_learner=spec.train_batch_size,
+            minibatch_size=spec.minibatch_size,
+        )
+        .debugging(seed=spec.seed, log_level="ERROR")
+        .reporting(metrics_num_episodes_for_smoothing=5)
+    )
+    if multi:
+        from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+        from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+        module_id = MODULE_ID[role]
+        cfg = cfg.multi_agent(policies={module_id}, policy_mapping_fn=lambda agent_id, episode, **kw: "follower",
+                              policies_to_train=[module_id])
+        cfg = cfg.rl_module(rl_module_spec=MultiRLModuleSpec(
+            rl_module_specs={module_id: RLModuleSpec(model_config=model_config(role))}))
+    else:
+        cfg = cfg.rl_module(model_config=model_config(role))
+    return cfg

@@ -1,0 +1,159 @@
+"""Learned policies as :class:`endurl.drivers.base.RVController` s, so the evaluation protocol
+(``endurl.experiments.protocol.evaluate``) runs them like the classic controllers.
+
+- ``endurl_safety`` / ``endurl_efficiency`` in the ring: the RVs form one platoon (SPEC §1.1);
+  its leader acts with the 5 % leader policy on its 9-number observation (CSC included), the
+  followers with the shared follower policy (SPEC §5). With one RV (5 %) only the leader
+  policy is needed. RVs outside the platoon (none in the ring) act with the leader policy on
+  their own observation, which is how dispersed RVs (the bottleneck, issue 8) will run.
+- ``rl_local`` (RL+L): every RV acts with the one-RV policy on its local observation (SPEC §3;
+  the paper's RL+L spreads RVs evenly, here they sit where the scenario puts them).
+
+The ``policy`` option names the trained policy: a policy directory (``policy.json`` inside,
+:mod:`endurl.rl.policy`), a sweep trial directory holding one (``<trial>/policy``), an MLflow
+run id of a training run (its ``policy`` artifacts, from ``tracking_uri`` or MLflow's default),
+or ``train:<controller>`` — the policies the sweep's ``train`` stage produced, looked up among
+the trial directories in ``trials_dir``: the 5 % leader and, for platoons, the follower policy of
+the lowest penetration above 5 %. ``csc`` overrides the CSC the policy was trained with.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from endurl.drivers.base import RVInputs
+from endurl.envs.observations import (follower_observations, leader_observations, make_stage_source,
+                                      platoon_order, rl_local_observations)
+from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
+
+LEARNED = ("endurl_safety", "endurl_efficiency", "rl_local")
+OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri")
+_RUN_ID = re.compile(r"^[0-9a-f]{32}$")
+
+
+def _policy_dir(path: Path) -> Path | None:
+    """``path`` itself, or the ``policy`` directory of a training output / trial directory."""
+    for d in (path, path / "policy"):
+        if (d / POLICY_FILE).is_file() and (d / CHECKPOINT_DIR).is_dir():
+            return d
+    return None
+
+
+def _from_trials(controller: str, env_name: str, trials_dir: Path) -> dict[str, Path]:
+    """The policies of the sweep's train trials ``train-<env>-<controller>-p<pct>-<hash>``."""
+    import json
+
+    found: dict[str, tuple[float, Path]] = {}
+    for d in sorted(Path(trials_dir).glob(f"train-{env_name}-{controller}-p*")):
+        pdir = _policy_dir(d)
+        record = d / "record.json"
+        if pdir is None or (record.is_file() and json.loads(record.read_text()).get("status") != "finished"):
+            continue
+        meta = json.loads((pdir / POLICY_FILE).read_text())
+        role, p = meta["role"], float(meta["penetration"])
+        if role not in found or p < found[role][0] or (p == found[role][0] and d.stat().st_mtime > found[role][1].stat().st_mtime):
+            found[role] = (p, pdir)
+    return {role: path for role, (_, path) in found.items()}
+
+
+def resolve_policies(controller: str, env_name: str, policy, trials_dir=None, tracking_uri=None) -> dict[str, Path]:
+    """``{"leader"|"follower"|"local": policy directory}`` for ``policy`` (see the module doc)."""
+    if policy is None or (isinstance(policy, str) and not policy.strip()):
+        raise ValueError(f"policy: controller {controller!r} needs a trained policy (a policy directory, an MLflow "
+                         f"run id, or train:{controller} in a sweep)")
+    text = str(policy)
+    if text.startswith("train:"):
+        wanted = text.split(":", 1)[1]
+        if wanted != controller:
+            raise ValueError(f"policy: {text!r} names another controller than {controller!r}")
+        if trials_dir is None:
+            raise ValueError(f"trials_dir: {text!r} is resolved among a sweep's trial directories; give trials_dir")
+        out = _from_trials(controller, env_name, Path(trials_dir))
+        if not out:
+            raise ValueError(f"policy: no finished train trial of {controller} on the {env_name} in {trials_dir}")
+        return out
+    path = Path(text)
+    if not path.exists() and _RUN_ID.match(text):
+        import mlflow
+
+        path = Path(mlflow.artifacts.download_artifacts(run_id=text, artifact_path="policy", tracking_uri=tracking_uri))
+    pdir = _policy_dir(path) if path.exists() else None
+    if pdir is None:
+        raise ValueError(f"policy: {text} is neither a policy directory, a trial directory with one, nor an MLflow run id")
+    info = read_policy_info(pdir)
+    if info.meta["controller"] != controller:
+        raise ValueError(f"policy: {pdir} holds a {info.meta['controller']} policy, not {controller}")
+    out = {info.role: pdir}
+    if info.role == "follower" and info.meta.get("leader"):
+        out["leader"] = pdir / info.meta["leader"]
+    return out
+
+
+class LearnedRVController:
+    """A trained policy (or the leader + follower pair of a platoon) driving the RVs."""
+
+    def __init__(self, name: str, policies: dict[str, Path], ring_length_m: float | None, csc=None,
+                 env_name: str = "ring") -> None:
+        if name not in LEARNED:
+            raise ValueError(f"controller: {name!r} is not a learned controller ({', '.join(LEARNED)})")
+        self.name = name
+        self.env_name = env_name
+        self.ring_length_m = ring_length_m
+        self.policy_dirs = dict(policies)
+        loaded = {role: load_policy(path) for role, path in policies.items()}
+        self.local: LoadedPolicy | None = loaded.get("local")
+        self.leader: LoadedPolicy | None = loaded.get("leader")
+        self.follower: LoadedPolicy | None = loaded.get("follower")
+        if name == "rl_local" and self.local is None:
+            raise ValueError("policy: rl_local needs its one-RV (local) policy")
+        if name != "rl_local" and self.leader is None:
+            raise ValueError(f"policy: {name} needs the 5 % leader policy (none among {sorted(policies)})")
+        if csc is None and self.leader is not None:  # the CSC the policy was trained with
+            meta = self.leader.info.meta
+            csc = self.leader.info.path / meta["csc_file"] if meta.get("csc_file") else meta.get("csc")
+        self.stage_source = make_stage_source(csc, env_name) if name != "rl_local" else None
+        self.csc_source = self.stage_source.name if self.stage_source is not None else None
+
+    def reset(self) -> None:
+        """Stateless: nothing to forget."""
+
+    def accelerations(self, rv: RVInputs) -> np.ndarray:
+        state = rv.state
+        if state is None:
+            raise RuntimeError(f"{self.name}: needs the full step state (RVInputs.state), e.g. from Scenario.rv_inputs()")
+        idx = np.fromiter((state.index[v] for v in rv.ids), np.int64, rv.n)
+        if self.name == "rl_local":
+            return self.local(rl_local_observations(state, idx))
+        out = np.zeros(rv.n)
+        slot = {int(i): k for k, i in enumerate(idx)}
+        members = platoon_order(state) if self.env_name == "ring" else np.zeros(0, dtype=np.int64)
+        in_platoon = set(members[1:].tolist())
+        alone = np.array([i for i in idx if int(i) not in in_platoon], dtype=np.int64)
+        if len(alone):
+            stages = self.stage_source.stages(state, alone, self.ring_length_m)
+            a = self.leader(leader_observations(state, alone, stages))
+            for i, ai in zip(alone, a):
+                out[slot[int(i)]] = ai
+        if len(members) > 1:
+            if self.follower is None:
+                raise RuntimeError(f"{self.name}: a platoon of {len(members)} RVs needs the follower policy; only the "
+                                   f"5 % leader policy was given ({self.policy_dirs.get('leader')})")
+            a = self.follower(follower_observations(state, members, self.ring_length_m))
+            for i, ai in zip(members[1:], a):
+                out[slot[int(i)]] = ai
+        return out
+
+
+def make_learned_controller(name: str, env_name: str, network, **options) -> LearnedRVController:
+    """Registry factory of the learned controllers (``endurl.experiments.controllers``)."""
+    unknown = [k for k in options if k not in OPTIONS]
+    if unknown:
+        raise ValueError(f"{unknown[0]}: unknown option for controller {name!r} (choose from {', '.join(OPTIONS)})")
+    if env_name != "ring":
+        raise ValueError(f"env: {name} is trained for the ring here (the bottleneck comes with issue 8)")
+    policies = resolve_policies(name, env_name, options.get("policy"), options.get("trials_dir"),
+                                options.get("tracking_uri"))
+    return LearnedRVController(name, policies, getattr(network, "length_m", None), csc=options.get("csc"),
+                               env_name=env_name)

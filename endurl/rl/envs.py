@@ -1,0 +1,73 @@
+"""The learned-RV envs as RLlib sees them: one creator, sub-envs in their own processes.
+
+libsumo runs one simulation per process (PITFALLS), so RLlib's default SYNC vectorisation
+(several envs in the env runner's process) would silently share one SUMO. The creator below
+is registered with RLlib's ``gym_env_vectorize_mode="vector_entry_point"``: when RLlib asks for
+``num_envs`` sub-envs it gets a gymnasium ``AsyncVectorEnv`` (a process per sub-env) whose
+sub-envs each hold one simulation;
+the env runner batches the policy over them (one forward pass per step for all sub-envs).
+The multi-agent platoon env is built directly (RLlib's multi-agent runner does not vectorise).
+
+Sub-env processes are forked (``ENDURL_SUBENV_CONTEXT`` may say ``spawn``): ``spawn``
+re-imports the caller's ``__main__``, which breaks scripts without an ``if __name__ ==
+"__main__"`` guard. Forking is safe here because it happens when the env runner is built,
+before the parent has started SUMO (the envs start it at their first reset) or run torch.
+
+``env_config`` keys: ``kind`` (a key of :data:`ENV_KINDS`) plus the env constructor's keyword
+arguments; for the platoon, ``leader_policy_dir`` (a policy directory, loaded here with
+:func:`endurl.rl.policy.load_policy`) replaces ``leader_policy``.
+"""
+from __future__ import annotations
+
+import os
+from functools import partial
+
+import gymnasium as gym
+
+ENV_KINDS = ("ring_leader", "ring_local", "ring_platoon")
+RLLIB_ENV_NAME = "endurl"  # tune registry name; the kind is in env_config
+
+
+def make_single_env(kind: str, kwargs: dict):
+    """One env of ``kind`` (in this process)."""
+    if kind == "ring_leader":
+        from endurl.envs.ring import RingLeaderEnv
+
+        return RingLeaderEnv(**kwargs)
+    if kind == "ring_local":
+        from endurl.envs.ring import RingLocalEnv
+
+        return RingLocalEnv(**kwargs)
+    if kind == "ring_platoon":
+        from endurl.envs.ring_platoon import RingPlatoonEnv
+        from endurl.rl.policy import load_policy
+
+        kwargs = dict(kwargs)
+        leader_dir = kwargs.pop("leader_policy_dir", None)
+        if leader_dir is None:
+            raise ValueError("leader_policy_dir: the platoon env needs the leader policy trained at 5 %")
+        return RingPlatoonEnv(leader_policy=load_policy(leader_dir), **kwargs)
+    raise ValueError(f"kind: unknown env kind {kind!r} (choose from {', '.join(ENV_KINDS)})")
+
+
+def make_rllib_env(config):
+    """RLlib env creator: a single env, or (``num_envs`` in ``config``) an async vector of them."""
+    cfg = dict(config)
+    kind = cfg.pop("kind", None)
+    num_envs = cfg.pop("num_envs", None)
+    if num_envs is None:
+        return make_single_env(kind, cfg)
+    if kind == "ring_platoon":
+        raise ValueError("num_envs_per_env_runner: the multi-agent platoon env is not vectorised (use 1)")
+    if kind not in ENV_KINDS:
+        raise ValueError(f"kind: unknown env kind {kind!r} (choose from {', '.join(ENV_KINDS)})")
+    return gym.vector.AsyncVectorEnv([partial(make_single_env, kind, cfg) for _ in range(int(num_envs))],
+                                     context=os.environ.get("ENDURL_SUBENV_CONTEXT", "fork"), shared_memory=True)
+
+
+def register_rllib_env() -> str:
+    """Register :func:`make_rllib_env` in Ray Tune's env registry (idempotent)."""
+    from ray.tune.registry import register_env
+
+    register_env(RLLIB_ENV_NAME, make_rllib_env)
+    return RLLIB_ENV_NAME

@@ -1,0 +1,388 @@
+"""PPO training of one learned-RV policy (SPEC §5): the sweep's ``train`` stage and
+``jobs/train_policy.py`` both call :func:`train_policy`.
+
+What it does, in order:
+
+1. validates the request (:class:`endurl.rl.config.TrainSpec`, ``ValueError`` naming the field);
+2. **reuse**: a policy trained earlier with the same configuration (the spec's key: every
+   field that changes the result, the hyperparameters and a format version) is copied from
+   the policy cache instead of trained again. The cache is ``<results>/.policies/`` for a
+   sweep trial (``<results>/<sweep>/trials/<key>``), else ``$ENDURL_POLICY_CACHE`` or
+   ``~/.cache/endurl/policies``. A file lock per key makes a second trial that needs the same
+   policy (a follower trial needs the 5 % leader) wait for the first instead of training it twice;
+3. **followers** first get their frozen 5 % leader (the same way: reused or trained), copied
+   into ``<policy_dir>/leader`` so a follower policy directory is self-contained;
+4. trains ``iterations`` PPO iterations (or until ``time_budget_s``), checkpointing every
+   ``checkpoint_every`` iterations; rerun on the same ``out_dir`` it **resumes** from the last
+   checkpoint (``Algorithm.restore_from_path``);
+5. writes the policy directory (:mod:`endurl.rl.policy`), ``progress.csv`` and the training
+   curve figure, and (``mlflow_tracking_uri`` given) logs them to MLflow with tags
+   ``stage=train``, ``env``, ``policy`` (under a sweep the driver logs the trial instead).
+
+Ray: joins the running Ray (a Tune trial) or starts a local one. Torch runs one thread in the
+learner: PPO's small minibatches ran 3× slower with two threads contending on two cores
+(measured; see docs/rl.md).
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from endurl.rl.config import (HIDDEN, LEADER_PENETRATION, MODULE_ID, OBS_SIZE, PPO_HYPERPARAMETERS, REWARD_OF,
+                              TrainSpec)
+from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
+
+SPEC_OPTIONS = ("num_envs_per_env_runner", "train_batch_size", "minibatch_size", "csc", "ring_length_m",
+                "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff")
+STATE_FILE = "train_state.json"
+PROGRESS_FILE = "progress.csv"
+CURVE_FILE = "training_curve.png"
+
+
+@dataclass
+class TrainResult:
+    """``metrics`` (flat, JSON-able), ``figures`` (name → PNG) and the policy directory."""
+
+    metrics: dict
+    figures: dict[str, Path] = field(default_factory=dict)
+    policy_dir: Path | None = None
+
+
+# -- cache -------------------------------------------------------------------------------------
+def default_cache_dir(out_dir: Path | None) -> Path:
+    if out_dir is not None and out_dir.parent.name == "trials" and len(out_dir.parents) >= 3:
+        return out_dir.parents[2] / ".policies"
+    if os.environ.get("ENDURL_POLICY_CACHE"):
+        return Path(os.environ["ENDURL_POLICY_CACHE"])
+    return Path(os.environ.get("ENDURL_CACHE", Path.home() / ".cache" / "endurl")) / "policies"
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _copy_dir(src: Path, dst: Path) -> None:
+    """Replace ``dst`` by a copy of ``src`` (via a temporary sibling, then rename)."""
+    tmp = dst.parent / f".{dst.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    if dst.exists():
+        shutil.rmtree(dst)
+    os.replace(tmp, dst)
+
+
+def _is_policy(path: Path) -> bool:
+    return (path / POLICY_FILE).is_file() and (path / CHECKPOINT_DIR).is_dir()
+
+
+def find_csc(tracking_uri: str | None, experiment: str | None, env: str = "ring") -> str | None:
+    """``runs:/<id>/csc/csc_state.pt`` of the newest finished CSC run for ``env`` in ``experiment``
+    (the sweep's own ``csc`` stage), or None."""
+    if not tracking_uri or not experiment:
+        return None
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=tracking_uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return None
+    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.stage = 'csc' AND tags.env = '{env}' AND "
+                              "attributes.status = 'FINISHED'", order_by=["attributes.start_time DESC"], max_results=1)
+    return f"runs:/{runs[0].info.run_id}/csc/csc_state.pt" if runs else None
+
+
+# -- training ------------------------------------------------------------------------------------
+def _row(result: dict, iteration: int, elapsed: float, iter_s: float) -> dict:
+    er = result.get("env_runners", {}) or {}
+    learners = result.get("learners", {}) or {}
+    mod = next((v for k, v in learners.items() if k != "__all_modules__" and isinstance(v, dict)), {})
+    timers = result.get("timers", {}) or {}
+    sampled = er.get("num_env_steps_sampled", float("nan"))
+
+    def num(v):
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            return float("nan")
+        return v
+
+    return {
+        "iteration": iteration, "env_steps": num(er.get("num_env_steps_sampled_lifetime")),
+        "episode_return_mean": num(er.get("episode_return_mean")), "episode_len_mean": num(er.get("episode_len_mean")),
+        "time_s": elapsed, "iter_s": iter_s, "steps_per_s": num(sampled) / iter_s if iter_s > 0 else float("nan"),
+        "sample_s": num(timers.get("env_runner_sampling_timer")), "learn_s": num(timers.get("learner_update_timer")),
+        "policy_loss": num(mod.get("policy_loss")), "vf_loss": num(mod.get("vf_loss")),
+        "entropy": num(mod.get("entropy")), "mean_kl": num(mod.get("mean_kl_loss")),
+        "entropy_coeff": num(mod.get("curr_entropy_coeff")),
+    }
+
+
+def _ensure_ray(num_cpus: int | None = None) -> bool:
+    import ray
+
+    if ray.is_initialized():
+        return False
+    import logging
+
+    ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
+             logging_level=logging.WARNING)
+    return True
+
+
+CSC_FILE = "csc_state.pt"
+
+
+def _local_csc(csc: str | None, policy_dir: Path, tracking_uri: str | None) -> str | None:
+    """A copy of the CSC inside the policy directory (self-contained; readable by sub-envs)."""
+    if not csc:
+        return None
+    from endurl.csc.model import CongestionStageClassifier
+
+    path = policy_dir / CSC_FILE
+    CongestionStageClassifier.load(csc, tracking_uri=tracking_uri).save(path)
+    return str(path)
+
+
+def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget_s: float | None,
+         echo, tracking_uri: str | None = None) -> dict:
+    """Train (or resume) ``spec`` into ``policy_dir``; returns the summary of the run."""
+    import pandas as pd
+    import torch
+
+    torch.set_num_threads(1)
+    started_ray = _ensure_ray()
+    policy_dir.mkdir(parents=True, exist_ok=True)
+    state_path, ckpt = policy_dir / STATE_FILE, policy_dir / CHECKPOINT_DIR
+    from endurl.rl.config import ppo_config
+
+    csc_path = _local_csc(spec.csc, policy_dir, tracking_uri)
+    import ray
+
+    # a Tune trial runs in a one-bundle placement group, where RLlib cannot place remote env
+    # runners: sample in this process there (the leader's sub-envs are processes anyway)
+    remote = ray.util.get_current_placement_group() is None
+    if not remote and (spec.num_env_runners or spec.role == "follower"):
+        echo("inside a Tune trial: sampling with the local env runner only")
+    algo = ppo_config(spec, str(leader_dir) if leader_dir else None, csc_path, remote_runners=remote).build_algo()
+    rows: list[dict] = []
+    done, elapsed_before = 0, 0.0
+    try:
+        if state_path.is_file() and ckpt.is_dir():
+            state = json.loads(state_path.read_text())
+            if state.get("key") == spec.key():
+                algo.restore_from_path(str(ckpt))
+                done, elapsed_before = int(state["iterations_done"]), float(state["train_time_s"])
+                if (policy_dir / PROGRESS_FILE).is_file():
+                    rows = pd.read_csv(policy_dir / PROGRESS_FILE).to_dict("records")[:done]
+                echo(f"resumed {spec.key()} at iteration {done}")
+        t0 = time.perf_counter()
+        stopped_early = False
+        for it in range(done, spec.iterations):
+            t_it = time.perf_counter()
+            result = algo.train()
+            now = time.perf_counter()
+            rows.append(_row(result, it + 1, elapsed_before + now - t0, now - t_it))
+            done = it + 1
+            out_of_time = time_budget_s is not None and elapsed_before + now - t0 >= time_budget_s
+            last = done == spec.iterations or out_of_time
+            if done % spec.checkpoint_every == 0 or last:
+                tmp = policy_dir / f".{CHECKPOINT_DIR}.tmp"
+                shutil.rmtree(tmp, ignore_errors=True)
+                algo.save_to_path(str(tmp))
+                if ckpt.exists():
+                    shutil.rmtree(ckpt)
+                os.replace(tmp, ckpt)
+                pd.DataFrame(rows).to_csv(policy_dir / PROGRESS_FILE, index=False)
+                state_path.write_text(json.dumps({"key": spec.key(), "iterations_done": done,
+                                                  "train_time_s": elapsed_before + now - t0}))
+            r = rows[-1]
+            echo(f"  iter {done}/{spec.iterations}: steps {r['env_steps']:.0f}, return {r['episode_return_mean']:.1f}, "
+                 f"entropy {r['entropy']:.3f}, kl {r['mean_kl']:.4f}, {r['steps_per_s']:.0f} steps/s")
+            if out_of_time and not done == spec.iterations:
+                stopped_early = True
+                break
+        train_time = elapsed_before + time.perf_counter() - t0
+    finally:
+        algo.stop()
+        if started_ray:
+            import ray
+
+            ray.shutdown()
+    steps = rows[-1]["env_steps"] if rows else 0.0
+    return {"iterations_done": done, "env_steps": steps, "train_time_s": train_time,
+            "steps_per_s": steps / train_time if train_time > 0 else float("nan"),
+            # the last iteration that completed episodes (16 sub-envs finish theirs together)
+            "final_episode_return_mean": next((r["episode_return_mean"] for r in reversed(rows)
+                                               if math.isfinite(r["episode_return_mean"])), float("nan")),
+            "stopped_by_time_budget": stopped_early}
+
+
+def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Path | None) -> dict:
+    from endurl.envs.observations import CSC_SOURCES
+
+    meta = {
+        "controller": spec.controller, "role": spec.role, "env": spec.env,
+        "penetration": spec.trained_penetration, "reward": REWARD_OF.get(spec.controller, "rl_local"),
+        "obs_size": OBS_SIZE[spec.role], "module_id": MODULE_ID[spec.role], "hidden": list(HIDDEN[spec.role]),
+        "csc": spec.csc, "csc_file": CSC_FILE if spec.csc else None,
+        "csc_source": CSC_SOURCES[0] if spec.csc else CSC_SOURCES[1],
+        "leader": "leader" if leader_dir is not None else None, "key": spec.key(),
+        "spec": spec.fields(), "ppo": PPO_HYPERPARAMETERS, **summary,
+    }
+    (policy_dir / POLICY_FILE).write_text(json.dumps(meta, indent=1, default=str))
+    return meta
+
+
+def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = True,
+                  time_budget_s: float | None = None, echo=print, tracking_uri: str | None = None) -> tuple[dict, bool]:
+    """``target`` holds the policy of ``spec`` afterwards: copied from the cache (reused) or
+    trained (resuming a partial run in ``target``) and published to the cache. Returns the
+    policy's metadata and whether it was reused."""
+    key = spec.key()
+    cached = cache_dir / key
+    with _locked(cache_dir / f"{key}.lock"):
+        if reuse and _is_policy(cached):
+            if target.resolve() != cached.resolve():
+                _copy_dir(cached, target)
+            echo(f"reusing policy {key} from {cached}")
+            return json.loads((target / POLICY_FILE).read_text()), True
+        leader_dir = None
+        if spec.role == "follower":
+            leader_meta, _ = ensure_policy(spec.leader_spec(), cache_dir, cache_dir / spec.leader_spec().key(),
+                                           reuse=True, echo=echo, tracking_uri=tracking_uri)
+            leader_dir = target / "leader"
+            target.mkdir(parents=True, exist_ok=True)
+            _copy_dir(cache_dir / spec.leader_spec().key(), leader_dir)
+        summary = _fit(spec, target, leader_dir, time_budget_s, echo, tracking_uri)
+        meta = _write_meta(spec, target, summary, leader_dir)
+        if target.resolve() != cached.resolve():
+            _copy_dir(target, cached)
+        return meta, False
+
+
+def training_curve_figure(progress_csv: Path, path: Path, title: str) -> Path:
+    """Episode return and training throughput against environment steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    df = pd.read_csv(progress_csv)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    ax1.plot(df["env_steps"], df["episode_return_mean"], marker=".")
+    ax1.set_xlabel("environment steps")
+    ax1.set_ylabel("episode return (mean of last episodes)")
+    ax1.set_title(title)
+    ax2.plot(df["env_steps"], df["steps_per_s"], marker=".", color="tab:green")
+    ax2.set_xlabel("environment steps")
+    ax2.set_ylabel("env steps / s (per iteration)")
+    ax2.set_title("training throughput")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def log_to_mlflow(result: TrainResult, spec: TrainSpec, tracking_uri: str, experiment: str,
+                  artifact_root=None, extra_tags: dict | None = None) -> str:
+    """The policy directory, progress and curves as an MLflow run (tags stage=train, env, policy)."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=tracking_uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        location = None
+        if artifact_root:
+            root = str(artifact_root)
+            location = f"{root.rstrip('/')}/{experiment}" if "://" in root else (Path(root).resolve() / experiment).as_uri()
+        exp_id = client.create_experiment(experiment, artifact_location=location)
+    else:
+        exp_id = exp.experiment_id
+    tags = {"stage": "train", "env": spec.env, "policy": spec.controller, "role": spec.role,
+            "penetration": f"{spec.trained_penetration:g}", "policy_key": spec.key(), "reused": str(result.metrics["reused"]),
+            **(extra_tags or {})}
+    run = client.create_run(exp_id, tags=tags, run_name=f"train-{spec.key()}")
+    rid = run.info.run_id
+    for k, v in spec.fields().items():
+        client.log_param(rid, k, str(v))
+    for k, v in result.metrics.items():
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+            client.log_metric(rid, k, float(v))
+    progress = result.policy_dir / PROGRESS_FILE
+    if progress.is_file():
+        import pandas as pd
+
+        for row in pd.read_csv(progress).to_dict("records"):
+            for name in ("episode_return_mean", "steps_per_s", "entropy", "mean_kl"):
+                v = row.get(name)
+                if v is not None and math.isfinite(v):
+                    client.log_metric(rid, f"train/{name}", float(v), step=int(row["env_steps"]))
+    client.log_artifacts(rid, str(result.policy_dir), artifact_path="policy")
+    for path in result.figures.values():
+        client.log_artifact(rid, str(path), artifact_path="figures")
+    client.set_terminated(rid, "FINISHED")
+    return rid
+
+
+def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PENETRATION, iterations: int = 100,
+                 num_env_runners: int = 0, seed: int = 0, reuse: bool = True, out_dir=None, cache_dir=None,
+                 time_budget_s: float | None = None, mlflow_tracking_uri: str | None = None,
+                 mlflow_experiment: str = "train", mlflow_artifact_root=None, mlflow_tags: dict | None = None,
+                 echo=print, **options) -> TrainResult:
+    """Train (or reuse) the policy of learned controller ``policy`` for ``env`` at
+    ``penetration`` (SPEC §5) into ``out_dir/policy``. ``options``: the other
+    :class:`TrainSpec` fields (``num_envs_per_env_runner``, ``train_batch_size``,
+    ``minibatch_size``, ``csc``, ``ring_length_m``, ``warmup_steps``, ``horizon_steps``,
+    ``checkpoint_every``); ``csc="auto"`` takes the newest ring CSC of ``mlflow_experiment``."""
+    if options.get("csc") == "auto":  # the sweep's own CSC, else the ground-truth-label fallback
+        options["csc"] = find_csc(mlflow_tracking_uri, mlflow_experiment, env)
+    unknown = [k for k in options if k not in SPEC_OPTIONS]
+    if unknown:
+        raise ValueError(f"{unknown[0]}: unknown training option (choose from {', '.join(SPEC_OPTIONS)})")
+    if time_budget_s is not None and not (isinstance(time_budget_s, (int, float)) and time_budget_s > 0):
+        raise ValueError(f"time_budget_s: must be a positive number of seconds, got {time_budget_s!r}")
+    spec = TrainSpec(controller=policy, env=env, penetration=penetration, iterations=iterations, seed=seed,
+                     num_env_runners=num_env_runners, **options)
+    if spec.role == "local" and spec.penetration != LEADER_PENETRATION:
+        spec = dataclasses.replace(spec, penetration=LEADER_PENETRATION)  # RL+L: trained with one RV
+    out = Path(out_dir if out_dir is not None else Path.cwd() / f"train-{spec.key()}").resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Path(cache_dir).resolve() if cache_dir is not None else default_cache_dir(out)
+    policy_dir = out / "policy"
+    t0 = time.perf_counter()
+    meta, reused = ensure_policy(spec, cache, policy_dir, reuse=reuse, time_budget_s=time_budget_s, echo=echo,
+                                 tracking_uri=mlflow_tracking_uri)
+    figures = {}
+    if (policy_dir / PROGRESS_FILE).is_file():
+        figures["training_curve"] = training_curve_figure(
+            policy_dir / PROGRESS_FILE, out / CURVE_FILE, f"{spec.controller} ({spec.role}, {spec.env}, "
+            f"p={spec.trained_penetration:g})")
+    shutil.copyfile(policy_dir / POLICY_FILE, out / POLICY_FILE)
+    metrics = {
+        "reused": reused, "iterations_done": meta.get("iterations_done"), "env_steps": meta.get("env_steps"),
+        "train_time_s": meta.get("train_time_s"), "steps_per_s": meta.get("steps_per_s"),
+        "final_episode_return_mean": meta.get("final_episode_return_mean"), "wall_s": time.perf_counter() - t0,
+        "role": spec.role, "csc_source": meta.get("csc_source"), "policy_dir": str(policy_dir),
+        "policy_key": spec.key(), "trained_penetration": spec.trained_penetration,
+    }
+    result = TrainResult(metrics=metrics, figures=figures, policy_dir=policy_dir)
+    if mlflow_tracking_uri:
+        metrics["mlflow_run_id"] = log_to_mlflow(result, spec, mlflow_tracking_uri, mlflow_experiment,
+                                                 mlflow_artifact_root, mlflow_tags)
+    return result

@@ -1,0 +1,118 @@
+"""The ring envs of the learned RVs against the gymnasium and RLlib API checkers, on real SUMO
+(short warm-up and horizon; one process for all SUMO work, libsumo allows one simulation per
+process and the envs run one after the other)."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from endurl.envs.ring import RingLeaderEnv, RingLocalEnv, RingRun
+
+CHECKS = r'''
+import json, warnings
+import numpy as np
+import gymnasium as gym
+from gymnasium.utils.env_checker import check_env
+from ray.rllib.utils.pre_checks.env import check_multiagent_environments
+import endurl.envs.registration  # noqa: F401
+from endurl.envs.ring_platoon import RingPlatoonEnv
+
+out = {}
+warnings.simplefilter("ignore")
+for reward in ("safety", "efficiency"):
+    env = gym.make("endurl/RingLeader-v0", reward=reward, warmup_steps=30, horizon_steps=40).unwrapped
+    check_env(env, skip_render_check=True)
+    o1, i1 = env.reset(seed=7)
+    traj1 = [env.step(np.array([0.3], np.float32)) for _ in range(40)]
+    o2, _ = env.reset(seed=7)
+    traj2, matches = [], []
+    from endurl.envs.rewards import ring_leader_reward
+    for _ in range(40):
+        stage = int(env._stage[0])
+        traj2.append(env.step(np.array([0.3], np.float32)))
+        # the leader is rewarded on its commanded acceleration and the stage it acted upon
+        matches.append(abs(traj2[-1][1] - float(ring_leader_reward(reward, env.run.state.speed_mps, 0.3, stage))) < 1e-9)
+    out[reward] = {"same": bool(np.array_equal(o1, o2) and all(np.array_equal(a[0], b[0]) and a[1] == b[1]
+                                                                    for a, b in zip(traj1, traj2))),
+                   "truncated": [t[3] for t in traj1], "last_info": traj1[-1][4], "csc_source": i1["csc_source"],
+                   "rewards": [t[1] for t in traj1[:3]], "reward_matches": all(matches)}
+    env.close()
+env = gym.make("endurl/RingLocal-v0", warmup_steps=30, horizon_steps=40).unwrapped
+check_env(env, skip_render_check=True)
+obs, _ = env.reset(seed=1)
+out["local_obs"] = obs.tolist()
+env.close()
+calls = []
+def leader(obs):
+    calls.append(obs.shape)
+    return np.zeros(len(obs))
+env = RingPlatoonEnv(leader_policy=leader, penetration=0.2, warmup_steps=30, horizon_steps=20)
+check_multiagent_environments(env)
+obs, infos = env.reset(seed=3)
+rew_sum, steps, done = 0.0, 0, False
+while not done:
+    obs, rew, term, trunc, info = env.step({a: np.array([0.0], np.float32) for a in env.possible_agents})
+    rew_sum += sum(rew.values()); steps += 1; done = trunc["__all__"]
+out["platoon"] = {"agents": env.possible_agents, "obs_keys": sorted(obs), "steps": steps,
+                  "leader_obs_shape": list(calls[-1]), "members": env.members.tolist(), "kinds": [int(env.run.state.kind[i]) for i in env.members]}
+env.close()
+print("RESULT" + json.dumps(out))
+'''
+
+
+@pytest.fixture(scope="module")
+def checked():
+    res = subprocess.run([sys.executable, "-c", CHECKS], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-4000:]
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("RESULT"))
+    return json.loads(line[len("RESULT"):])
+
+
+@pytest.mark.integration
+def test_leader_env_passes_the_gymnasium_checker_and_is_reproducible(checked):
+    for reward in ("safety", "efficiency"):
+        r = checked[reward]
+        assert r["same"], f"{reward}: the same seed must give the same episode"
+        assert r["truncated"] == [False] * 39 + [True]  # truncated exactly at the horizon
+        assert set(r["last_info"]) == {"collisions", "overrides"}
+        assert r["csc_source"] == "ground_truth_label"  # no trained CSC given: the flagged fallback
+        assert r["reward_matches"]
+    assert checked["safety"]["rewards"] != checked["efficiency"]["rewards"]
+
+
+@pytest.mark.integration
+def test_rl_local_env_passes_the_gymnasium_checker(checked):
+    assert len(checked["local_obs"]) == 3
+
+
+@pytest.mark.integration
+def test_platoon_env_passes_rllib_multi_agent_checks(checked):
+    p = checked["platoon"]
+    assert p["agents"] == ["follower_1", "follower_2", "follower_3"]  # 20 % → 4 RVs: leader + 3
+    assert p["obs_keys"] == p["agents"]
+    assert p["steps"] == 20
+    assert p["leader_obs_shape"] == [1, 9]  # the frozen leader acts on its 9-number observation
+    assert p["kinds"] == [1, 1, 1, 1]  # the members are the RVs, leader first
+
+
+def test_bad_configuration_is_a_clear_error_before_sumo_starts():
+    with pytest.raises(ValueError, match="reward"):
+        RingLeaderEnv(reward="speed")
+    with pytest.raises(ValueError, match="warmup_steps"):
+        RingLocalEnv(warmup_steps=-1)
+    with pytest.raises(ValueError, match="horizon_steps"):
+        RingLeaderEnv(horizon_steps=0)
+    with pytest.raises(ValueError, match="n_rv"):
+        RingRun(n_rv=22)
+    with pytest.raises(ValueError, match="density"):
+        RingLeaderEnv(ring_length_m=100.0)  # 220 veh/km: at or above the jam density
+
+
+def test_platoon_env_needs_a_leader_and_followers():
+    from endurl.envs.ring_platoon import RingPlatoonEnv
+
+    with pytest.raises(ValueError, match="leader_policy"):
+        RingPlatoonEnv(leader_policy=None)
+    with pytest.raises(ValueError, match="penetration"):
+        RingPlatoonEnv(leader_policy=lambda o: o[:, 0], penetration=0.05)

@@ -1,0 +1,82 @@
+"""Rewards of SPEC §5 / §3 on hand-made numbers with worked answers (pure, no SUMO)."""
+import numpy as np
+import pytest
+
+from endurl.csc.labels import CongestionStage as C
+from endurl.envs import rewards as R
+
+
+def test_ring_target_speed_is_four_thirds_of_the_mean():
+    # (4 / (3·3)) · (3 + 3 + 6) = 48/9
+    assert R.ring_target_speed([3.0, 3.0, 6.0]) == pytest.approx(48 / 9)
+    with pytest.raises(ValueError, match="speeds_mps"):
+        R.ring_target_speed([])
+
+
+@pytest.mark.parametrize("accel, stage, expected", [
+    (0.5, C.FORMING, 0.15 * 4 - 4 * 0.5 - 2.5),   # 0.6 − 2 + min(−1, −5·0.5) = −3.9
+    (0.1, C.FORMING, 0.6 - 0.4 - 1.0),            # the −1 floor: min(−1, −0.5) = −1 → −0.8
+    (-0.5, C.FORMING, 0.6 - 2.0 - 2.5),           # braking is penalised too while Forming
+    (0.5, C.CONGESTED, 0.6 - 2.0),                # no shaping outside Forming: −1.4
+    (0.0, C.FREE_FLOW, 0.6),
+])
+def test_safety_stability_ring(accel, stage, expected):
+    assert R.safety_stability_ring_reward(4.0, accel, stage) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("accel, stage, expected", [
+    (0.5, C.CONGESTED, 3.0 - 1.0 - 5.0),    # 0.75·4 − 2·0.5 + min(−1, −10·0.5) = −3
+    (0.05, C.CONGESTED, 3.0 - 0.1 - 1.0),   # −1 floor: 1.9
+    (-0.5, C.CONGESTED, 3.0 - 1.0),         # braking in congestion is fine: 2
+    (-0.5, C.LEAVING, 3.0 - 1.0 - 5.0),     # braking while the jam leaves: + λ2·|a| = −5 → −3
+    (0.5, C.LEAVING, 2.0),
+    (0.5, C.FORMING, 2.0),
+])
+def test_efficiency(accel, stage, expected):
+    assert R.efficiency_reward(4.0, accel, stage) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("accel, stage, expected", [
+    (0.5, C.FORMING, 2.5 - 2.0 - 20.0 - 10.0),   # 0.5·5 − 4·0.5 + λ4·5 + min(−2, −20·0.5) = −29.5
+    (-1.0, C.FORMING, 2.5 - 4.0 - 20.0),         # braking: no λ5 term: −21.5
+    (0.0, C.UNDEFINED, 2.5 - 20.0 - 2.0),        # a = 0 counts as "not braking": −2 floor → −19.5
+    (0.5, C.CONGESTED, -29.5),
+    (0.5, C.FREE_FLOW, 0.5),
+    (0.5, C.LEAVING, 0.5),
+])
+def test_safety_stability_bottleneck(accel, stage, expected):
+    assert R.safety_stability_bottleneck_reward(5.0, 5.0, accel, stage) == pytest.approx(expected)
+
+
+def test_follower_reward_best_for_a_tight_matched_platoon():
+    # −2·2 − 4·|0.5| − 4·0.25 + 10 = 3
+    assert R.platoon_follower_reward(2.0, 0.5, 0.25) == pytest.approx(3.0)
+    assert R.platoon_follower_reward(2.0, -0.5, -0.25) == pytest.approx(3.0)  # mismatch either way
+    best = R.platoon_follower_reward(0.0, 0.0, 0.0)
+    assert best == pytest.approx(10.0)
+    assert best > R.platoon_follower_reward(1.0, 0.0, 0.0) > R.platoon_follower_reward(1.0, 1.0, 0.0)
+
+
+def test_rl_local_reward():
+    # 0.2·mean(4, 6) − 4·mean|0.5| = 1 − 2
+    assert R.rl_local_reward([4.0, 6.0], [0.5]) == pytest.approx(-1.0)
+    assert R.rl_local_reward([4.0, 6.0], [0.5, -1.5]) == pytest.approx(1.0 - 4.0)
+
+
+def test_vectorised_over_rvs_equals_one_by_one():
+    accel = np.array([0.5, 0.1, -0.5, 0.5, 0.0])
+    stage = np.array([C.FORMING, C.FORMING, C.LEAVING, C.CONGESTED, C.UNDEFINED])
+    for fn in (R.safety_stability_ring_reward, R.efficiency_reward):
+        vec = fn(4.0, accel, stage)
+        assert vec.shape == (5,)
+        assert np.allclose(vec, [fn(4.0, a, c) for a, c in zip(accel, stage)])
+    vec = R.safety_stability_bottleneck_reward(np.full(5, 5.0), np.full(5, 5.0), accel, stage)
+    assert np.allclose(vec, [R.safety_stability_bottleneck_reward(5.0, 5.0, a, c) for a, c in zip(accel, stage)])
+
+
+def test_ring_leader_reward_dispatches_on_kind():
+    speeds = [3.0, 3.0, 6.0]  # v* = 48/9
+    assert R.ring_leader_reward("safety", speeds, 0.5, C.FORMING) == pytest.approx(0.15 * 48 / 9 - 2.0 - 2.5)
+    assert R.ring_leader_reward("efficiency", speeds, 0.5, C.CONGESTED) == pytest.approx(0.75 * 48 / 9 - 1.0 - 5.0)
+    with pytest.raises(ValueError, match="reward"):
+        R.ring_leader_reward("speed", speeds, 0.0, C.FORMING)

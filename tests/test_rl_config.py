@@ -1,0 +1,71 @@
+"""PPO configuration of SPEC §5 and the training request's validation (no Ray started)."""
+import pytest
+
+from endurl.rl.config import HIDDEN, TrainSpec, entropy_schedule, model_config, ppo_config
+
+
+def test_roles_follow_controller_and_penetration():
+    assert TrainSpec("endurl_safety").role == "leader"
+    assert TrainSpec("endurl_efficiency", penetration=0.2).role == "follower"
+    assert TrainSpec("endurl_safety", penetration=0.2).n_rv == 4
+    assert TrainSpec("rl_local", penetration=0.4).role == "local"
+    assert TrainSpec("rl_local", penetration=0.4).trained_penetration == 0.05
+
+
+def test_followers_train_behind_the_five_percent_leader_of_the_same_kind():
+    f = TrainSpec("endurl_efficiency", penetration=0.4, iterations=7, seed=3)
+    lead = f.leader_spec()
+    assert (lead.role, lead.controller, lead.iterations, lead.seed, lead.penetration) == \
+        ("leader", "endurl_efficiency", 7, 3, 0.05)
+
+
+def test_key_changes_with_what_changes_the_policy_only():
+    a = TrainSpec("endurl_safety", iterations=10)
+    assert a.key() == TrainSpec("endurl_safety", iterations=10, checkpoint_every=3).key()
+    assert a.key() != TrainSpec("endurl_safety", iterations=11).key()
+    assert a.key() != TrainSpec("endurl_efficiency", iterations=10).key()
+    assert a.key().startswith("ring-endurl_safety-leader-p5-")
+    # RL+L at any penetration is the one-RV policy
+    assert TrainSpec("rl_local", penetration=0.2).key() == TrainSpec("rl_local", penetration=0.05).key()
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    ({"controller": "fs"}, "policy"),
+    ({"controller": "endurl_safety", "env": "bottleneck"}, "env"),
+    ({"controller": "endurl_safety", "penetration": 1.0}, "penetration"),
+    ({"controller": "endurl_safety", "iterations": 0}, "iterations"),
+    ({"controller": "endurl_safety", "num_envs_per_env_runner": 0}, "num_envs_per_env_runner"),
+    ({"controller": "endurl_safety", "train_batch_size": 100, "minibatch_size": 200}, "minibatch_size"),
+])
+def test_bad_requests_name_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        TrainSpec(**kwargs)
+
+
+def test_ppo_config_has_the_spec_hyperparameters():
+    cfg = ppo_config(TrainSpec("endurl_safety", iterations=10, train_batch_size=9000))
+    assert cfg.lr == 5e-5 and cfg.gamma == 0.999 and cfg.lambda_ == 0.97
+    assert cfg.kl_target == 0.02 and cfg.vf_clip_param == 20.0 and cfg.num_epochs == 2
+    assert cfg.entropy_coeff == [[0, 0.1], [90000, 0.01]]
+    assert cfg.model_config["fcnet_hiddens"] == [64, 32, 16]
+    assert cfg.model_config["fcnet_activation"] == "tanh"
+    assert cfg.model_config["vf_share_layers"] is False
+    assert cfg.gym_env_vectorize_mode == "vector_entry_point"  # sub-envs in their own processes
+    assert cfg.env_config["reward"] == "safety" and cfg.env_config["kind"] == "ring_leader"
+    local = ppo_config(TrainSpec("rl_local"))
+    assert local.model_config["fcnet_hiddens"] == list(HIDDEN["local"]) == [32, 32, 32]
+
+
+def test_follower_config_is_multi_agent_with_one_shared_policy():
+    cfg = ppo_config(TrainSpec("endurl_safety", penetration=0.6), leader_policy_dir="/x/leader")
+    assert cfg.is_multi_agent
+    assert set(cfg.policies) == {"follower"}
+    assert cfg.policy_mapping_fn("follower_7", None) == "follower"
+    assert cfg.env_config["leader_policy_dir"] == "/x/leader" and cfg.env_config["penetration"] == 0.6
+    with pytest.raises(ValueError, match="leader_policy_dir"):
+        ppo_config(TrainSpec("endurl_safety", penetration=0.6))
+
+
+def test_entropy_schedule_and_model_config():
+    assert entropy_schedule(1000) == [[0, 0.1], [1000, 0.01]]
+    assert model_config("follower")["fcnet_hiddens"] == [64, 32, 16]

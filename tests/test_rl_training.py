@@ -1,0 +1,115 @@
+"""A tiny end-to-end training (SPEC §5): PPO for a few iterations on short episodes, checkpoint,
+reuse, followers behind the frozen leader, reload without Ray and evaluation in the SPEC §7
+protocol. One subprocess: Ray, the sub-env processes and SUMO live and die with it."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+SCRIPT = r'''
+import json, sys, time
+from pathlib import Path
+import numpy as np
+
+def main(tmp):
+    import ray
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    from endurl.rl.train import train_policy
+    tiny = dict(num_envs_per_env_runner=2, train_batch_size=400, minibatch_size=100, warmup_steps=50,
+                horizon_steps=200, cache_dir=str(tmp / "cache"), echo=lambda m: None)
+    out = {}
+    t = time.perf_counter()
+    lead = train_policy("endurl_safety", iterations=2, out_dir=tmp / "leader", **tiny)
+    out["leader"] = {**lead.metrics, "t": time.perf_counter() - t, "figures": sorted(lead.figures)}
+    again = train_policy("endurl_safety", iterations=2, out_dir=tmp / "leader2", **tiny)
+    out["reuse"] = again.metrics
+    fol = train_policy("endurl_safety", penetration=0.2, iterations=2, out_dir=tmp / "follower", **tiny)
+    out["follower"] = fol.metrics
+    loc = train_policy("rl_local", iterations=1, out_dir=tmp / "local", **tiny)
+    out["local"] = loc.metrics
+    ray.shutdown()
+
+    from endurl.rl.policy import load_policy
+    p = load_policy(tmp / "leader" / "policy")
+    obs = np.random.default_rng(0).uniform(0, 1, size=(5, 9)).astype(np.float32)
+    mean = p.normalized_actions(obs)[:, 0]
+    out["rescale_ok"] = bool(np.allclose(p(obs), np.clip(3 * mean, -3, 3)))
+    out["deterministic"] = bool(np.array_equal(p(obs), p(obs)))
+
+    from endurl.experiments.protocol import evaluate
+    budget = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
+    evals = {}
+    for name, pen, pol in (("endurl_safety", 0.05, tmp / "leader"), ("endurl_safety", 0.2, tmp / "follower"),
+                           ("endurl_safety", 0.4, tmp / "follower"), ("rl_local", 0.05, tmp / "local")):
+        r = evaluate("ring", name, pen, 0, protocol="perturbed", policy=str(pol), **budget)
+        evals[f"{name}@{pen}"] = {k: r.metrics[k] for k in ("n_rv", "mean_speed", "collisions", "steps", "cav")}
+    r1 = evaluate("ring", "endurl_safety", 0.05, 0, protocol="perturbed", policy=str(tmp / "leader"), **budget)
+    evals["repeat"] = r1.metrics["mean_speed"]
+    out["evals"] = evals
+    try:
+        evaluate("ring", "endurl_safety", 0.2, 0, protocol="stability", policy=str(tmp / "leader"), **budget)
+        out["leader_only_platoon"] = "no error"
+    except RuntimeError as e:
+        out["leader_only_platoon"] = str(e)
+    print("RESULT" + json.dumps(out, default=str))
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]))
+'''
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("rl")
+    script = tmp / "run.py"
+    script.write_text(SCRIPT)
+    res = subprocess.run([sys.executable, str(script), str(tmp)], capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-5000:]
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("RESULT"))
+    return tmp, json.loads(line[len("RESULT"):])
+
+
+@pytest.mark.integration
+def test_tiny_training_checkpoints_and_logs_progress(trained):
+    tmp, out = trained
+    lead = out["leader"]
+    assert lead["reused"] is False and lead["iterations_done"] == 2 and lead["env_steps"] >= 800
+    assert lead["role"] == "leader" and lead["csc_source"] == "ground_truth_label"
+    assert lead["figures"] == ["training_curve"]
+    pdir = tmp / "leader" / "policy"
+    assert (pdir / "checkpoint" / "learner_group" / "learner" / "rl_module" / "default_policy").is_dir()
+    meta = json.loads((pdir / "policy.json").read_text())
+    assert meta["obs_size"] == 9 and meta["hidden"] == [64, 32, 16] and meta["reward"] == "safety"
+    assert (tmp / "leader" / "training_curve.png").stat().st_size > 0
+
+
+@pytest.mark.integration
+def test_same_configuration_is_reused_not_retrained(trained):
+    _, out = trained
+    assert out["reuse"]["reused"] is True
+    assert out["reuse"]["policy_key"] == out["leader"]["policy_key"]
+
+
+@pytest.mark.integration
+def test_followers_train_behind_the_cached_leader(trained):
+    tmp, out = trained
+    assert out["follower"]["role"] == "follower" and out["follower"]["reused"] is False
+    leader_copy = tmp / "follower" / "policy" / "leader" / "policy.json"
+    assert json.loads(leader_copy.read_text())["key"] == out["leader"]["policy_key"]
+    assert out["local"]["role"] == "local"
+
+
+@pytest.mark.integration
+def test_reloaded_policies_run_in_the_evaluation_protocol(trained):
+    _, out = trained
+    assert out["rescale_ok"] and out["deterministic"]
+    ev = out["evals"]
+    assert ev["endurl_safety@0.05"]["n_rv"] == 1
+    assert ev["endurl_safety@0.2"]["n_rv"] == 4 and ev["endurl_safety@0.4"]["n_rv"] == 9  # one follower policy
+    assert ev["rl_local@0.05"]["n_rv"] == 1
+    for e in ev.values():
+        if isinstance(e, dict):
+            assert e["steps"] > 300 and e["mean_speed"] >= 0
+    assert ev["repeat"] == ev["endurl_safety@0.05"]["mean_speed"]  # seeded: the same run twice
+    assert "follower policy" in out["leader_only_platoon"]
