@@ -32,7 +32,7 @@ for reward in ("safety", "efficiency"):
         stage = int(env._stage[0])
         traj2.append(env.step(np.array([0.3], np.float32)))
         # the leader is rewarded on its commanded acceleration and the stage it acted upon
-        matches.append(abs(traj2[-1][1] - float(ring_leader_reward(reward, env.run.state.speed_mps, 0.3, stage))) < 1e-9)
+        matches.append(abs(traj2[-1][1] - float(ring_leader_reward(reward, env.run.state.speed_mps, float(np.float32(0.3)), stage))) < 1e-9)
     out[reward] = {"same": bool(np.array_equal(o1, o2) and all(np.array_equal(a[0], b[0]) and a[1] == b[1]
                                                                     for a, b in zip(traj1, traj2))),
                    "truncated": [t[3] for t in traj1], "last_info": traj1[-1][4], "csc_source": i1["csc_source"],
