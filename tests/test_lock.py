@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+import sys
 import shutil
 import subprocess
 from importlib import metadata
@@ -93,7 +94,10 @@ def test_this_environment_is_exactly_the_lock():
     """What the Makefile installed here is the lock, no more, no less (the editable project aside)."""
     pins = lock_pins()
     installed = {}
-    for dist in metadata.distributions():
+    # only site-packages: once Ray is imported (by another test) its vendored
+    # ray/thirdparty_files (psutil, colorama) are on sys.path too, and they are not installs
+    site = [p for p in sys.path if p.endswith("site-packages")]
+    for dist in metadata.distributions(path=site):
         name = _norm(dist.metadata["Name"])
         if name in ("endurl", "pip", "setuptools", "wheel"):
             continue
