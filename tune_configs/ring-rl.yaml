@@ -18,11 +18,11 @@ stages:
     policies: [endurl_safety, rl_local]
     envs: [ring]
     penetrations: [0.05, 0.2]     # 0.2: the followers (one policy for 20, 40, 60 %); RL+L is one-RV
-    iterations: 400
+    iterations: 60
     time_budget_s: 1680
     num_env_runners: 0
     ppo:
-      entropy_coeff: [0.01, 0.001]
+      entropy_coeff: [0.01, 0.0064]
   evaluate:
     protocol: perturbed
     envs:

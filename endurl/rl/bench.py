@@ -4,7 +4,7 @@ training on this machine, and where the time goes.
 :func:`bench_training` trains the ring safety+stability leader (SPEC §5 configuration, full
 2500-step warm-up and 4500-step horizon) for about ``seconds`` and reports env steps/s over
 whole training iterations (sampling + learning, the warm-up inside ``reset`` included in the
-wall time but not counted as steps), split into sampling and learning time, against the
+wall time but not counted as steps) and the learner's time per iteration, against the
 reference 11.7 M steps in 16,007 s on 6 workers (≈ 730 steps/s). :func:`profile_env_step`
 times one env's step in parts (SUMO + IDM, CSC zone + stage, observation, reward) in this
 process. ``jobs/bench.py`` calls both in fresh processes.
@@ -19,11 +19,12 @@ REFERENCE_SECONDS = 16007.0
 REFERENCE_STEPS_PER_S = REFERENCE_STEPS / REFERENCE_SECONDS  # ≈ 731
 
 
-def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int = 4, num_env_runners: int = 0,
+def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int | None = None, num_env_runners: int = 0,
                    train_batch_size: int = 9000, controller: str = "endurl_safety", warmup_iterations: int = 1,
                    csc=None) -> dict:
     """PPO training throughput (env steps/s) of the ring leader over ``seconds`` of training
-    (after ``warmup_iterations`` untimed iterations that start the sub-envs)."""
+    (after ``warmup_iterations`` untimed iterations that start the sub-envs); the training
+    defaults of :class:`endurl.rl.config.TrainSpec` (16 sub-envs) unless told otherwise."""
     import torch
 
     from endurl.rl.config import TrainSpec, ppo_config
@@ -33,21 +34,22 @@ def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int = 4, num_
         raise ValueError(f"seconds: must be a positive number, got {seconds!r}")
     torch.set_num_threads(1)
     started = _ensure_ray()
-    spec = TrainSpec(controller, iterations=10**6, num_envs_per_env_runner=num_envs_per_env_runner,
-                     num_env_runners=num_env_runners, train_batch_size=train_batch_size, csc=csc)
+    sub_envs = {} if num_envs_per_env_runner is None else {"num_envs_per_env_runner": num_envs_per_env_runner}
+    spec = TrainSpec(controller, iterations=10**6, num_env_runners=num_env_runners, train_batch_size=train_batch_size,
+                     csc=csc, **sub_envs)
+    num_envs_per_env_runner = spec.num_envs_per_env_runner
     algo = ppo_config(spec).build_algo()
     try:
         for _ in range(warmup_iterations):
             algo.train()
-        steps = sample_s = learn_s = 0.0
+        steps = learn_s = 0.0
         iters = 0
         load0 = os.getloadavg()[0]
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < seconds or iters == 0:
             r = algo.train()
             steps += r["env_runners"]["num_env_steps_sampled"]
-            sample_s += r["timers"]["env_runner_sampling_timer"]
-            learn_s += r["timers"]["learner_update_timer"]
+            learn_s += r["timers"]["learner_update_timer"]  # RLlib's timer, smoothed over iterations
             iters += 1
         wall = time.perf_counter() - t0
     finally:
@@ -59,8 +61,7 @@ def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int = 4, num_
     rate = steps / wall
     return {
         "env_steps": int(steps), "wall_s": round(wall, 2), "iterations": iters,
-        "env_steps_per_s": round(rate, 1), "sampling_steps_per_s": round(steps / sample_s, 1) if sample_s else None,
-        "sample_fraction": round(sample_s / wall, 3), "learn_fraction": round(learn_s / wall, 3),
+        "env_steps_per_s": round(rate, 1), "learn_s_per_iteration": round(learn_s / iters, 3),
         "num_envs_per_env_runner": num_envs_per_env_runner, "num_env_runners": num_env_runners,
         "train_batch_size": train_batch_size, "cpus": os.cpu_count(),
         "load_average_1min_before": round(load0, 2), "load_average_1min_after": round(os.getloadavg()[0], 2),
