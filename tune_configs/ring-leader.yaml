@@ -10,9 +10,10 @@
 # steps, 10-25 minutes here depending on the load), with a 28-minute cap (time_budget_s). SPEC
 # §5's entropy coefficient 0.1 → 0.01 is tuned for 8-12 M steps; within this budget it keeps the
 # policy's action noise near ±3 m/s² and the return falls (measured, docs/rl.md), so it is 0.01 →
-# 0.0064 here: the first 60 iterations of the pilot run whose policy was seen to stabilise the
-# ring cautiously (longer training under the SPEC reward drives faster and closer: 1.2 M steps
-# gave WAR ≈ 0.5 and a worst TTC below IDM's; docs/rl.md). Every other hyperparameter is SPEC §5's
+# 0.0064 here, the schedule of the first 60 iterations of a 150-iteration pilot run (whose policy at
+# iteration 70-80 stabilised the ring with worst TTC 15-25 s; longer training under the SPEC
+# reward drives faster and closer: 1.2 M steps gave WAR ≈ 0.5 and a worst TTC below IDM's;
+# docs/rl.md). Every other hyperparameter is SPEC §5's
 # (lr 5e-5, γ 0.999, λ 0.97, KL 0.02, vf clip 20, 2 epochs, tanh [64, 32, 16]).
 name: ring-leader
 description: ring safety+stability leader - 30-minute PPO training, evaluation against IDM at 5 %
