@@ -3,8 +3,14 @@ import numpy as np
 import pytest
 
 from endurl.drivers.base import RVInputs
-from endurl.drivers.controllers import (BilateralControl, FollowerStopper, LinearACC, PIWithSaturation,
-                                        VehicleMemory, ring_desired_speed)
+from endurl.drivers.controllers import (
+    BilateralControl,
+    FollowerStopper,
+    LinearACC,
+    PIWithSaturation,
+    VehicleMemory,
+    ring_desired_speed,
+)
 from endurl.experiments.controllers import controller_names, desired_speed, make_controller
 from endurl.sim.networks import BottleneckNetwork, RingNetwork
 

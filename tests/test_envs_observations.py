@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from endurl.csc.labels import CongestionStage as C
-from endurl.csc.model import CSCNet, CongestionStageClassifier
+from endurl.csc.model import CongestionStageClassifier, CSCNet
 from endurl.csc.observation import zone_observations
 from endurl.envs import observations as O
 from endurl.sim.session import VehicleState

@@ -18,7 +18,6 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import yaml
-
 from conftest import PYTHON, ROOT
 
 pytestmark = pytest.mark.integration

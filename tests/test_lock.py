@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import re
-import sys
 import shutil
 import subprocess
+import sys
 from importlib import metadata
 
 import pytest
-
 from conftest import ROOT
 
 LOCK = ROOT / "requirements.lock"

@@ -8,12 +8,16 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
-
 from conftest import run_job
+
 from endurl.metrics.fuel import fuel_economy_mpg, fuel_economy_per_vehicle, mg_to_gallons
 from endurl.metrics.safety import drac, time_to_collision, worst_drac, worst_ttc
-from endurl.metrics.stability import (controller_acceleration_variation, first_stable_index, stabilization,
-                                      wave_attenuation_ratio)
+from endurl.metrics.stability import (
+    controller_acceleration_variation,
+    first_stable_index,
+    stabilization,
+    wave_attenuation_ratio,
+)
 from endurl.metrics.traffic import exit_throughput_veh_per_h, ring_throughput_veh_per_h
 
 INF, NAN = math.inf, math.nan

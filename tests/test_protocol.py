@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-
 from conftest import run_job
+
 from endurl.experiments import protocol
 from endurl.experiments.protocol import EvalResult, evaluate, min_stabilizing_rvs, platoon_neighbours
 from endurl.sim.session import HV, RV, VehicleState, _followers

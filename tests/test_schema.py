@@ -6,8 +6,8 @@ import time
 
 import pytest
 import yaml
-
 from conftest import ROOT, run_job
+
 from endurl.experiments.schema import SweepError, load_sweep, parse_sweep
 from endurl.experiments.stages import build_plan, trial_key
 
