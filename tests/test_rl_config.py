@@ -10,6 +10,12 @@ def test_roles_follow_controller_and_penetration():
     assert TrainSpec("endurl_safety", penetration=0.2).n_rv == 4
     assert TrainSpec("rl_local", penetration=0.4).role == "local"
     assert TrainSpec("rl_local", penetration=0.4).trained_penetration == 0.05
+    # the bottleneck: dispersed RVs sharing one policy, trained at the spec's penetration (SPEC §5)
+    b = TrainSpec("endurl_efficiency", env="bottleneck", penetration=0.4)
+    assert (b.role, b.multi_agent, b.trained_penetration) == ("dispersed", True, 0.4)
+    assert (b.warmup_steps, b.horizon_steps, b.train_batch_size) == (100, 1300, 2600)  # SPEC §1.2
+    assert TrainSpec("rl_global", env="bottleneck").role == "global"
+    assert TrainSpec("endurl_safety").horizon_steps == 4500  # the ring's defaults are untouched
 
 
 def test_followers_train_behind_the_five_percent_leader_of_the_same_kind():
@@ -31,7 +37,9 @@ def test_key_changes_with_what_changes_the_policy_only():
 
 @pytest.mark.parametrize("kwargs, field", [
     ({"controller": "fs"}, "policy"),
-    ({"controller": "endurl_safety", "env": "bottleneck"}, "env"),
+    ({"controller": "rl_local", "env": "bottleneck"}, "env"),
+    ({"controller": "rl_global", "env": "ring"}, "env"),
+    ({"controller": "endurl_safety", "env": "bottleneck", "inflow_veh_per_h": 0}, "inflow_veh_per_h"),
     ({"controller": "endurl_safety", "penetration": 1.0}, "penetration"),
     ({"controller": "endurl_safety", "iterations": 0}, "iterations"),
     ({"controller": "endurl_safety", "num_envs_per_env_runner": 0}, "num_envs_per_env_runner"),
@@ -69,3 +77,18 @@ def test_follower_config_is_multi_agent_with_one_shared_policy():
 def test_entropy_schedule_and_model_config():
     assert entropy_schedule(1000) == [[0, 0.1], [1000, 0.01]]
     assert model_config("follower")["fcnet_hiddens"] == [64, 32, 16]
+
+
+def test_bottleneck_configs_one_shared_rv_policy_and_rl_global():
+    cfg = ppo_config(TrainSpec("endurl_safety", env="bottleneck", penetration=0.2))
+    assert cfg.is_multi_agent and set(cfg.policies) == {"rv"}
+    assert cfg.policy_mapping_fn("rv.17", None) == "rv"  # every RV, whenever it enters, shares the policy
+    spec = cfg.rl_module_spec.rl_module_specs["rv"]
+    assert spec.model_config["fcnet_hiddens"] == [32, 16, 8]  # SPEC §5
+    assert spec.observation_space.shape == (9,) and spec.action_space.shape == (1,)
+    env = cfg.env_config
+    assert (env["kind"], env["reward"], env["penetration"], env["inflow_veh_per_h"]) == ("bottleneck_rv", "safety",
+                                                                                         0.2, 3600.0)
+    g = ppo_config(TrainSpec("rl_global", env="bottleneck"))
+    assert not g.is_multi_agent and g.model_config["fcnet_hiddens"] == [256, 256]
+    assert g.env_config["kind"] == "bottleneck_global" and "reward" not in g.env_config

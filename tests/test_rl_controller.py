@@ -51,17 +51,19 @@ def test_a_policy_of_another_controller_is_refused(tmp_path):
         resolve_policies("endurl_safety", "ring", str(pol))
 
 
-def test_factory_rejects_unknown_options_and_the_bottleneck():
+def test_factory_rejects_unknown_options_and_the_wrong_environment():
     with pytest.raises(ValueError, match="colour"):
         make_learned_controller("endurl_safety", "ring", RingNetwork(), policy="x", colour="red")
+    with pytest.raises(ValueError, match="env"):  # RL+L is a ring controller, RL+G a bottleneck one (SPEC §3)
+        make_learned_controller("rl_local", "bottleneck", None, policy="x")
     with pytest.raises(ValueError, match="env"):
-        make_learned_controller("endurl_safety", "bottleneck", None, policy="x")
+        make_learned_controller("rl_global", "ring", RingNetwork(), policy="x")
 
 
 def test_learned_controllers_are_registered():
     from endurl.experiments.controllers import controller_names
 
-    assert {"endurl_safety", "endurl_efficiency", "rl_local"} <= set(controller_names())
+    assert {"endurl_safety", "endurl_efficiency", "rl_local", "rl_global"} <= set(controller_names())
 
 
 def test_train_policy_validates_before_training(tmp_path):

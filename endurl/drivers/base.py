@@ -12,6 +12,8 @@ from typing import Any, Protocol
 import numpy as np
 
 RV_ACCEL_BOUND_MPS2 = 3.0  # SPEC §3: all RV accelerations are bounded to [−3, 3] m/s²
+# controllers that run in one environment only (SPEC §3): the others run in both
+CONTROLLER_ENVS = {"rl_local": ("ring",), "rl_global": ("bottleneck",)}
 
 
 @dataclass(frozen=True)

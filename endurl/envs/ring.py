@@ -23,8 +23,13 @@ import gymnasium as gym
 import numpy as np
 
 from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
-from endurl.envs.observations import (leader_observation_space, leader_observations, make_stage_source,
-                                      rl_local_observation_space, rl_local_observations)
+from endurl.envs.observations import (
+    leader_observation_space,
+    leader_observations,
+    make_stage_source,
+    rl_local_observation_space,
+    rl_local_observations,
+)
 from endurl.envs.rewards import check_reward_kind, ring_leader_reward, rl_local_reward
 from endurl.envs.scenario import Scenario
 from endurl.sim.networks import RingNetwork

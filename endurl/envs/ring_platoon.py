@@ -21,11 +21,15 @@ import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
 from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
-from endurl.envs.observations import (follower_observation_space, follower_observations, leader_observations,
-                                      make_stage_source, platoon_order)
+from endurl.envs.observations import (
+    follower_observation_space,
+    follower_observations,
+    leader_observations,
+    make_stage_source,
+    platoon_order,
+)
 from endurl.envs.rewards import platoon_follower_reward
-from endurl.envs.ring import (RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS, SEED_BOUND, RingRun,
-                              action_space)
+from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS, SEED_BOUND, RingRun, action_space
 from endurl.envs.scenario import ring_rv_count, validate_penetration
 
 LeaderPolicy = Callable[[np.ndarray], np.ndarray]

@@ -12,9 +12,16 @@ from __future__ import annotations
 from typing import Callable
 
 from endurl.drivers.base import RVController
-from endurl.drivers.controllers import (BOTTLENECK_DESIRED_SPEED_MPS, LACC_BOTTLENECK_GAINS, LACC_RING_GAINS,
-                                        BilateralControl, FollowerStopper, LinearACC, PIWithSaturation,
-                                        ring_desired_speed)
+from endurl.drivers.controllers import (
+    BOTTLENECK_DESIRED_SPEED_MPS,
+    LACC_BOTTLENECK_GAINS,
+    LACC_RING_GAINS,
+    BilateralControl,
+    FollowerStopper,
+    LinearACC,
+    PIWithSaturation,
+    ring_desired_speed,
+)
 from endurl.sim.networks import VEHICLE_LENGTH_M, BottleneckNetwork, RingNetwork
 
 Network = RingNetwork | BottleneckNetwork
@@ -90,7 +97,7 @@ for _name, _factory in (("idm", _idm), ("fs", _fs), ("piws", _piws), ("bcm", _bc
     register(_name, _factory)
 
 
-# Learned controllers (issue 7): options policy (a policy dir, an MLflow run id, or
+# Learned controllers (issues 7, 8): options policy (a policy dir, an MLflow run id, or
 # "train:<name>" with trials_dir), csc, tracking_uri; see endurl.rl.controller.
 def _learned(name: str) -> ControllerFactory:
     def factory(env_name: str, network: Network, **options):
@@ -101,5 +108,5 @@ def _learned(name: str) -> ControllerFactory:
     return factory
 
 
-for _name in ("endurl_safety", "endurl_efficiency", "rl_local"):
+for _name in ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global"):
     register(_name, _learned(_name))

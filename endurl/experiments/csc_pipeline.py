@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from endurl.csc.dataset import read_samples, run_id_for, write_samples
-from endurl.envs.csc_collection import collect_run
 from endurl.csc.train import CSCConfig, train_csc
+from endurl.envs.csc_collection import collect_run
 
 
 def sample_path(data_dir: str | Path, config: CSCConfig, condition: float, seed: int) -> Path:

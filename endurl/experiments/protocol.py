@@ -50,10 +50,20 @@ from endurl.envs.scenario import Scenario, ring_rv_count, validate_penetration
 from endurl.experiments.controllers import check_controller, make_controller
 from endurl.metrics.fuel import fuel_economy_mpg
 from endurl.metrics.safety import worst_drac, worst_ttc
-from endurl.metrics.stability import (STABLE_RUN_STEPS, STABLE_SPEED_STD_MPS, controller_acceleration_variation,
-                                      first_stable_index, stabilization, wave_attenuation_ratio)
-from endurl.metrics.traffic import (exit_throughput_veh_per_h, mean_speed, ring_throughput_veh_per_h,
-                                    speed_std_across_vehicles)
+from endurl.metrics.stability import (
+    STABLE_RUN_STEPS,
+    STABLE_SPEED_STD_MPS,
+    controller_acceleration_variation,
+    first_stable_index,
+    stabilization,
+    wave_attenuation_ratio,
+)
+from endurl.metrics.traffic import (
+    exit_throughput_veh_per_h,
+    mean_speed,
+    ring_throughput_veh_per_h,
+    speed_std_across_vehicles,
+)
 from endurl.sim.networks import BottleneckNetwork, RingNetwork
 from endurl.sim.session import HV, RV, VehicleState
 

@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError,
-                      field_validator, model_validator)
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from endurl.drivers.base import CONTROLLER_ENVS
 from endurl.sim.networks import JAM_DENSITY_VEH_PER_KM
 
 ENVS = ("ring", "bottleneck")
@@ -29,7 +29,6 @@ CLASSIC_CONTROLLERS = ("idm", "fs", "piws", "bcm", "lacc")
 LEARNED_CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
 CONTROLLERS = CLASSIC_CONTROLLERS + LEARNED_CONTROLLERS
 # RL+L is the ring baseline and RL+G the bottleneck one (SPEC §3); the others run on both.
-CONTROLLER_ENVS = {"rl_local": ("ring",), "rl_global": ("bottleneck",)}
 RING_VEHICLES = 22  # SPEC §1.1
 
 EnvName = Literal["ring", "bottleneck"]
@@ -173,6 +172,8 @@ class TrainStage(Stage):
     policies: Annotated[list[LearnedControllerName], Field(min_length=1), AfterValidator(_unique)]
     envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = ["ring", "bottleneck"]
     penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] = [0.05]
+    # the bottleneck's policies train at these (default: penetrations); evaluation takes the nearest
+    bottleneck_penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] | None = None
     iterations: Annotated[int, Field(ge=1)] = 100  # PPO training iterations per policy
     num_env_runners: Annotated[int, Field(ge=0)] = 1
     seed: Seed = 0

@@ -225,7 +225,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
         for env in cfg.envs:
             if env not in CONTROLLER_ENVS.get(policy, ENVS):
                 continue
-            for p in cfg.penetrations:
+            rates = cfg.bottleneck_penetrations if env == "bottleneck" and cfg.bottleneck_penetrations else cfg.penetrations
+            for p in rates:
                 params = {"policy": policy, "env": env, "penetration": p, "iterations": cfg.iterations,
                           "num_env_runners": cfg.num_env_runners, "seed": cfg.seed, "reuse": cfg.reuse}
                 if cfg.time_budget_s is not None:  # only when given: other sweeps keep their trial keys
@@ -415,8 +416,8 @@ def csc_collect_trial(params: dict, out_dir: Path, context: dict) -> dict:
     """One CSC collection run (SPEC §4) written to ``out_dir`` as parquet."""
     import pyarrow.parquet as pq
 
-    from endurl.experiments.csc_pipeline import collect_to_parquet
     from endurl.csc.train import CSCConfig
+    from endurl.experiments.csc_pipeline import collect_to_parquet
 
     config = CSCConfig(**params["config"])
     condition = params.get("density", params.get("inflow"))
@@ -427,9 +428,9 @@ def csc_collect_trial(params: dict, out_dir: Path, context: dict) -> dict:
 def csc_train_trial(params: dict, out_dir: Path, context: dict) -> dict:
     """Train one CSC on its collection trials' files and log it (``endurl.csc``), or reuse the
     CSC already in the store with the same configuration key."""
-    from endurl.experiments.csc_pipeline import train_and_log
     from endurl.csc.tracking import find_existing_csc
     from endurl.csc.train import CSCConfig
+    from endurl.experiments.csc_pipeline import train_and_log
 
     config = CSCConfig(**params["config"])
     tags = {"trial_key": context["key"], "sweep": context["sweep"], "stage": "csc", "phase": "train"}

@@ -410,32 +410,48 @@ class Driver:
             if sp.status in ("absent", "disabled"):
                 self.echo(f"[{sp.name}] skipped ({sp.note})")
                 continue
-            if sp.name == "report":
-                self.report()
-                continue
-            reused = STAGES[sp.name].reused(self.sweep, self.tracker.uri)
-            for ph in sp.phases:
-                done = {t.key for t in ph.trials if self.records.get(t.key, {}).get("status") == "finished"}
-                label = sp.name if sp.name == ph.name else f"{sp.name}/{ph.name}"
-                skip = [t for t in ph.trials if t.key in reused and t.key not in done]
-                if skip:
-                    self.echo(f"[{label}] {len(skip)} trial(s) not needed: reusing "
-                              f"{', '.join(sorted(set(reused[t.key] for t in skip)))}")
-                done |= {t.key for t in skip}
-                todo = [t for t in ph.trials if t.key not in done]
-                if not ph.trials:
-                    self.echo(f"[{label}] no trials")
-                    continue
-                if not todo:
-                    if len(skip) < len(ph.trials):
-                        self.echo(f"[{label}] all {len(ph.trials)} trials finished earlier")
-                    continue
-                retry = sum(self.records.get(t.key, {}).get("status") == "failed" for t in todo)
-                self.echo(f"[{label}] {len(todo)} of {len(ph.trials)} trials to run"
-                          + (f" ({retry} failed before, retried)" if retry else ""))
-                self.run_phase(sp.name, ph.name, todo, len(done), len(ph.trials), ph.self_tracked)
+            t_stage = time.monotonic()
+            self._run_stage(sp)
+            self._stage_done(sp.name, time.monotonic() - t_stage)
         failed = [k for k in keys if self.records.get(k, {}).get("status") == "failed"]
         return len(failed)
+
+    def _stage_done(self, name: str, wall_s: float) -> None:
+        """Print the stage's wall time and keep it in ``<results>/stage_times.json`` (this run's)."""
+        self.echo(f"[{name}] stage wall time {format_duration(wall_s)}")
+        path = self.store.dir / "stage_times.json"
+        try:
+            times = json.loads(path.read_text()) if path.is_file() else {}
+        except ValueError:
+            times = {}
+        times[name] = round(wall_s, 1)
+        path.write_text(json.dumps(times, indent=1))
+
+    def _run_stage(self, sp) -> None:
+        if sp.name == "report":
+            self.report()
+            return
+        reused = STAGES[sp.name].reused(self.sweep, self.tracker.uri)
+        for ph in sp.phases:
+            done = {t.key for t in ph.trials if self.records.get(t.key, {}).get("status") == "finished"}
+            label = sp.name if sp.name == ph.name else f"{sp.name}/{ph.name}"
+            skip = [t for t in ph.trials if t.key in reused and t.key not in done]
+            if skip:
+                self.echo(f"[{label}] {len(skip)} trial(s) not needed: reusing "
+                          f"{', '.join(sorted(set(reused[t.key] for t in skip)))}")
+            done |= {t.key for t in skip}
+            todo = [t for t in ph.trials if t.key not in done]
+            if not ph.trials:
+                self.echo(f"[{label}] no trials")
+                continue
+            if not todo:
+                if len(skip) < len(ph.trials):
+                    self.echo(f"[{label}] all {len(ph.trials)} trials finished earlier")
+                continue
+            retry = sum(self.records.get(t.key, {}).get("status") == "failed" for t in todo)
+            self.echo(f"[{label}] {len(todo)} of {len(ph.trials)} trials to run"
+                      + (f" ({retry} failed before, retried)" if retry else ""))
+            self.run_phase(sp.name, ph.name, todo, len(done), len(ph.trials), ph.self_tracked)
 
     def report(self) -> None:
         from endurl.experiments.reports import write_report

@@ -10,7 +10,10 @@ clip 20, 2 SGD epochs per batch, tanh MLPs (ring leader and follower [64, 32, 16
 
 Roles: ``leader`` (EnduRL at 5 %: the single ring RV, the platoon leader above 5 %),
 ``follower`` (EnduRL above 5 %: the platoon followers, multi-agent, one shared policy, behind
-the frozen 5 % leader), ``local`` (RL+L: one RV; above 5 % every RV runs the 5 % policy).
+the frozen 5 % leader), ``local`` (RL+L: one RV; above 5 % every RV runs the 5 % policy),
+``dispersed`` (EnduRL in the bottleneck: every RV an agent of one shared policy [32, 16, 8],
+trained at the spec's penetration), ``global`` (RL+G: one agent setting desired speeds by
+cell, [256, 256]).
 
 Choices where SPEC is silent: train batch 9000 steps (two 4500-step episodes) per iteration,
 minibatch 128 (RLlib 0.8's default, which the reference ran: at lr 5e-5 the number of updates
@@ -27,18 +30,27 @@ import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, field
+from functools import partial
 
+from endurl.drivers.base import CONTROLLER_ENVS
+from endurl.envs.bottleneck import (
+    BOTTLENECK_HORIZON_STEPS,
+    BOTTLENECK_INFLOW_VEH_PER_H,
+    BOTTLENECK_WARMUP_STEPS,
+    GLOBAL_OBS_SIZE,
+)
 from endurl.envs.observations import FOLLOWER_OBS_SIZE, LEADER_OBS_SIZE, RL_LOCAL_OBS_SIZE
 from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS
 
-CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local")
+CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
 # bumped whenever an env or reward changes what a role's policy learns, so the policy cache never
 # hands back a policy trained on other code (leader 2 was the realised-acceleration reward, since
 # withdrawn); a follower's key also holds its leader's key
-FORMAT = {"leader": 1, "follower": 1, "local": 1}
+FORMAT = {"leader": 1, "follower": 1, "local": 1, "dispersed": 1, "global": 1}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
 LEADER_PENETRATION = 0.05  # SPEC §1.1: one RV; the leader policy of every platoon
-ENVS = ("ring",)
+ENVS = ("ring", "bottleneck")
+MULTI_AGENT_ROLES = ("follower", "dispersed")
 
 # SPEC §5
 PPO_HYPERPARAMETERS = {
@@ -50,10 +62,18 @@ PPO_HYPERPARAMETERS = {
     "num_epochs": 2,
 }
 ENTROPY_START, ENTROPY_END = 0.1, 0.01
-HIDDEN = {"leader": (64, 32, 16), "follower": (64, 32, 16), "local": (32, 32, 32)}
-OBS_SIZE = {"leader": LEADER_OBS_SIZE, "follower": FOLLOWER_OBS_SIZE, "local": RL_LOCAL_OBS_SIZE}
-MODULE_ID = {"leader": "default_policy", "local": "default_policy", "follower": "follower"}
-ENV_KIND = {"leader": "ring_leader", "follower": "ring_platoon", "local": "ring_local"}
+HIDDEN = {"leader": (64, 32, 16), "follower": (64, 32, 16), "local": (32, 32, 32), "dispersed": (32, 16, 8),
+          "global": (256, 256)}
+OBS_SIZE = {"leader": LEADER_OBS_SIZE, "follower": FOLLOWER_OBS_SIZE, "local": RL_LOCAL_OBS_SIZE,
+            "dispersed": LEADER_OBS_SIZE, "global": GLOBAL_OBS_SIZE}
+MODULE_ID = {"leader": "default_policy", "local": "default_policy", "follower": "follower", "dispersed": "rv",
+             "global": "default_policy"}
+ENV_KIND = {"leader": "ring_leader", "follower": "ring_platoon", "local": "ring_local", "dispersed": "bottleneck_rv",
+            "global": "bottleneck_global"}
+# per-env defaults of the episode (SPEC §1.1, §1.2) and of the batch (two episodes)
+EPISODE_DEFAULTS = {"ring": (RING_WARMUP_STEPS, RING_HORIZON_STEPS), "bottleneck": (BOTTLENECK_WARMUP_STEPS,
+                                                                                  BOTTLENECK_HORIZON_STEPS)}
+BATCH_DEFAULT = {"ring": 9000, "bottleneck": 2600}
 # RLlib's multi-agent env runner holds one env; remote runners only when asked for (Ray runs its
 # workers at nice 15, so on a busy machine they starve: 80-126 steps/s with 4 remote runners
 # against ~300 with the local one, measured)
@@ -77,12 +97,13 @@ class TrainSpec:
     seed: int = 0
     num_env_runners: int = 0
     num_envs_per_env_runner: int = 16
-    train_batch_size: int = 9000
+    train_batch_size: int | None = None  # None: two episodes of the env (ring 9000, bottleneck 2600)
     minibatch_size: int = 128
     csc: str | None = None  # path/URI of a trained CSC; None: ground-truth-label fallback
     ring_length_m: float = RING_LENGTH_M
-    warmup_steps: int = RING_WARMUP_STEPS
-    horizon_steps: int = RING_HORIZON_STEPS
+    warmup_steps: int | None = None  # None: the env's (ring 2500, bottleneck 100)
+    horizon_steps: int | None = None  # None: the env's (ring 4500, bottleneck 1300)
+    inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H
     checkpoint_every: int = 10
     lr: float = PPO_HYPERPARAMETERS["lr"]
     entropy_coeff: tuple[float, float] = (ENTROPY_START, ENTROPY_END)  # linear over the budget
@@ -92,9 +113,17 @@ class TrainSpec:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"policy: unknown learned controller {self.controller!r} "
                              f"(choose from {', '.join(CONTROLLERS)})")
-        if self.env not in ENVS:
-            raise ValueError(f"env: {self.controller} trains on {', '.join(ENVS)} here, got {self.env!r} "
-                             f"(the bottleneck comes with issue 8)")
+        allowed = CONTROLLER_ENVS.get(self.controller, ENVS)
+        if self.env not in allowed:
+            raise ValueError(f"env: {self.controller} trains on {', '.join(allowed)}, got {self.env!r}")
+        warmup, horizon = EPISODE_DEFAULTS[self.env]
+        for name, default in (("warmup_steps", warmup), ("horizon_steps", horizon),
+                              ("train_batch_size", BATCH_DEFAULT[self.env])):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, default)
+        q = self.inflow_veh_per_h
+        if isinstance(q, bool) or not isinstance(q, (int, float)) or not (q > 0) or not math.isfinite(q):
+            raise ValueError(f"inflow_veh_per_h: must be a positive number, got {q!r}")
         p = self.penetration
         if isinstance(p, bool) or not isinstance(p, (int, float)) or not (0 < p < 1) or not math.isfinite(p):
             raise ValueError(f"penetration: must be in (0, 1), got {p!r}")
@@ -121,7 +150,15 @@ class TrainSpec:
     def role(self) -> str:
         if self.controller == "rl_local":
             return "local"
+        if self.controller == "rl_global":
+            return "global"
+        if self.env == "bottleneck":
+            return "dispersed"
         return "leader" if self.n_rv == 1 else "follower"
+
+    @property
+    def multi_agent(self) -> bool:
+        return self.role in MULTI_AGENT_ROLES
 
     @property
     def n_rv(self) -> int:
@@ -156,11 +193,15 @@ class TrainSpec:
     def env_config(self, leader_policy_dir: str | None = None, csc_path: str | None = None) -> dict:
         """The env's keyword arguments; ``csc_path`` is a local copy of ``csc`` (an MLflow URI
         cannot be resolved inside the sub-env processes)."""
-        cfg = {"kind": ENV_KIND[self.role], "ring_length_m": float(self.ring_length_m),
-               "warmup_steps": self.warmup_steps, "horizon_steps": self.horizon_steps}
-        if self.role in ("leader", "follower"):
+        cfg = {"kind": ENV_KIND[self.role], "warmup_steps": self.warmup_steps, "horizon_steps": self.horizon_steps}
+        if self.env == "ring":
+            cfg["ring_length_m"] = float(self.ring_length_m)
+        else:
+            cfg["inflow_veh_per_h"] = float(self.inflow_veh_per_h)
+            cfg["penetration"] = float(self.penetration)
+        if self.role in ("leader", "follower", "dispersed"):
             cfg["csc"] = csc_path or self.csc
-        if self.role == "leader":
+        if self.role in ("leader", "dispersed"):
             cfg["reward"] = REWARD_OF[self.controller]
         if self.role == "follower":
             if leader_policy_dir is None:
@@ -168,6 +209,11 @@ class TrainSpec:
             cfg["leader_policy_dir"] = str(leader_policy_dir)
             cfg["penetration"] = float(self.penetration)
         return cfg
+
+
+def _to_module(module_id: str, agent_id, episode=None, **kwargs) -> str:
+    """Policy mapping: every agent of a multi-agent env shares the one trained module."""
+    return module_id
 
 
 def model_config(role: str) -> dict:
@@ -192,7 +238,7 @@ def ppo_config(spec: TrainSpec, leader_policy_dir: str | None = None, csc_path: 
 
     register_rllib_env()
     role = spec.role
-    multi = role == "follower"
+    multi = spec.multi_agent
     total = spec.iterations * spec.train_batch_size
     cfg = (
         PPOConfig()
@@ -223,10 +269,16 @@ def ppo_config(spec: TrainSpec, leader_policy_dir: str | None = None, csc_path: 
         from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 
         module_id = MODULE_ID[role]
-        cfg = cfg.multi_agent(policies={module_id}, policy_mapping_fn=lambda agent_id, episode, **kw: "follower",
+        spaces = {}
+        if role == "dispersed":  # agents come and go: RLlib cannot read the spaces off possible_agents
+            from endurl.envs.bottleneck_agents import BottleneckRVEnv
+
+            spaces = {"observation_space": BottleneckRVEnv.shared_observation_space(),
+                      "action_space": BottleneckRVEnv.shared_action_space()}
+        cfg = cfg.multi_agent(policies={module_id}, policy_mapping_fn=partial(_to_module, module_id),
                               policies_to_train=[module_id])
         cfg = cfg.rl_module(rl_module_spec=MultiRLModuleSpec(
-            rl_module_specs={module_id: RLModuleSpec(model_config=model_config(role))}))
+            rl_module_specs={module_id: RLModuleSpec(model_config=model_config(role), **spaces)}))
     else:
         cfg = cfg.rl_module(model_config=model_config(role))
     return cfg

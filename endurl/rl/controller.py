@@ -8,13 +8,19 @@
   their own observation, which is how dispersed RVs (the bottleneck, issue 8) will run.
 - ``rl_local`` (RL+L): every RV acts with the one-RV policy on its local observation (SPEC §3;
   the paper's RL+L spreads RVs evenly, here they sit where the scenario puts them).
+- ``endurl_*`` in the bottleneck: every (dispersed) RV acts with the shared bottleneck policy on
+  its own 9-number observation, the CSC with the bottleneck's thresholds.
+- ``rl_global`` (RL+G, bottleneck): one policy sees the road by cells and changes each controlled
+  cell's desired speed every step; the RVs there drive the IDM at that speed
+  (:class:`endurl.envs.bottleneck.DesiredSpeedCells`).
 
 The ``policy`` option names the trained policy: a policy directory (``policy.json`` inside,
 :mod:`endurl.rl.policy`), a sweep trial directory holding one (``<trial>/policy``), an MLflow
 run id of a training run (its ``policy`` artifacts, from ``tracking_uri`` or MLflow's default),
 or ``train:<controller>`` — the policies the sweep's ``train`` stage produced, looked up among
 the trial directories in ``trials_dir``: the 5 % leader and, for platoons, the follower policy of
-the lowest penetration above 5 %. ``csc`` overrides the CSC the policy was trained with.
+the lowest penetration above 5 %; in the bottleneck the policy trained at the penetration nearest
+the evaluated one. ``csc`` overrides the CSC the policy was trained with.
 """
 from __future__ import annotations
 
@@ -23,12 +29,18 @@ from pathlib import Path
 
 import numpy as np
 
-from endurl.drivers.base import RVInputs
-from endurl.envs.observations import (follower_observations, leader_observations, make_stage_source,
-                                      platoon_order, rl_local_observations)
+from endurl.drivers.base import CONTROLLER_ENVS, RVInputs
+from endurl.envs.observations import (
+    follower_observations,
+    leader_observations,
+    make_stage_source,
+    platoon_order,
+    rl_local_observations,
+)
 from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
 
-LEARNED = ("endurl_safety", "endurl_efficiency", "rl_local")
+LEARNED = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
+BOTTLENECK_ROLES = ("dispersed", "global")
 OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri")
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
 
@@ -41,9 +53,14 @@ def _policy_dir(path: Path) -> Path | None:
     return None
 
 
-def _from_trials(controller: str, env_name: str, trials_dir: Path) -> dict[str, Path]:
+def _from_trials(controller: str, env_name: str, trials_dir: Path, penetration: float | None = None) -> dict[str, Path]:
     """The policies of the sweep's train trials ``train-<env>-<controller>-p<pct>-<hash>``."""
     import json
+
+    def rank(role: str, p: float) -> float:  # lower is preferred
+        if role in BOTTLENECK_ROLES and penetration is not None:
+            return abs(p - penetration) + 1e-9 * p
+        return p
 
     found: dict[str, tuple[float, Path]] = {}
     for d in sorted(Path(trials_dir).glob(f"train-{env_name}-{controller}-p*")):
@@ -53,12 +70,14 @@ def _from_trials(controller: str, env_name: str, trials_dir: Path) -> dict[str, 
             continue
         meta = json.loads((pdir / POLICY_FILE).read_text())
         role, p = meta["role"], float(meta["penetration"])
-        if role not in found or p < found[role][0] or (p == found[role][0] and d.stat().st_mtime > found[role][1].stat().st_mtime):
-            found[role] = (p, pdir)
+        r = rank(role, p)
+        if role not in found or r < found[role][0] or (r == found[role][0] and d.stat().st_mtime > found[role][1].stat().st_mtime):
+            found[role] = (r, pdir)
     return {role: path for role, (_, path) in found.items()}
 
 
-def resolve_policies(controller: str, env_name: str, policy, trials_dir=None, tracking_uri=None) -> dict[str, Path]:
+def resolve_policies(controller: str, env_name: str, policy, trials_dir=None, tracking_uri=None,
+                     penetration: float | None = None) -> dict[str, Path]:
     """``{"leader"|"follower"|"local": policy directory}`` for ``policy`` (see the module doc)."""
     if policy is None or (isinstance(policy, str) and not policy.strip()):
         raise ValueError(f"policy: controller {controller!r} needs a trained policy (a policy directory, an MLflow "
@@ -70,7 +89,7 @@ def resolve_policies(controller: str, env_name: str, policy, trials_dir=None, tr
             raise ValueError(f"policy: {text!r} names another controller than {controller!r}")
         if trials_dir is None:
             raise ValueError(f"trials_dir: {text!r} is resolved among a sweep's trial directories; give trials_dir")
-        out = _from_trials(controller, env_name, Path(trials_dir))
+        out = _from_trials(controller, env_name, Path(trials_dir), penetration)
         if not out:
             raise ValueError(f"policy: no finished train trial of {controller} on the {env_name} in {trials_dir}")
         return out
@@ -104,12 +123,14 @@ class LearnedRVController:
         self.policy_dirs = dict(policies)
         loaded = {role: load_policy(path) for role, path in policies.items()}
         self.local: LoadedPolicy | None = loaded.get("local")
-        self.leader: LoadedPolicy | None = loaded.get("leader")
+        # the ring's 5 % leader, or the bottleneck's shared policy of the dispersed RVs
+        self.leader: LoadedPolicy | None = loaded.get("leader") or loaded.get("dispersed")
         self.follower: LoadedPolicy | None = loaded.get("follower")
         if name == "rl_local" and self.local is None:
             raise ValueError("policy: rl_local needs its one-RV (local) policy")
         if name != "rl_local" and self.leader is None:
-            raise ValueError(f"policy: {name} needs the 5 % leader policy (none among {sorted(policies)})")
+            raise ValueError(f"policy: {name} needs the 5 % leader (ring) or the dispersed-RV (bottleneck) policy "
+                             f"(none among {sorted(policies)})")
         if csc is None and self.leader is not None:  # the CSC the policy was trained with
             meta = self.leader.info.meta
             csc = self.leader.info.path / meta["csc_file"] if meta.get("csc_file") else meta.get("csc")
@@ -146,14 +167,56 @@ class LearnedRVController:
         return out
 
 
+class GlobalSpeedController:
+    """RL+G at run time (SPEC §3): the global policy's desired-speed changes per cell, applied
+    each step; RVs in controlled cells drive the IDM at their cell's desired speed."""
+
+    name = "rl_global"
+
+    def __init__(self, policy_dir: Path, network) -> None:
+        from endurl.envs.bottleneck import DesiredSpeedCells
+
+        self.policy_dirs = {"global": policy_dir}
+        self.policy = load_policy(policy_dir)
+        self.cells = DesiredSpeedCells(network)
+        if self.policy.obs_size != self.cells.obs_size:
+            raise ValueError(f"policy: {policy_dir} observes {self.policy.obs_size} numbers, the bottleneck's cells "
+                             f"{self.cells.obs_size}")
+        self.csc_source = None
+        self.reset()
+
+    def reset(self) -> None:
+        self.cells.reset()
+        self._seen: set[str] = set()
+
+    def accelerations(self, rv: RVInputs) -> np.ndarray:
+        state = rv.state
+        if state is None:
+            raise RuntimeError("rl_global: needs the full step state (RVInputs.state), e.g. from Scenario.rv_inputs()")
+        ids = set(state.ids)
+        if self._seen:  # vehicles only leave at the end of the road (no teleports)
+            self.cells.record_outflow(len(self._seen - ids))
+        self._seen = ids
+        lo, hi = self.cells.ACTION_LOW, self.cells.ACTION_HIGH
+        mean = self.policy.normalized_actions(self.cells.observe(state)[None, :])[0]
+        self.cells.apply(lo + (np.clip(mean, -1.0, 1.0) + 1.0) * 0.5 * (hi - lo))  # RLlib's unsquash
+        idx = np.fromiter((state.index[v] for v in rv.ids), np.int64, rv.n)
+        return self.cells.rv_accelerations(state, idx)
+
+
 def make_learned_controller(name: str, env_name: str, network, **options) -> LearnedRVController:
     """Registry factory of the learned controllers (``endurl.experiments.controllers``)."""
     unknown = [k for k in options if k not in OPTIONS]
     if unknown:
         raise ValueError(f"{unknown[0]}: unknown option for controller {name!r} (choose from {', '.join(OPTIONS)})")
-    if env_name != "ring":
-        raise ValueError(f"env: {name} is trained for the ring here (the bottleneck comes with issue 8)")
+    allowed = CONTROLLER_ENVS.get(name, ("ring", "bottleneck"))
+    if env_name not in allowed:
+        raise ValueError(f"env: {name} runs in the {' / '.join(allowed)} only (SPEC §3), got {env_name!r}")
     policies = resolve_policies(name, env_name, options.get("policy"), options.get("trials_dir"),
-                                options.get("tracking_uri"))
+                                options.get("tracking_uri"), getattr(network, "penetration", None))
+    if name == "rl_global":
+        if "global" not in policies:
+            raise ValueError(f"policy: rl_global needs its global policy (got {sorted(policies)})")
+        return GlobalSpeedController(policies["global"], network)
     return LearnedRVController(name, policies, getattr(network, "length_m", None), csc=options.get("csc"),
                                env_name=env_name)

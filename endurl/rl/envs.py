@@ -6,7 +6,7 @@ is registered with RLlib's ``gym_env_vectorize_mode="vector_entry_point"``: when
 ``num_envs`` sub-envs it gets a gymnasium ``AsyncVectorEnv`` (a process per sub-env) whose
 sub-envs each hold one simulation;
 the env runner batches the policy over them (one forward pass per step for all sub-envs).
-The multi-agent platoon env is built directly (RLlib's multi-agent runner does not vectorise).
+The multi-agent envs (ring platoon, bottleneck RVs) are built directly (RLlib's multi-agent runner does not vectorise).
 
 Sub-env processes are forked (``ENDURL_SUBENV_CONTEXT`` may say ``spawn``): ``spawn``
 re-imports the caller's ``__main__``, which breaks scripts without an ``if __name__ ==
@@ -24,7 +24,8 @@ from functools import partial
 
 import gymnasium as gym
 
-ENV_KINDS = ("ring_leader", "ring_local", "ring_platoon")
+ENV_KINDS = ("ring_leader", "ring_local", "ring_platoon", "bottleneck_rv", "bottleneck_global")
+MULTI_AGENT_KINDS = ("ring_platoon", "bottleneck_rv")  # built directly: RLlib does not vectorise them
 RLLIB_ENV_NAME = "endurl"  # tune registry name; the kind is in env_config
 
 
@@ -47,6 +48,14 @@ def make_single_env(kind: str, kwargs: dict):
         if leader_dir is None:
             raise ValueError("leader_policy_dir: the platoon env needs the leader policy trained at 5 %")
         return RingPlatoonEnv(leader_policy=load_policy(leader_dir), **kwargs)
+    if kind == "bottleneck_rv":
+        from endurl.envs.bottleneck_agents import BottleneckRVEnv
+
+        return BottleneckRVEnv(**kwargs)
+    if kind == "bottleneck_global":
+        from endurl.envs.bottleneck import BottleneckGlobalEnv
+
+        return BottleneckGlobalEnv(**kwargs)
     raise ValueError(f"kind: unknown env kind {kind!r} (choose from {', '.join(ENV_KINDS)})")
 
 
@@ -57,8 +66,8 @@ def make_rllib_env(config):
     num_envs = cfg.pop("num_envs", None)
     if num_envs is None:
         return make_single_env(kind, cfg)
-    if kind == "ring_platoon":
-        raise ValueError("num_envs_per_env_runner: the multi-agent platoon env is not vectorised (use 1)")
+    if kind in MULTI_AGENT_KINDS:
+        raise ValueError(f"num_envs_per_env_runner: the multi-agent {kind} env is not vectorised (use 1)")
     if kind not in ENV_KINDS:
         raise ValueError(f"kind: unknown env kind {kind!r} (choose from {', '.join(ENV_KINDS)})")
     return gym.vector.AsyncVectorEnv([partial(make_single_env, kind, cfg) for _ in range(int(num_envs))],

@@ -36,12 +36,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from endurl.rl.config import (HIDDEN, LEADER_PENETRATION, MODULE_ID, OBS_SIZE, PPO_HYPERPARAMETERS, REWARD_OF,
-                              TrainSpec)
+from endurl.rl.config import HIDDEN, LEADER_PENETRATION, MODULE_ID, OBS_SIZE, PPO_HYPERPARAMETERS, REWARD_OF, TrainSpec
 from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
 
 SPEC_OPTIONS = ("num_envs_per_env_runner", "train_batch_size", "minibatch_size", "csc", "ring_length_m",
-                "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff")
+                "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff", "inflow_veh_per_h")
 STATE_FILE = "train_state.json"
 PROGRESS_FILE = "progress.csv"
 CURVE_FILE = "training_curve.png"
