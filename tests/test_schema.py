@@ -208,3 +208,26 @@ def test_launcher_rejects_bad_sweeps_fast_with_one_line(tmp_path, edit, field):
     assert len(lines) == 1 and field in lines[0], r.stderr
     assert wall < 5.0
     assert not (tmp_path / "results").exists()
+
+
+def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_grids():
+    """SPEC §7 / issue 8: CSC collection + evaluation + stabilisation (+ PPO training episodes, each a
+    full SUMO run, counted once per distinct policy) ≥ 1500."""
+    from endurl.experiments.sweep import simulation_runs
+
+    paper = load_sweep(ROOT / "tune_configs" / "paper.yaml")
+    runs = simulation_runs(build_plan(paper, check_available=False))
+    assert runs["csc_collection"] == 8 * 3 + 4 * 4 and runs["evaluation"] == 320
+    assert runs["stabilisation_min"] == 30 and runs["stabilisation_max"] == 5 * 13 * 5 + 5  # IDM runs once
+    # ring: 2 leaders + 2 followers + RL+L at 9000/4500; bottleneck: 2 kinds × 4 rates + 4 RL+G at 2600/1300
+    assert runs["training_episodes"] == 5 * 1000 * 2 + 12 * 1000 * 2
+    total = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_min"] + runs["training_episodes"]
+    assert total >= 1500 and not runs["training_time_bounded"]
+
+    small = load_sweep(ROOT / "tune_configs" / "paper-small.yaml")
+    plans = {sp.name: sp for sp in build_plan(small, check_available=False)}
+    grid = lambda sp: {(t.params["env"], t.params["controller"], t.params["penetration"]) for t in sp.trials}  # noqa: E731
+    assert grid(plans["evaluate"]) == grid({sp.name: sp for sp in build_plan(paper, check_available=False)}["evaluate"])
+    assert {t.params["seed"] for t in plans["evaluate"].trials} == {0, 1}
+    train = plans["train"].trials
+    assert [t.params["penetration"] for t in train] == sorted(t.params["penetration"] for t in train)  # leaders first

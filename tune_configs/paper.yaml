@@ -17,8 +17,9 @@ stages:
   train:
     policies: [endurl_safety, endurl_efficiency, rl_local, rl_global]
     envs: [ring, bottleneck]
-    penetrations: [0.05, 0.2, 0.4, 0.6]
-    iterations: 1000
+    penetrations: [0.05, 0.2]             # ring: 5 % leaders; one follower policy (20 %) drives 20/40/60 % platoons
+    bottleneck_penetrations: [0.05, 0.2, 0.4, 0.6]   # a dispersed-RV policy and RL+G per rate
+    iterations: 1000                      # ring 9 M, bottleneck 2.6 M env steps per policy (SPEC §5: 8-12 M)
     num_env_runners: 4
   evaluate:
     envs:

@@ -237,6 +237,9 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                         "seed": str(cfg.seed)}
                 readable = f"train-{env}-{policy}-{penetration_code(p)}"
                 trials.append(Trial("train", "train", "train_policy", trial_key(readable, params), params, tags))
+    # lowest penetrations first: a follower trial waits for its 5 % leader, so leaders train first
+    # and the waiting never holds a slot while the leader itself is still queued
+    trials.sort(key=lambda t: t.params["penetration"])
     return [Phase("train", "train", trials, self_tracked=True)]  # train_policy_trial logs its own run
 
 

@@ -82,6 +82,51 @@ def _breakdown(trials: list[Trial]) -> list[str]:
     return lines
 
 
+def simulation_runs(plan: list[StagePlan]) -> dict[str, int]:
+    """SUMO runs the plan makes, by kind (the paper's "1500+ simulation runs", SPEC §7):
+    one per CSC collection and evaluation trial; per stabilisation trial up to one per RV count
+    searched (one for IDM); per trained policy up to ``iterations × batch / horizon`` PPO training
+    episodes (each a full SUMO run; fewer when a time budget stops the training), counted once
+    per distinct policy (RL+L at any rate is the one-RV policy)."""
+    out = {"csc_collection": 0, "evaluation": 0, "stabilisation_min": 0, "stabilisation_max": 0,
+           "training_episodes": 0, "training_time_bounded": 0}
+    policies: dict[str, int] = {}
+    for sp in plan:
+        if sp.status in ("absent", "disabled") or sp.name == "report":
+            continue
+        for ph in sp.phases:
+            for t in ph.trials:
+                p = t.params
+                if sp.name == "csc" and ph.name == "collect":
+                    out["csc_collection"] += 1
+                elif sp.name == "evaluate":
+                    out["evaluation"] += 1
+                elif sp.name == "stability":
+                    out["stabilisation_min"] += 1
+                    out["stabilisation_max"] += 1 if p["controller"] == "idm" else p["rvs_to"] - p["rvs_from"] + 1
+                elif sp.name == "train":
+                    from endurl.rl.config import TrainSpec
+
+                    spec = TrainSpec(controller=p["policy"], env=p["env"], penetration=p["penetration"],
+                                     iterations=p["iterations"], seed=p["seed"],
+                                     **{k: p[k] for k in ("train_batch_size",) if k in p})
+                    policies[spec.key()] = spec.iterations * spec.train_batch_size // spec.horizon_steps
+                    out["training_time_bounded"] |= int("time_budget_s" in p)
+    out["training_episodes"] = sum(policies.values())
+    return out
+
+
+def _runs_line(runs: dict[str, int]) -> str:
+    lo = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_min"]
+    hi = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_max"]
+    bound = "≤ " if runs["training_time_bounded"] else ""
+    ep = runs["training_episodes"]
+    span = lambda a, b: f"{a:,}" if a == b else f"{a:,}–{b:,}"  # noqa: E731
+    return (f"  simulation runs: CSC collection {runs['csc_collection']} + evaluation {runs['evaluation']} + "
+            f"stabilisation {span(runs['stabilisation_min'], runs['stabilisation_max'])} (RV counts searched) = "
+            f"{span(lo, hi)}; PPO training episodes {bound}{ep:,} → {bound}{span(lo + ep, hi + ep)} in all")
+
+
 def describe_plan(sweep: Sweep, plan: list[StagePlan], done: set[str], cpus: float | None,
                   address: str | None) -> str:
     """Stages, trial counts (and how many an earlier run already finished) and resources."""
@@ -111,6 +156,9 @@ def describe_plan(sweep: Sweep, plan: list[StagePlan], done: set[str], cpus: flo
     lines.append(f"  {total} trials to run on {where}, {per:g} CPU each, "
                  f"{conc if conc else 'as many as the cluster has CPUs'} at a time"
                  + (f" ({cpus:g} CPUs)" if cpus and not address else ""))
+    runs = simulation_runs(plan)
+    if any(runs.values()):
+        lines.append(_runs_line(runs))
     blocked = [sp for sp in plan if sp.status == "unavailable"]
     if blocked:
         lines.append("  this sweep cannot start yet: " + "; ".join(f"stages.{sp.name}: {sp.note}" for sp in blocked))
