@@ -73,3 +73,27 @@ def test_train_policy_validates_before_training(tmp_path):
         train_policy("endurl_safety", out_dir=tmp_path, time_budget_s=-1)
     with pytest.raises(ValueError, match="penetration"):
         train_policy("endurl_safety", penetration=1.5, out_dir=tmp_path)
+
+
+def test_train_stage_finds_the_csc_its_sweep_trained_or_reused(tmp_path):
+    """A sweep whose csc stage reused another sweep's CSC records only its configuration key; the
+    train stage must follow it to the run that holds the classifier."""
+    from mlflow import MlflowClient
+
+    from endurl.rl.train import find_csc
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    c = MlflowClient(uri)
+    first = c.create_run(c.create_experiment("first"), tags={"stage": "csc", "env": "ring", "phase": "train",
+                                                              "config_key": "abc123"})
+    c.log_metric(first.info.run_id, "test_accuracy", 0.96)
+    c.set_terminated(first.info.run_id)
+    second_exp = c.create_experiment("second")
+    reuse = c.create_run(second_exp, tags={"stage": "csc", "env": "ring", "phase": "train", "csc_config_key": "abc123"})
+    c.log_metric(reuse.info.run_id, "reused", 1.0)
+    c.set_terminated(reuse.info.run_id)
+    collect = c.create_run(second_exp, tags={"stage": "csc", "env": "ring", "phase": "collect"})  # newest, no model
+    c.set_terminated(collect.info.run_id)
+    assert find_csc(uri, "first", "ring") == f"runs:/{first.info.run_id}/csc/csc_state.pt"
+    assert find_csc(uri, "second", "ring") == f"runs:/{first.info.run_id}/csc/csc_state.pt"
+    assert find_csc(uri, "second", "bottleneck") is None

@@ -90,19 +90,30 @@ def _is_policy(path: Path) -> bool:
 
 
 def find_csc(tracking_uri: str | None, experiment: str | None, env: str = "ring") -> str | None:
-    """``runs:/<id>/csc/csc_state.pt`` of the newest finished CSC run for ``env`` in ``experiment``
-    (the sweep's own ``csc`` stage), or None."""
+    """``runs:/<id>/csc/csc_state.pt`` of the newest CSC of ``env`` that the sweep's own ``csc``
+    stage trained or reused (a reused CSC's record in ``experiment`` names it by configuration
+    key; the trained run may live in another sweep's experiment), or None."""
     if not tracking_uri or not experiment:
         return None
     from mlflow import MlflowClient
+
+    from endurl.csc.tracking import find_existing_csc
 
     client = MlflowClient(tracking_uri=tracking_uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         return None
     runs = client.search_runs([exp.experiment_id], filter_string=f"tags.stage = 'csc' AND tags.env = '{env}' AND "
-                              "attributes.status = 'FINISHED'", order_by=["attributes.start_time DESC"], max_results=1)
-    return f"runs:/{runs[0].info.run_id}/csc/csc_state.pt" if runs else None
+                              "attributes.status = 'FINISHED'", order_by=["attributes.start_time DESC"], max_results=200)
+    for run in runs:
+        if "test_accuracy" in run.data.metrics:  # trained here
+            return f"runs:/{run.info.run_id}/csc/csc_state.pt"
+        key = run.data.tags.get("csc_config_key")
+        if key and run.data.metrics.get("reused"):  # reused: the run that trained it, by configuration
+            uri = find_existing_csc(tracking_uri, env, key)
+            if uri is not None:
+                return f"runs:/{uri.split('/')[1]}/csc/csc_state.pt"
+    return None
 
 
 # -- training ------------------------------------------------------------------------------------
