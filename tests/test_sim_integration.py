@@ -101,3 +101,38 @@ def test_second_session_in_one_process_is_an_error():
     res = run_job("-c", code)
     assert res.returncode == 0, res.stderr
     assert "refused: a SUMO session is already open" in res.stdout and res.stdout.strip().endswith("ok")
+
+
+TRACI_SAME = r'''
+import json, sys
+import numpy as np
+from endurl.envs.scenario import Scenario
+from endurl.sim.networks import BottleneckNetwork, RingNetwork
+net = RingNetwork(length_m=260.0) if sys.argv[1] == "ring" else BottleneckNetwork(inflow_veh_per_h=3600.0)
+sc = Scenario(net, 0.0, seed=3, backend=sys.argv[2])
+sc.reset()
+for _ in range(150):
+    sc.step()
+s = sc.state
+print(json.dumps({"ids": s.ids, "speed": s.speed_mps.tolist(), "x": s.x_m.tolist(), "leader": s.leader.tolist(),
+                  "overrides": sc.overrides}))
+sc.close()
+'''
+
+
+@pytest.mark.parametrize("env", ["ring", "bottleneck"])
+def test_traci_baseline_reads_the_same_state_as_libsumo(env):
+    """jobs/bench.py's (c) runs the same control through TraCI with FLOW's subscriptions: it must
+    drive the very same simulation, or its timing compares different work."""
+    import subprocess
+    import sys
+
+    out = {}
+    for backend in ("libsumo", "traci"):
+        res = subprocess.run([sys.executable, "-c", TRACI_SAME, env, backend], capture_output=True, text=True,
+                             timeout=300)
+        assert res.returncode == 0, res.stderr[-3000:]
+        out[backend] = json.loads(res.stdout.strip().splitlines()[-1])
+    a, b = out["libsumo"], out["traci"]
+    assert a["ids"] == b["ids"] and a["leader"] == b["leader"] and a["overrides"] == b["overrides"]
+    assert np.allclose(a["speed"], b["speed"], atol=1e-9) and np.allclose(a["x"], b["x"], atol=1e-6)

@@ -64,14 +64,19 @@ class _Accessors:
 class _SubscribedAccessors(_Accessors):
     """FLOW-style reading over TraCI: every vehicle subscribed, one bulk fetch per step.
 
-    Used by ``jobs/bench.py`` to measure the stack the paper ran on with the same read code.
+    Used by ``jobs/bench.py`` to measure the stack the paper ran on with the same read code. The
+    variables are those FLOW's TraCI vehicle kernel subscribes for every vehicle (lane index, lane
+    position, road, speed, position, angle, speed without TraCI, fuel, distance; the leader within
+    2000 m), except its route edges: FLOW's ring reroutes a 4-edge route, ours repeats it
+    10,000 times, and fetching that every step would charge TraCI for a cost FLOW never had.
     """
 
     def __init__(self, sumo, backend: str) -> None:
         super().__init__(sumo, backend)
         c = sumo.constants
         self._sumo, self._vars = sumo, (c.VAR_SPEED, c.VAR_DISTANCE, c.VAR_LANE_INDEX,
-                                        c.VAR_FUELCONSUMPTION, c.VAR_ROAD_ID, c.VAR_LANEPOSITION)
+                                        c.VAR_FUELCONSUMPTION, c.VAR_ROAD_ID, c.VAR_LANEPOSITION,
+                                        c.VAR_POSITION, c.VAR_ANGLE, c.VAR_SPEED_WITHOUT_TRACI)
         self._res: dict = {}
         V = self._vars
         self.speed = lambda vid: self._res[vid][V[0]]
