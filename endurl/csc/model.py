@@ -2,7 +2,7 @@
 
 :class:`CSCNet` is the one definition, trained by :mod:`endurl.csc.train` and evaluated by
 :class:`CongestionStageClassifier` at run time for every RV every step (vectorised over RVs,
-torch with one intra-op thread). Output unit ``k`` is ``CongestionStage(k)``.
+a numpy forward pass over its weights). Output unit ``k`` is ``CongestionStage(k)``.
 
 A trained CSC is stored as ``csc_state.pt``: ``{"state_dict", "meta"}`` loaded with
 ``torch.load(weights_only=True)`` (no pickled code). MLflow runs carry it next to the logged
@@ -54,6 +54,7 @@ class CongestionStageClassifier:
             torch.set_num_threads(num_threads)
         self.net = net.eval()
         self.meta = dict(meta or {})
+        self._layers: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     # -- inference ---------------------------------------------------------------------------
     def logits(self, obs) -> np.ndarray:
@@ -64,12 +65,27 @@ class CongestionStageClassifier:
             return self.net(torch.from_numpy(np.ascontiguousarray(x))).numpy()
 
     def predict(self, obs) -> np.ndarray:
-        """Stage value (int64) of each observation: the stage expected 10 steps ahead."""
+        """Stage value (int64) of each observation: the stage expected 10 steps ahead.
+
+        A numpy forward pass over the network's weights (copied at the first call: the wrapper
+        holds a trained network): 4× faster than a torch call for the one to few RVs of a
+        step, which is how every env and controller runs it; tests check it equals
+        ``logits(obs).argmax(1)``.
+        """
         x = check_observations(obs)
         if len(x) == 0:
             return np.zeros(0, dtype=np.int64)
-        with torch.inference_mode():
-            return self.net(torch.from_numpy(np.ascontiguousarray(x))).argmax(dim=1).numpy()
+        if self._layers is None:
+            linear = [m for m in self.net.layers if isinstance(m, nn.Linear)]
+            self._layers = [(m.weight.detach().cpu().numpy().T.astype(np.float32).copy(),
+                             m.bias.detach().cpu().numpy().astype(np.float32).copy()) for m in linear]
+        last = len(self._layers) - 1
+        for i, (w, b) in enumerate(self._layers):
+            x = x @ w
+            x += b
+            if i < last:
+                np.maximum(x, 0.0, out=x)
+        return x.argmax(axis=1)
 
     def one_hot(self, obs) -> np.ndarray:
         """(n, 6) float32 one-hot of :meth:`predict`, the vector RL observations carry (SPEC §5)."""

@@ -50,33 +50,15 @@ class StageSource(Protocol):
 
 
 class ClassifierStages:
-    """The trained CSC, run on every RV every step.
-
-    Inference is a numpy forward pass over the classifier's own weights (4× faster than a
-    torch call for the one to few RVs of a step; tests check it equals
-    :meth:`CongestionStageClassifier.predict`).
-    """
+    """The trained CSC, run on every RV every step (:meth:`CongestionStageClassifier.predict`)."""
 
     name = "classifier"
 
     def __init__(self, classifier: CongestionStageClassifier) -> None:
         self.classifier = classifier
-        layers = [m for m in classifier.net.layers if hasattr(m, "weight")]
-        self._weights = [(m.weight.detach().cpu().numpy().T.astype(np.float32).copy(),
-                          m.bias.detach().cpu().numpy().astype(np.float32).copy()) for m in layers]
-
-    def predict(self, obs: np.ndarray) -> np.ndarray:
-        x = obs
-        last = len(self._weights) - 1
-        for i, (w, b) in enumerate(self._weights):
-            x = x @ w
-            x += b
-            if i < last:
-                np.maximum(x, 0.0, out=x)
-        return x.argmax(axis=1)
 
     def stages(self, state, rv_indices, ring_length_m):
-        return self.predict(zone_observations(state, rv_indices, ring_length_m))
+        return self.classifier.predict(zone_observations(state, rv_indices, ring_length_m))
 
 
 class LabelStages:
