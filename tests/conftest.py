@@ -19,3 +19,19 @@ def run_job(*args: str, timeout: float = 600):
 
     env = dict(os.environ)
     return subprocess.run([PYTHON, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def run_result_script(script: str, *args: str, file: Path | None = None, timeout: float = 900) -> dict:
+    """Run a Python script in its own process (Ray, sub-envs and SUMO live and die with it) and
+    return the JSON it printed on its ``RESULT…`` line; fail with the script's stderr otherwise.
+    ``file``: write the script there and run the file (scripts whose workers re-import it)."""
+    import json
+    import subprocess
+
+    if file is not None:
+        file.write_text(script)
+    cmd = [PYTHON, str(file)] if file is not None else [PYTHON, "-c", script]
+    res = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=timeout)
+    assert res.returncode == 0, res.stderr[-5000:]
+    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("RESULT"))
+    return json.loads(line[len("RESULT"):])

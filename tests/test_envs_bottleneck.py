@@ -1,12 +1,10 @@
 """The bottleneck envs of the learned RVs (SPEC §1.2, §3, §5): RL+G's cells on hand-made states
 (pure), and the multi-agent RV env and RL+G env on real SUMO against RLlib's and gymnasium's
 checkers (one subprocess: libsumo allows one simulation per process)."""
-import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from conftest import run_result_script
 
 from endurl.drivers.idm import IDMParams, idm_acceleration
 from endurl.envs.bottleneck import BottleneckGlobalEnv, BottleneckRun, DesiredSpeedCells
@@ -139,10 +137,7 @@ print("RESULT" + json.dumps(out, default=str))
 
 @pytest.fixture(scope="module")
 def checked():
-    res = subprocess.run([sys.executable, "-c", CHECKS], capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-4000:]
-    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("RESULT"))
-    return json.loads(line[len("RESULT"):])
+    return run_result_script(CHECKS, timeout=600)
 
 
 @pytest.mark.integration

@@ -1,11 +1,9 @@
 """The ring envs of the learned RVs against the gymnasium and RLlib API checkers, on real SUMO
 (short warm-up and horizon; one process for all SUMO work, libsumo allows one simulation per
 process and the envs run one after the other)."""
-import json
-import subprocess
-import sys
 
 import pytest
+from conftest import run_result_script
 
 from endurl.envs.ring import RingLeaderEnv, RingLocalEnv, RingRun
 
@@ -63,10 +61,7 @@ print("RESULT" + json.dumps(out))
 
 @pytest.fixture(scope="module")
 def checked():
-    res = subprocess.run([sys.executable, "-c", CHECKS], capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-4000:]
-    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("RESULT"))
-    return json.loads(line[len("RESULT"):])
+    return run_result_script(CHECKS, timeout=600)
 
 
 @pytest.mark.integration

@@ -1,11 +1,9 @@
 """A tiny end-to-end training in the bottleneck (SPEC §5, §3): the dispersed RVs' shared policy
 and RL+G for a few iterations on short episodes, checkpoint, reload without Ray and evaluation
 in the SPEC §7 protocol. One subprocess: Ray, the sub-env processes and SUMO live and die with it."""
-import json
-import subprocess
-import sys
 
 import pytest
+from conftest import run_result_script
 
 SCRIPT = r'''
 import json, sys
@@ -49,12 +47,7 @@ if __name__ == "__main__":
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("rlb")
-    script = tmp / "run.py"
-    script.write_text(SCRIPT)
-    res = subprocess.run([sys.executable, str(script), str(tmp)], capture_output=True, text=True, timeout=900)
-    assert res.returncode == 0, res.stderr[-5000:]
-    line = next(ln for ln in res.stdout.splitlines() if ln.startswith("RESULT"))
-    return json.loads(line[len("RESULT"):])
+    return run_result_script(SCRIPT, str(tmp), file=tmp / "run.py")
 
 
 @pytest.mark.integration
