@@ -1,6 +1,7 @@
-# The `make run` study: every stage of the paper's pipeline, small enough for a laptop
-# (about 10 minutes on 2 cores). Grids: 2 environments x 5 classic controllers x 2 penetration
-# rates x 2 seeds, full SPEC §7 budgets, and the stabilisation study of paper Table I.
+# The `make run` study: every stage of the paper's pipeline, small enough for a laptop (about
+# 4 minutes on 2 cores; 6 with the venv install of a fresh clone). Grids: 2 environments x 5
+# classic controllers x 2 penetration rates x 2 seeds, full SPEC §7 budgets, and the
+# stabilisation study of paper Table I.
 # Schema and every key: docs/sweeps.md.
 name: quick
 description: quick study - classic controllers on the ring and the bottleneck, stabilisation study
@@ -18,8 +19,8 @@ stages:
     preset: quick
     envs: [ring, bottleneck]
   train:
-    # PPO policies of the EnduRL RVs (SPEC §5). Skipped until endurl.rl provides train_policy
-    # (issues 7-8); then set enabled: true and add the learned controllers to evaluate.
+    # PPO policies of the EnduRL RVs (SPEC §5), off in the quick study (minutes per policy): set
+    # enabled: true and add the learned controllers to evaluate, or run paper-small.yaml.
     enabled: false
     policies: [endurl_safety, endurl_efficiency]
     envs: [ring]
