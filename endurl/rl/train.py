@@ -250,7 +250,8 @@ def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Pa
         "penetration": spec.trained_penetration, "reward": REWARD_OF.get(spec.controller, "rl_local"),
         "obs_size": OBS_SIZE[spec.role], "module_id": MODULE_ID[spec.role], "hidden": list(HIDDEN[spec.role]),
         "csc": spec.csc, "csc_file": CSC_FILE if spec.csc else None,
-        "csc_source": CSC_SOURCES[0] if spec.csc else CSC_SOURCES[1],
+        # RL+L and RL+G observe no congestion stage
+        "csc_source": None if spec.role in ("local", "global") else CSC_SOURCES[0] if spec.csc else CSC_SOURCES[1],
         "leader": "leader" if leader_dir is not None else None, "key": spec.key(),
         "spec": spec.fields(), "ppo": PPO_HYPERPARAMETERS, **summary,
     }
