@@ -23,6 +23,9 @@ results_dir: results
 ray:
   cpus_per_trial: 1
 stages:
+  csc:
+    preset: paper            # the paper CSC (reused when paper-csc.yaml / paper.yaml trained it)
+    envs: [ring]
   train:
     policies: [endurl_safety]
     envs: [ring]
