@@ -46,8 +46,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     address = args.address or os.environ.get("RAY_ADDRESS") or sweep.ray.address
-    from endurl.experiments.sweep import _sigterm_as_interrupt, describe_plan, results_dir, run_sweep
     from endurl.experiments.stages import build_plan
+    from endurl.experiments.sweep import _sigterm_as_interrupt, describe_plan, results_dir, run_sweep
     from endurl.experiments.tracking import ResultStore
 
     if args.dry_run:

@@ -28,10 +28,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from endurl.drivers.perturbation import PerturbationProfile, Perturber  # noqa: E402
 from endurl.envs.rollout import rollout  # noqa: E402
-from endurl.envs.scenario import Scenario, validate_penetration  # noqa: E402
+from endurl.envs.scenario import (BOTTLENECK_WARMUP_STEPS, RING_WARMUP_STEPS, Scenario,  # noqa: E402
+                                  validate_penetration)
 from endurl.experiments.controllers import check_controller, controller_names, make_controller  # noqa: E402
-from endurl.experiments.protocol import (BOTTLENECK_WARMUP_STEPS, PROTOCOLS, RING_WARMUP_STEPS,  # noqa: E402
-                                         check_inputs, evaluate, window_flags, window_metrics)
+from endurl.experiments.protocol import PROTOCOLS, check_inputs, evaluate, window_flags, window_metrics  # noqa: E402
 from endurl.metrics.traffic import window  # noqa: E402
 from endurl.sim.networks import BottleneckNetwork, RingNetwork  # noqa: E402
 

@@ -31,7 +31,7 @@ def run_result_script(script: str, *args: str, file: Path | None = None, timeout
     if file is not None:
         file.write_text(script)
     cmd = [PYTHON, str(file)] if file is not None else [PYTHON, "-c", script]
-    res = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=timeout)
+    res = subprocess.run([*cmd, *args], check=False, capture_output=True, text=True, timeout=timeout)
     assert res.returncode == 0, res.stderr[-5000:]
     line = next(ln for ln in res.stdout.splitlines() if ln.startswith("RESULT"))
     return json.loads(line[len("RESULT"):])

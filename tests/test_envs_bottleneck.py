@@ -72,7 +72,7 @@ def test_desired_speed_changes_are_bounded_and_drive_the_idm():
 
 def test_bottleneck_rv_rewards_use_the_rvs_own_speed():
     from endurl.csc.labels import CongestionStage as C
-    from endurl.envs.bottleneck_agents import bottleneck_rv_reward
+    from endurl.envs.rewards import bottleneck_rv_reward
 
     v, a = np.array([10.0, 10.0]), np.array([1.0, 1.0])
     stage = np.array([C.FREE_FLOW, C.CONGESTED])

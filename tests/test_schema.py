@@ -226,7 +226,9 @@ def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_gri
 
     small = load_sweep(ROOT / "tune_configs" / "paper-small.yaml")
     plans = {sp.name: sp for sp in build_plan(small, check_available=False)}
-    grid = lambda sp: {(t.params["env"], t.params["controller"], t.params["penetration"]) for t in sp.trials}  # noqa: E731
+    def grid(sp):
+        return {(t.params["env"], t.params["controller"], t.params["penetration"]) for t in sp.trials}
+
     assert grid(plans["evaluate"]) == grid({sp.name: sp for sp in build_plan(paper, check_available=False)}["evaluate"])
     assert {t.params["seed"] for t in plans["evaluate"].trials} == {0, 1}
     train = plans["train"].trials

@@ -129,8 +129,8 @@ def test_traci_baseline_reads_the_same_state_as_libsumo(env):
 
     out = {}
     for backend in ("libsumo", "traci"):
-        res = subprocess.run([sys.executable, "-c", TRACI_SAME, env, backend], capture_output=True, text=True,
-                             timeout=300)
+        res = subprocess.run([sys.executable, "-c", TRACI_SAME, env, backend], check=False, capture_output=True,
+                             text=True, timeout=300)
         assert res.returncode == 0, res.stderr[-3000:]
         out[backend] = json.loads(res.stdout.strip().splitlines()[-1])
     a, b = out["libsumo"], out["traci"]

@@ -15,18 +15,18 @@ starts at the first ``reset``.
 """
 from __future__ import annotations
 
+from typing import ClassVar
+
 import gymnasium as gym
 import numpy as np
 
 from endurl.drivers.idm import IDMParams, idm_acceleration
 from endurl.envs.ring import SEED_BOUND, _check_steps
-from endurl.envs.scenario import Scenario, validate_penetration
+from endurl.envs.scenario import BOTTLENECK_INFLOW_VEH_PER_H, BOTTLENECK_WARMUP_STEPS, Scenario, validate_penetration
 from endurl.sim.networks import BottleneckNetwork
 from endurl.sim.session import RV, VehicleState
 
-BOTTLENECK_WARMUP_STEPS = 100  # SPEC §1.2
 BOTTLENECK_HORIZON_STEPS = 1300  # SPEC §1.2: RL horizon
-BOTTLENECK_INFLOW_VEH_PER_H = 3600.0  # SPEC §1.2
 BOTTLENECK_TRAIN_PENETRATION = 0.05
 
 
@@ -121,7 +121,7 @@ class DesiredSpeedCells:
         self.controlled_cells = np.flatnonzero(cell_controlled)
         self.n_actions = len(self.controlled_cells)
         self.obs_size = 4 * self.n_cells + 1
-        self.outflow_steps = max(1, int(round(self.OUTFLOW_WINDOW_S / network.step_length_s)))
+        self.outflow_steps = max(1, round(self.OUTFLOW_WINDOW_S / network.step_length_s))
         self.reset()
 
     def reset(self) -> None:
@@ -165,8 +165,9 @@ class DesiredSpeedCells:
             raise ValueError(f"action: expected {self.n_actions} desired-speed changes, got shape {np.shape(action)}")
         self.desired = np.clip(self.desired + d, 0.0, self.speed_limit)
 
-    def rv_accelerations(self, state: VehicleState, rv_indices: np.ndarray, idm: IDMParams = IDMParams()) -> np.ndarray:
+    def rv_accelerations(self, state: VehicleState, rv_indices: np.ndarray, idm: IDMParams | None = None) -> np.ndarray:
         """IDM acceleration of each RV with its cell's desired speed as ``v0`` (speed limit outside)."""
+        idm = idm or IDMParams()
         v0 = np.full(self.n_cells, self.speed_limit)
         v0[self.controlled_cells] = self.desired
         cell = self.cells(state)[rv_indices]
@@ -180,7 +181,7 @@ class BottleneckGlobalEnv(gym.Env):
     """RL+G (SPEC §3): global cell observation → desired-speed changes; reward = vehicles that
     left the road in the step (the outflow)."""
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": []}
 
     def __init__(self, penetration: float = BOTTLENECK_TRAIN_PENETRATION,
                  inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H, warmup_steps: int = BOTTLENECK_WARMUP_STEPS,

@@ -8,6 +8,8 @@ with the CSC's bottleneck thresholds); rewards: efficiency or the bottleneck's s
 """
 from __future__ import annotations
 
+from typing import ClassVar
+
 import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
@@ -20,19 +22,11 @@ from endurl.envs.bottleneck import (
     BottleneckRun,
 )
 from endurl.envs.observations import leader_observation_space, leader_observations, make_stage_source
-from endurl.envs.rewards import check_reward_kind, efficiency_reward, safety_stability_bottleneck_reward
+from endurl.envs.rewards import bottleneck_rv_reward, check_reward_kind
 from endurl.envs.ring import SEED_BOUND, action_space
+from endurl.envs.scenario import BOTTLENECK_LEADER_LOOKAHEAD_M
+from endurl.sim.networks import RV_FLOW_ID, VEHICLE_LENGTH_M
 from endurl.sim.session import VehicleState
-
-LEADER_LOOKAHEAD_M = 200.0  # the session's getLeader distance in the bottleneck
-RV_FLOW_ID = "rv"  # endurl.sim.networks.BottleneckNetwork's RV flow
-
-
-def bottleneck_rv_reward(kind: str, speed, accel, stage):
-    """SPEC §5 in the bottleneck (``v* = v_n``): efficiency or safety+stability, per RV."""
-    if check_reward_kind(kind) == "safety":
-        return safety_stability_bottleneck_reward(speed, speed, accel, stage)
-    return efficiency_reward(speed, accel, stage)
 
 
 class BottleneckRVEnv(MultiAgentEnv):
@@ -44,7 +38,7 @@ class BottleneckRVEnv(MultiAgentEnv):
     label fallback, flagged in ``csc_source``).
     """
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": []}
 
     def __init__(self, reward: str = "efficiency", csc=None, penetration: float = BOTTLENECK_TRAIN_PENETRATION,
                  inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H, warmup_steps: int = BOTTLENECK_WARMUP_STEPS,
@@ -73,17 +67,11 @@ class BottleneckRVEnv(MultiAgentEnv):
     @staticmethod
     def shared_observation_space():
         """Every agent's space: the 9 numbers of the leader observation (leaders up to 200 m)."""
-        return leader_observation_space(LEADER_LOOKAHEAD_M + 5.0)
+        return leader_observation_space(BOTTLENECK_LEADER_LOOKAHEAD_M + VEHICLE_LENGTH_M)
 
     @staticmethod
     def shared_action_space():
         return action_space()
-
-    def get_observation_space(self, agent_id):
-        return self._obs_space
-
-    def get_action_space(self, agent_id):
-        return self._act_space
 
     def _observe(self, state: VehicleState) -> dict[str, np.ndarray]:
         rv = self.run.rv_indices()

@@ -91,6 +91,13 @@ def ring_leader_reward(kind: str, speeds_mps, accel, stage):
     return efficiency_reward(v_star, accel, stage)
 
 
+def bottleneck_rv_reward(kind: str, speed, accel, stage):
+    """SPEC §5 in the bottleneck (``v* = v_n``): efficiency or safety+stability, per RV."""
+    if check_reward_kind(kind) == "safety":
+        return safety_stability_bottleneck_reward(speed, speed, accel, stage)
+    return efficiency_reward(speed, accel, stage)
+
+
 def platoon_follower_reward(gap_m, speed_mismatch_mps, accel):
     """``λ6·r_p + λ7·r_v + λ8·|a| + λ9`` with ``r_p`` the gap (m) to the vehicle ahead in the
     platoon and ``r_v = −|Δv|`` (SPEC §5; signs: a tight, speed-matched platoon is best)."""

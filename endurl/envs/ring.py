@@ -31,11 +31,10 @@ from endurl.envs.observations import (
     rl_local_observations,
 )
 from endurl.envs.rewards import check_reward_kind, ring_leader_reward, rl_local_reward
-from endurl.envs.scenario import Scenario
+from endurl.envs.scenario import RING_WARMUP_STEPS, Scenario
 from endurl.sim.networks import RingNetwork
 from endurl.sim.session import RV
 
-RING_WARMUP_STEPS = 2500  # SPEC §1.1
 RING_HORIZON_STEPS = 4500  # SPEC §1.1: RL training horizon after the warm-up
 RING_LENGTH_M = 260.0  # SPEC §1.1: the main ring (85 veh/km)
 SEED_BOUND = 2**31 - 1

@@ -16,6 +16,12 @@ from endurl.sim.session import HV, RV, SumoSession, VehicleState
 
 Network = RingNetwork | BottleneckNetwork
 
+# the episode of each network, shared by the RL envs and the evaluation protocol
+RING_WARMUP_STEPS = 2500  # SPEC §1.1: all IDM before the RVs take over
+BOTTLENECK_WARMUP_STEPS = 100  # SPEC §1.2: RVs take over here
+BOTTLENECK_INFLOW_VEH_PER_H = 3600.0  # SPEC §1.2
+BOTTLENECK_LEADER_LOOKAHEAD_M = 200.0  # how far SUMO looks for each vehicle's leader
+
 
 def ring_rv_count(penetration: float, n_vehicles: int = 22) -> int:
     """RVs in the ring platoon: ``round(22·p)``, one at 5 % (SPEC §1.1); 0 for p = 0."""
@@ -52,7 +58,8 @@ class Scenario:
                                        backend=backend)
             self.speed_limit = network.speed_limit_mps
         else:
-            self.session = SumoSession(files, self.dt, seed, network.edge_offsets_m, leader_lookahead_m=200.0,
+            self.session = SumoSession(files, self.dt, seed, network.edge_offsets_m,
+                                       leader_lookahead_m=BOTTLENECK_LEADER_LOOKAHEAD_M,
                                        min_gap_m={HV: network.hv_min_gap_m, RV: network.rv_min_gap_m},
                                        backend=backend)
             self.speed_limit = network.speed_limit_mps

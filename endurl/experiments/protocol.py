@@ -46,7 +46,14 @@ import pandas as pd
 from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
 from endurl.drivers.perturbation import PerturbationProfile, Perturber, StepOverride
 from endurl.envs.rollout import rollout
-from endurl.envs.scenario import Scenario, ring_rv_count, validate_penetration
+from endurl.envs.scenario import BOTTLENECK_INFLOW_VEH_PER_H as BOTTLENECK_DEFAULT_INFLOW
+from endurl.envs.scenario import (
+    BOTTLENECK_WARMUP_STEPS,
+    RING_WARMUP_STEPS,
+    Scenario,
+    ring_rv_count,
+    validate_penetration,
+)
 from endurl.experiments.controllers import check_controller, make_controller
 from endurl.metrics.fuel import fuel_economy_mpg
 from endurl.metrics.safety import worst_drac, worst_ttc
@@ -69,8 +76,6 @@ from endurl.sim.session import HV, RV, VehicleState
 
 ENVS = ("ring", "bottleneck")
 PROTOCOLS = ("perturbed", "stability")
-RING_WARMUP_STEPS = 2500  # SPEC §1.1 / §7
-BOTTLENECK_WARMUP_STEPS = 100  # SPEC §1.2: RVs take over here
 BOTTLENECK_FILL_STEPS = 500  # SPEC §7: the measured window starts here
 WINDOW_S = 360.0  # SPEC §7: 6 minutes of perturbations
 STABILIZATION_HORIZON_S = 1200.0  # SPEC §6
@@ -80,7 +85,6 @@ RESPONSE_S = 30.0
 STABLE_HOLD_S = 10.0
 STABILITY_CHECK_EVERY_STEPS = 10
 RING_DEFAULT_LENGTH_M = 260.0  # SPEC §1.1: the main ring (85 veh/km)
-BOTTLENECK_DEFAULT_INFLOW = 3600.0
 # bottleneck WAR: an RV in the 8-lane section before the 8→4 merge at 550 m, behind an HV
 # faster than the forced 3 m/s (so the standard perturbation is a real drop)
 BOTTLENECK_WAR_SECTION_M = (50.0, 520.0)

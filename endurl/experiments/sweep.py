@@ -116,15 +116,18 @@ def simulation_runs(plan: list[StagePlan]) -> dict[str, int]:
     return out
 
 
+def _span(lo: int, hi: int) -> str:
+    return f"{lo:,}" if lo == hi else f"{lo:,}–{hi:,}"
+
+
 def _runs_line(runs: dict[str, int]) -> str:
     lo = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_min"]
     hi = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_max"]
     bound = "≤ " if runs["training_time_bounded"] else ""
     ep = runs["training_episodes"]
-    span = lambda a, b: f"{a:,}" if a == b else f"{a:,}–{b:,}"  # noqa: E731
     return (f"  simulation runs: CSC collection {runs['csc_collection']} + evaluation {runs['evaluation']} + "
-            f"stabilisation {span(runs['stabilisation_min'], runs['stabilisation_max'])} (RV counts searched) = "
-            f"{span(lo, hi)}; PPO training episodes {bound}{ep:,} → {bound}{span(lo + ep, hi + ep)} in all")
+            f"stabilisation {_span(runs['stabilisation_min'], runs['stabilisation_max'])} (RV counts searched) = "
+            f"{_span(lo, hi)}; PPO training episodes {bound}{ep:,} → {bound}{_span(lo + ep, hi + ep)} in all")
 
 
 def describe_plan(sweep: Sweep, plan: list[StagePlan], done: set[str], cpus: float | None,
@@ -486,7 +489,7 @@ class Driver:
             skip = [t for t in ph.trials if t.key in reused and t.key not in done]
             if skip:
                 self.echo(f"[{label}] {len(skip)} trial(s) not needed: reusing "
-                          f"{', '.join(sorted(set(reused[t.key] for t in skip)))}")
+                          f"{', '.join(sorted({reused[t.key] for t in skip}))}")
             done |= {t.key for t in skip}
             todo = [t for t in ph.trials if t.key not in done]
             if not ph.trials:

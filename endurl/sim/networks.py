@@ -169,6 +169,9 @@ class RingNetwork:
         return NetworkFiles(net, _cached_routes(key, routes))
 
 
+RV_FLOW_ID = "rv"  # the bottleneck's RV flow: SUMO names its vehicles rv.0, rv.1, …
+
+
 @dataclass(frozen=True)
 class BottleneckNetwork:
     """Straight 8→4→2-lane road of SPEC §1.2 with zipper merges at 550 m and 830 m.
@@ -246,7 +249,7 @@ class BottleneckNetwork:
         if q_hv > 0:
             routes += f'  <flow id="hv" type="hv" {common} vehsPerHour="{q_hv:.6f}"/>\n'
         if q_rv > 0:
-            routes += f'  <flow id="rv" type="rv" {common} vehsPerHour="{q_rv:.6f}"/>\n'
+            routes += f'  <flow id="{RV_FLOW_ID}" type="rv" {common} vehsPerHour="{q_rv:.6f}"/>\n'
         routes += "</routes>\n"
         net = _cached_net(key, write_inputs, ["--no-turnarounds", "true", "--junctions.limit-turn-speed", "-1"])
         return NetworkFiles(net, _cached_routes(key, routes))
