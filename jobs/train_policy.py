@@ -36,6 +36,10 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=None, help="PPO learning rate (default SPEC §5: 5e-5)")
     p.add_argument("--entropy-coeff", type=float, nargs=2, default=None, metavar=("START", "END"),
                    help="entropy coefficient annealed linearly over the budget (default SPEC §5: 0.1 0.01)")
+    p.add_argument("--initial-action-std", type=float, default=None, metavar="M_S2",
+                   help="the policy's action std before training, m/s² (default RLlib's: 3)")
+    p.add_argument("--perturb", action="store_true",
+                   help="train under SPEC §2.2 real-world perturbations of the HVs")
     p.add_argument("--csc", default=None, help="trained CSC (path or MLflow URI); default: ground-truth labels")
     p.add_argument("--warmup-steps", type=int, default=2500)
     p.add_argument("--horizon-steps", type=int, default=4500)
@@ -61,6 +65,10 @@ def main(argv=None) -> int:
         options["lr"] = args.lr
     if args.entropy_coeff is not None:
         options["entropy_coeff"] = tuple(args.entropy_coeff)
+    if args.initial_action_std is not None:
+        options["initial_action_std"] = args.initial_action_std
+    if args.perturb:
+        options["perturb"] = True
     try:
         spec = TrainSpec(args.policy, env=args.env, penetration=args.penetration, iterations=args.iterations,
                          seed=args.seed, num_env_runners=args.num_env_runners, **options)

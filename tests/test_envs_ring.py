@@ -55,7 +55,20 @@ while not done:
 out["platoon"] = {"agents": env.possible_agents, "obs_keys": sorted(obs), "steps": steps,
                   "leader_obs_shape": list(calls[-1]), "members": env.members.tolist(), "kinds": [int(env.run.state.kind[i]) for i in env.members]}
 env.close()
-print("RESULT" + json.dumps(out))
+from endurl.envs.ring import RingLeaderEnv
+def episode(perturb, seed):
+    env = RingLeaderEnv(warmup_steps=30, horizon_steps=1200, perturb=perturb)
+    env.reset(seed=seed)
+    speeds = [env.step(np.array([0.0], np.float32)) and env.run.state.speed_mps.copy() for _ in range(1200)]
+    applied = list(env.run.perturber.applied) if perturb else []
+    env.close()
+    return np.array(speeds), applied
+s1, a1 = episode(True, 5)
+s2, a2 = episode(True, 5)
+s0, _ = episode(False, 5)
+out["perturbed"] = {"applied": a1, "same": bool(np.array_equal(s1, s2)) and a1 == a2,
+                    "differs_from_unperturbed": not np.array_equal(s1, s0)}
+print("RESULT" + json.dumps(out, default=float))
 '''
 
 
@@ -91,6 +104,17 @@ def test_platoon_env_passes_rllib_multi_agent_checks(checked):
     assert p["kinds"] == [1, 1, 1, 1]  # the members are the RVs, leader first
 
 
+@pytest.mark.integration
+def test_training_episodes_can_be_perturbed_by_real_world_events(checked):
+    p = checked["perturbed"]
+    # 2 minutes: a third of 10-30 events per 6 minutes (SPEC §2.2), each on one HV of the ring
+    assert 3 <= len(p["applied"]) <= 10
+    assert all(e["vehicle_id"].startswith("hv_") and -3 <= e["accel"] <= 3 and e["steps"] >= 1 for e in p["applied"])
+    assert all(0 <= e["start_step"] < 1200 for e in p["applied"])
+    assert p["same"], "the same episode seed must give the same events and speeds"
+    assert p["differs_from_unperturbed"]
+
+
 def test_bad_configuration_is_a_clear_error_before_sumo_starts():
     with pytest.raises(ValueError, match="reward"):
         RingLeaderEnv(reward="speed")
@@ -100,6 +124,8 @@ def test_bad_configuration_is_a_clear_error_before_sumo_starts():
         RingLeaderEnv(horizon_steps=0)
     with pytest.raises(ValueError, match="n_rv"):
         RingRun(n_rv=22)
+    with pytest.raises(ValueError, match="perturb"):
+        RingRun(perturb="sometimes")
     with pytest.raises(ValueError, match="density"):
         RingLeaderEnv(ring_length_m=100.0)  # 220 veh/km: at or above the jam density
 

@@ -33,6 +33,21 @@ def test_key_changes_with_what_changes_the_policy_only():
     assert a.key().startswith("ring-endurl_safety-leader-p5-")
     # RL+L at any penetration is the one-RV policy
     assert TrainSpec("rl_local", penetration=0.2).key() == TrainSpec("rl_local", penetration=0.05).key()
+    # the initial action std and training under perturbations change the policy
+    assert a.key() != TrainSpec("endurl_safety", iterations=10, initial_action_std=0.3).key()
+    assert a.key() != TrainSpec("endurl_safety", iterations=10, perturb=True).key()
+
+
+def test_options_added_later_keep_the_keys_of_policies_trained_before():
+    # keys of the code before initial_action_std / perturb existed (cached policies stay valid)
+    assert TrainSpec("endurl_safety").key() == "ring-endurl_safety-leader-p5-64561a0158"
+    assert TrainSpec("endurl_safety", penetration=0.2, csc="x").key() == "ring-endurl_safety-follower-p20-0dbd472768"
+    assert TrainSpec("rl_global", env="bottleneck").key() == "bottleneck-rl_global-global-p5-f93d100e4c"
+
+
+def test_perturbed_training_reaches_the_env_config():
+    assert TrainSpec("endurl_safety", perturb=True).env_config()["perturb"] is True
+    assert "perturb" not in TrainSpec("endurl_safety").env_config()
 
 
 @pytest.mark.parametrize("kwargs, field", [
@@ -44,6 +59,11 @@ def test_key_changes_with_what_changes_the_policy_only():
     ({"controller": "endurl_safety", "iterations": 0}, "iterations"),
     ({"controller": "endurl_safety", "num_envs_per_env_runner": 0}, "num_envs_per_env_runner"),
     ({"controller": "endurl_safety", "train_batch_size": 100, "minibatch_size": 200}, "minibatch_size"),
+    ({"controller": "endurl_safety", "initial_action_std": 0}, "initial_action_std"),
+    ({"controller": "endurl_safety", "initial_action_std": 3.5}, "initial_action_std"),
+    ({"controller": "endurl_safety", "initial_action_std": True}, "initial_action_std"),
+    ({"controller": "endurl_safety", "perturb": "yes"}, "perturb"),
+    ({"controller": "endurl_safety", "env": "bottleneck", "perturb": True}, "perturb"),
 ])
 def test_bad_requests_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):

@@ -27,6 +27,9 @@ def main(tmp):
     out["follower"] = fol.metrics
     loc = train_policy("rl_local", iterations=1, out_dir=tmp / "local", **tiny)
     out["local"] = loc.metrics
+    calm = train_policy("endurl_safety", iterations=1, out_dir=tmp / "calm", initial_action_std=0.3, perturb=True,
+                        **tiny)
+    out["calm"] = calm.metrics
     ray.shutdown()
 
     from endurl.rl.policy import load_policy
@@ -35,6 +38,14 @@ def main(tmp):
     mean = p.normalized_actions(obs)[:, 0]
     out["rescale_ok"] = bool(np.allclose(p(obs), np.clip(3 * mean, -3, 3)))
     out["deterministic"] = bool(np.array_equal(p(obs), p(obs)))
+    import torch
+    stds = {}
+    for name in ("leader", "calm"):
+        m = load_policy(tmp / name / "policy").module
+        with torch.no_grad():
+            d = m.forward_inference({"obs": torch.from_numpy(obs)})["action_dist_inputs"].numpy()
+        stds[name] = (3 * np.exp(d[:, 1])).tolist()  # [mean, log_std] in RLlib's [-1, 1] actions
+    out["action_std"] = stds
 
     from endurl.experiments.protocol import evaluate
     budget = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
@@ -76,6 +87,16 @@ def test_tiny_training_checkpoints_and_logs_progress(trained):
     meta = json.loads((pdir / "policy.json").read_text())
     assert meta["obs_size"] == 9 and meta["hidden"] == [64, 32, 16] and meta["reward"] == "safety"
     assert (tmp / "leader" / "training_curve.png").stat().st_size > 0
+
+
+@pytest.mark.integration
+def test_initial_action_std_sets_the_exploration_noise_training_starts_from(trained):
+    _, out = trained
+    # RLlib's default head starts near std 3 m/s² (log-std ≈ 0 on [-1, 1]); one iteration at
+    # lr 5e-5 barely moves it, so the calm policy is still near the asked-for 0.3 m/s²
+    assert all(0.2 < s < 0.45 for s in out["action_std"]["calm"]), out["action_std"]["calm"]
+    assert all(s > 1.5 for s in out["action_std"]["leader"]), out["action_std"]["leader"]
+    assert out["calm"]["policy_key"] != out["leader"]["policy_key"]
 
 
 @pytest.mark.integration

@@ -12,6 +12,9 @@ noise; then ``horizon_steps`` = 4500 steps of 0.1 s under the policy, after whic
 truncated (never terminated: SUMO's safe-speed check prevents crashes; collisions and
 overrides are counted in ``info`` at the end). Each episode's SUMO/IDM seed is drawn from the
 env's seeded ``np_random``, so ``reset(seed=s)`` reproduces a whole sequence of episodes.
+``perturb=True`` trains under the SPEC §2.2 real-world perturbations the evaluation applies:
+the HVs get events drawn from the ring's default profile over the whole horizon (4500 steps:
+one 6-minute part and a 1.5-minute part, 10–30 events per 6 minutes), seeded by the episode.
 
 Actions are accelerations in m/s², ``Box(−3, 3)`` (SPEC §5); RLlib maps its normalised
 [−1, 1] outputs onto that box. SUMO starts at the first ``reset``, not in the constructor, so
@@ -23,6 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
+from endurl.drivers.perturbation import PerturbationProfile, Perturber
 from endurl.envs.observations import (
     leader_observation_space,
     leader_observations,
@@ -55,7 +59,8 @@ class RingRun:
     """One ring simulation with ``n_rv`` RVs: lazy start, warm-up, step counting (SPEC §1.1)."""
 
     def __init__(self, ring_length_m: float = RING_LENGTH_M, n_rv: int = 1,
-                 warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS) -> None:
+                 warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
+                 perturb: bool = False) -> None:
         if isinstance(ring_length_m, bool) or not isinstance(ring_length_m, (int, float)):
             raise ValueError(f"ring_length_m: must be a number, got {ring_length_m!r}")
         self.network = RingNetwork(length_m=float(ring_length_m))
@@ -65,6 +70,10 @@ class RingRun:
         self.warmup_steps = _check_steps("warmup_steps", warmup_steps, 0)
         self.horizon_steps = _check_steps("horizon_steps", horizon_steps, 1)
         self.ring_length_m = self.network.length_m
+        if not isinstance(perturb, bool):
+            raise ValueError(f"perturb: must be true or false, got {perturb!r}")
+        self.perturb = perturb
+        self.perturber: Perturber | None = None
         self.scenario: Scenario | None = None
         self.t = 0
         self.rv_indices = np.zeros(0, dtype=np.int64)
@@ -84,11 +93,15 @@ class RingRun:
             step()
         self.t = 0
         self.rv_indices = np.flatnonzero(self.scenario.state.kind == RV)
+        if self.perturb:  # events over the whole episode after the warm-up, seeded by the episode
+            self.perturber = Perturber(PerturbationProfile.for_network("ring"), 0, self.horizon_steps,
+                                       self.scenario.dt, seed)
         return self.scenario.state
 
     def step(self, rv_accel: np.ndarray):
         """One 0.1 s step with the RVs' accelerations (aligned with ``rv_indices``)."""
-        state = self.scenario.step(rv_accel)
+        override = self.perturber(self.t, self.scenario) if self.perturber is not None else None
+        state = self.scenario.step(rv_accel, override)
         self.t += 1
         return state
 
@@ -116,9 +129,10 @@ class RingLeaderEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, reward: str = "safety", csc=None, ring_length_m: float = RING_LENGTH_M,
-                 warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS) -> None:
+                 warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
+                 perturb: bool = False) -> None:
         self.reward_kind = check_reward_kind(reward)
-        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps)
+        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
         self.stage_source = make_stage_source(csc, "ring")
         self.csc_source = self.stage_source.name
         self.observation_space = leader_observation_space(self.run.ring_length_m)
@@ -157,8 +171,8 @@ class RingLocalEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
-                 horizon_steps: int = RING_HORIZON_STEPS) -> None:
-        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps)
+                 horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False) -> None:
+        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
         self.observation_space = rl_local_observation_space()
         self.action_space = action_space()
 

@@ -44,7 +44,7 @@ class RingPlatoonEnv(MultiAgentEnv):
 
     def __init__(self, leader_policy: LeaderPolicy | None = None, penetration: float = 0.2, csc=None,
                  ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
-                 horizon_steps: int = RING_HORIZON_STEPS) -> None:
+                 horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False) -> None:
         super().__init__()
         if leader_policy is None or not callable(leader_policy):
             raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
@@ -57,7 +57,7 @@ class RingPlatoonEnv(MultiAgentEnv):
                              f"at least 2 (p ≥ 0.07, e.g. 0.2)")
         self.leader_policy = leader_policy
         self.penetration = penetration
-        self.run = RingRun(ring_length_m, n_rv, warmup_steps, horizon_steps)
+        self.run = RingRun(ring_length_m, n_rv, warmup_steps, horizon_steps, perturb)
         self.stage_source = make_stage_source(csc, "ring")
         self.csc_source = self.stage_source.name
         self.possible_agents = follower_agent_ids(n_rv)

@@ -164,6 +164,8 @@ class PPOOptions(Strict):
     train_batch_size: Annotated[int, Field(ge=1)] | None = None
     minibatch_size: Annotated[int, Field(ge=1)] | None = None
     num_envs_per_env_runner: Annotated[int, Field(ge=1)] | None = None
+    # the Gaussian policy's action std (m/s²) at the start; absent: RLlib's (3 m/s² on ±3 m/s²)
+    initial_action_std: Annotated[float, Field(gt=0, le=3)] | None = None
 
 
 class TrainStage(Stage):
@@ -180,6 +182,7 @@ class TrainStage(Stage):
     reuse: bool = True  # reuse a policy trained earlier with the same configuration
     time_budget_s: Annotated[float, Field(gt=0)] | None = None  # stop a policy's training after this wall time
     ppo: PPOOptions | None = None
+    perturb: bool = False  # ring: train under SPEC §2.2's real-world perturbations of the HVs
 
 
 class EvaluateStage(Stage):

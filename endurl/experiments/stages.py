@@ -233,6 +233,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                     params["time_budget_s"] = cfg.time_budget_s
                 if cfg.ppo is not None:
                     params.update({k: v for k, v in cfg.ppo.model_dump().items() if v is not None})
+                if cfg.perturb and env == "ring":  # only when asked for: other sweeps keep their trial keys
+                    params["perturb"] = True
                 tags = {"stage": "train", "env": env, "controller": policy, "penetration": _num(p),
                         "seed": str(cfg.seed)}
                 readable = f"train-{env}-{policy}-{penetration_code(p)}"

@@ -32,7 +32,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from functools import partial
 
-from endurl.drivers.base import CONTROLLER_ENVS
+from endurl.drivers.base import CONTROLLER_ENVS, RV_ACCEL_BOUND_MPS2
 from endurl.envs.bottleneck import (
     BOTTLENECK_HORIZON_STEPS,
     BOTTLENECK_INFLOW_VEH_PER_H,
@@ -107,6 +107,10 @@ class TrainSpec:
     checkpoint_every: int = 10
     lr: float = PPO_HYPERPARAMETERS["lr"]
     entropy_coeff: tuple[float, float] = (ENTROPY_START, ENTROPY_END)  # linear over the budget
+    # the Gaussian policy's action std (m/s²) before training; None: RLlib's (1 in its normalised
+    # action space, i.e. 3 m/s²)
+    initial_action_std: float | None = None
+    perturb: bool = False  # ring: SPEC §2.2 real-world perturbations of the HVs in training episodes
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -142,6 +146,14 @@ class TrainSpec:
         if len(ent) != 2 or not all(isinstance(e, (int, float)) and not isinstance(e, bool) and e >= 0 for e in ent):
             raise ValueError(f"entropy_coeff: must be (start, end) with non-negative numbers, got {self.entropy_coeff!r}")
         object.__setattr__(self, "entropy_coeff", (float(ent[0]), float(ent[1])))
+        std = self.initial_action_std
+        if std is not None and (isinstance(std, bool) or not isinstance(std, (int, float))
+                                or not 0 < std <= RV_ACCEL_BOUND_MPS2):
+            raise ValueError(f"initial_action_std: must be in (0, {RV_ACCEL_BOUND_MPS2:g}] m/s², got {std!r}")
+        if not isinstance(self.perturb, bool):
+            raise ValueError(f"perturb: must be true or false, got {self.perturb!r}")
+        if self.perturb and self.env != "ring":
+            raise ValueError("perturb: training under perturbations is built for the ring envs only")
         if self.minibatch_size > self.train_batch_size:
             raise ValueError(f"minibatch_size: must not exceed train_batch_size ({self.minibatch_size} > "
                              f"{self.train_batch_size})")
@@ -186,6 +198,9 @@ class TrainSpec:
             data["leader"] = self.leader_spec().key()
         for k in ("checkpoint_every",):
             data.pop(k)
+        for k, default in (("initial_action_std", None), ("perturb", False)):  # keys from before these options
+            if data[k] == default:
+                data.pop(k)
         digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
         pct = f"{round(self.trained_penetration * 100, 6):g}"
         return f"{self.env}-{self.controller}-{self.role}-p{pct}-{digest}"
@@ -203,6 +218,8 @@ class TrainSpec:
             cfg["csc"] = csc_path or self.csc
         if self.role in ("leader", "dispersed"):
             cfg["reward"] = REWARD_OF[self.controller]
+        if self.perturb:
+            cfg["perturb"] = True
         if self.role == "follower":
             if leader_policy_dir is None:
                 raise ValueError("leader_policy_dir: a follower policy trains behind a leader policy")
@@ -221,6 +238,29 @@ def model_config(role: str) -> dict:
     hidden = list(HIDDEN[role])
     return {"fcnet_hiddens": hidden, "fcnet_activation": "tanh", "head_fcnet_hiddens": [],
             "vf_share_layers": False, "free_log_std": False}
+
+
+def _set_log_std(learner, module_id: str, log_std: float) -> None:
+    import torch
+
+    module = learner.module[module_id]
+    last = [m for m in module.pi.modules() if isinstance(m, torch.nn.Linear)][-1]
+    half = last.out_features // 2
+    with torch.no_grad():
+        last.weight[half:] = 0.0
+        last.bias[half:] = log_std
+
+
+def set_initial_action_std(algo, module_id: str, std_mps2: float) -> None:
+    """Start ``algo``'s policy ``module_id`` with action std ``std_mps2`` (m/s²) for every observation.
+
+    RLlib's diagonal-Gaussian head outputs ``[mean, log_std]`` from one linear layer: the
+    log-std half gets zero weights and the bias ``log(std_mps2 / 3)`` (RLlib's actions are
+    normalised to [−1, 1]) in the learner(s), then the env runners are synced.
+    """
+    algo.learner_group.foreach_learner(partial(_set_log_std, module_id=module_id,
+                                               log_std=math.log(std_mps2 / RV_ACCEL_BOUND_MPS2)))
+    algo.env_runner_group.sync_weights(from_worker_or_learner_group=algo.learner_group, inference_only=True)
 
 
 def entropy_schedule(total_env_steps: int, start: float = ENTROPY_START, end: float = ENTROPY_END) -> list[list[float]]:

@@ -40,7 +40,8 @@ from endurl.rl.config import HIDDEN, LEADER_PENETRATION, MODULE_ID, OBS_SIZE, PP
 from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
 
 SPEC_OPTIONS = ("num_envs_per_env_runner", "train_batch_size", "minibatch_size", "csc", "ring_length_m",
-                "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff", "inflow_veh_per_h")
+                "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff", "inflow_veh_per_h",
+                "initial_action_std", "perturb")
 STATE_FILE = "train_state.json"
 PROGRESS_FILE = "progress.csv"
 CURVE_FILE = "training_curve.png"
@@ -178,7 +179,7 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
     started_ray = _ensure_ray()
     policy_dir.mkdir(parents=True, exist_ok=True)
     state_path, ckpt = policy_dir / STATE_FILE, policy_dir / CHECKPOINT_DIR
-    from endurl.rl.config import ppo_config
+    from endurl.rl.config import ppo_config, set_initial_action_std
 
     csc_path = _local_csc(spec.csc, policy_dir, tracking_uri)
     import ray
@@ -200,6 +201,8 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
                 if (policy_dir / PROGRESS_FILE).is_file():
                     rows = pd.read_csv(policy_dir / PROGRESS_FILE).to_dict("records")[:done]
                 echo(f"resumed {spec.key()} at iteration {done}")
+        if done == 0 and spec.initial_action_std is not None:
+            set_initial_action_std(algo, MODULE_ID[spec.role], spec.initial_action_std)
         t0 = time.perf_counter()
         stopped_early = False
         for it in range(done, spec.iterations):
