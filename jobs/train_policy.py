@@ -40,6 +40,8 @@ def parse(argv=None) -> argparse.Namespace:
                    help="the policy's action std before training, m/s² (default RLlib's: 3)")
     p.add_argument("--perturb", action="store_true",
                    help="train under SPEC §2.2 real-world perturbations of the HVs")
+    p.add_argument("--reward-accel", choices=("commanded", "realised"), default=None,
+                   help="the a_n the ring leader's reward charges (default commanded)")
     p.add_argument("--csc", default=None, help="trained CSC (path or MLflow URI); default: ground-truth labels")
     p.add_argument("--warmup-steps", type=int, default=2500)
     p.add_argument("--horizon-steps", type=int, default=4500)
@@ -69,6 +71,8 @@ def main(argv=None) -> int:
         options["initial_action_std"] = args.initial_action_std
     if args.perturb:
         options["perturb"] = True
+    if args.reward_accel is not None:
+        options["reward_accel"] = args.reward_accel
     try:
         spec = TrainSpec(args.policy, env=args.env, penetration=args.penetration, iterations=args.iterations,
                          seed=args.seed, num_env_runners=args.num_env_runners, **options)

@@ -63,6 +63,16 @@ def episode(perturb, seed):
     applied = list(env.run.perturber.applied) if perturb else []
     env.close()
     return np.array(speeds), applied
+env = RingLeaderEnv(warmup_steps=30, horizon_steps=40, reward_accel="realised")
+env.reset(seed=2)
+realised = []
+for _ in range(40):
+    stage = int(env._stage[0])
+    _, r, *_ = env.step(np.array([-3.0], np.float32))  # brakes to a standstill: realised 0 while -3 is commanded
+    a = float(env.run.state.accel_mps2[env.run.rv_indices[0]])
+    realised.append({"a": a, "ok": abs(r - float(ring_leader_reward("safety", env.run.state.speed_mps, a, stage))) < 1e-9})
+env.close()
+out["realised"] = realised
 s1, a1 = episode(True, 5)
 s2, a2 = episode(True, 5)
 s0, _ = episode(False, 5)
@@ -115,6 +125,14 @@ def test_training_episodes_can_be_perturbed_by_real_world_events(checked):
     assert p["differs_from_unperturbed"]
 
 
+@pytest.mark.integration
+def test_leader_reward_can_charge_the_realised_acceleration(checked):
+    steps = checked["realised"]
+    assert all(s["ok"] for s in steps)  # the SPEC reward with SUMO's realised a_n
+    assert steps[-1]["a"] == pytest.approx(0.0, abs=1e-6)  # standing: -3 commanded, nothing realised
+    assert min(s["a"] for s in steps) < -1.0  # while it still moved it braked
+
+
 def test_bad_configuration_is_a_clear_error_before_sumo_starts():
     with pytest.raises(ValueError, match="reward"):
         RingLeaderEnv(reward="speed")
@@ -126,6 +144,8 @@ def test_bad_configuration_is_a_clear_error_before_sumo_starts():
         RingRun(n_rv=22)
     with pytest.raises(ValueError, match="perturb"):
         RingRun(perturb="sometimes")
+    with pytest.raises(ValueError, match="reward_accel"):
+        RingLeaderEnv(reward_accel="sumo")
     with pytest.raises(ValueError, match="density"):
         RingLeaderEnv(ring_length_m=100.0)  # 220 veh/km: at or above the jam density
 

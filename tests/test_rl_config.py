@@ -36,6 +36,12 @@ def test_key_changes_with_what_changes_the_policy_only():
     # the initial action std and training under perturbations change the policy
     assert a.key() != TrainSpec("endurl_safety", iterations=10, initial_action_std=0.3).key()
     assert a.key() != TrainSpec("endurl_safety", iterations=10, perturb=True).key()
+    realised = TrainSpec("endurl_safety", iterations=10, reward_accel="realised")
+    assert a.key() != realised.key() and realised.env_config()["reward_accel"] == "realised"
+    # a follower carries its leader's reward choice (into the leader's key), its own reward has none
+    follower = TrainSpec("endurl_safety", penetration=0.2, reward_accel="realised")
+    assert follower.leader_spec().key() == TrainSpec("endurl_safety", reward_accel="realised").key()
+    assert "reward_accel" not in follower.env_config(leader_policy_dir="x")
 
 
 def test_options_added_later_keep_the_keys_of_policies_trained_before():
@@ -63,6 +69,8 @@ def test_perturbed_training_reaches_the_env_config():
     ({"controller": "endurl_safety", "initial_action_std": 3.5}, "initial_action_std"),
     ({"controller": "endurl_safety", "initial_action_std": True}, "initial_action_std"),
     ({"controller": "endurl_safety", "perturb": "yes"}, "perturb"),
+    ({"controller": "endurl_safety", "reward_accel": "sumo"}, "reward_accel"),
+    ({"controller": "rl_local", "reward_accel": "realised"}, "reward_accel"),
     ({"controller": "endurl_safety", "env": "bottleneck", "perturb": True}, "perturb"),
 ])
 def test_bad_requests_name_the_field(kwargs, field):

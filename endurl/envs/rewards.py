@@ -39,12 +39,19 @@ RL_LOCAL_SPEED_WEIGHT = 0.2
 RL_LOCAL_ACCEL_WEIGHT = 4.0
 
 REWARD_KINDS = ("safety", "efficiency")
+REWARD_ACCELS = ("commanded", "realised")
 
 
 def check_reward_kind(kind: str) -> str:
     if kind not in REWARD_KINDS:
         raise ValueError(f"reward: unknown reward kind {kind!r} (choose from {', '.join(REWARD_KINDS)})")
     return kind
+
+
+def check_reward_accel(which: str) -> str:
+    if which not in REWARD_ACCELS:
+        raise ValueError(f"reward_accel: must be one of {', '.join(REWARD_ACCELS)}, got {which!r}")
+    return which
 
 
 def ring_target_speed(speeds_mps) -> float:

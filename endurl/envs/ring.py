@@ -34,7 +34,7 @@ from endurl.envs.observations import (
     rl_local_observation_space,
     rl_local_observations,
 )
-from endurl.envs.rewards import check_reward_kind, ring_leader_reward, rl_local_reward
+from endurl.envs.rewards import check_reward_accel, check_reward_kind, ring_leader_reward, rl_local_reward
 from endurl.envs.scenario import RING_WARMUP_STEPS, Scenario
 from endurl.sim.networks import RingNetwork
 from endurl.sim.session import RV
@@ -130,8 +130,9 @@ class RingLeaderEnv(gym.Env):
 
     def __init__(self, reward: str = "safety", csc=None, ring_length_m: float = RING_LENGTH_M,
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
-                 perturb: bool = False) -> None:
+                 perturb: bool = False, reward_accel: str = "commanded") -> None:
         self.reward_kind = check_reward_kind(reward)
+        self.reward_accel = check_reward_accel(reward_accel)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
         self.stage_source = make_stage_source(csc, "ring")
         self.csc_source = self.stage_source.name
@@ -155,6 +156,8 @@ class RingLeaderEnv(gym.Env):
                           RV_ACCEL_BOUND_MPS2))
         stage = self._stage  # the stage the action was chosen upon (rewards.py)
         state = self.run.step(np.array([a]))
+        if self.reward_accel == "realised":  # what the RV did, SUMO's safe-speed braking included
+            a = float(state.accel_mps2[self.run.rv_indices[0]])
         reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0]))
         obs = self._observe(state)
         truncated = self.run.truncated

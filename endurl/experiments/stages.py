@@ -235,6 +235,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                     params.update({k: v for k, v in cfg.ppo.model_dump().items() if v is not None})
                 if cfg.perturb and env == "ring":  # only when asked for: other sweeps keep their trial keys
                     params["perturb"] = True
+                if cfg.reward_accel != "commanded" and env == "ring" and policy != "rl_local":
+                    params["reward_accel"] = cfg.reward_accel
                 tags = {"stage": "train", "env": env, "controller": policy, "penetration": _num(p),
                         "seed": str(cfg.seed)}
                 readable = f"train-{env}-{policy}-{penetration_code(p)}"

@@ -111,6 +111,8 @@ class TrainSpec:
     # action space, i.e. 3 m/s²)
     initial_action_std: float | None = None
     perturb: bool = False  # ring: SPEC §2.2 real-world perturbations of the HVs in training episodes
+    # ring leader (a follower's: its leader's): a_n of the reward, "commanded" or "realised" (envs/rewards.py)
+    reward_accel: str = "commanded"
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -152,6 +154,11 @@ class TrainSpec:
             raise ValueError(f"initial_action_std: must be in (0, {RV_ACCEL_BOUND_MPS2:g}] m/s², got {std!r}")
         if not isinstance(self.perturb, bool):
             raise ValueError(f"perturb: must be true or false, got {self.perturb!r}")
+        if self.reward_accel not in ("commanded", "realised"):
+            raise ValueError(f"reward_accel: must be commanded or realised, got {self.reward_accel!r}")
+        if self.reward_accel != "commanded" and self.role not in ("leader", "follower"):
+            raise ValueError("reward_accel: only the ring leader's reward (also of a platoon's leader) can charge "
+                             "the realised acceleration")
         if self.perturb and self.env != "ring":
             raise ValueError("perturb: training under perturbations is built for the ring envs only")
         if self.minibatch_size > self.train_batch_size:
@@ -198,7 +205,7 @@ class TrainSpec:
             data["leader"] = self.leader_spec().key()
         for k in ("checkpoint_every",):
             data.pop(k)
-        for k, default in (("initial_action_std", None), ("perturb", False)):  # keys from before these options
+        for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded")):  # keys from before these options
             if data[k] == default:
                 data.pop(k)
         digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
@@ -220,6 +227,8 @@ class TrainSpec:
             cfg["reward"] = REWARD_OF[self.controller]
         if self.perturb:
             cfg["perturb"] = True
+        if self.reward_accel != "commanded" and self.role == "leader":
+            cfg["reward_accel"] = self.reward_accel
         if self.role == "follower":
             if leader_policy_dir is None:
                 raise ValueError("leader_policy_dir: a follower policy trains behind a leader policy")
