@@ -40,7 +40,7 @@ def parse(argv=None) -> argparse.Namespace:
                    help="the policy's action std before training, m/s² (default RLlib's: 3)")
     p.add_argument("--perturb", action="store_true",
                    help="train under SPEC §2.2 real-world perturbations of the HVs")
-    p.add_argument("--reward-accel", choices=("commanded", "realised"), default=None,
+    p.add_argument("--reward-accel", choices=("commanded", "realised", "larger"), default=None,
                    help="the a_n the ring leader's reward charges (default commanded)")
     p.add_argument("--csc", default=None, help="trained CSC (path or MLflow URI); default: ground-truth labels")
     p.add_argument("--warmup-steps", type=int, default=2500)

@@ -176,3 +176,21 @@ def test_dry_run_text_counts_done_trials():
     assert "train      skipped (enabled: false)" in text
     assert "1 trials to run on local Ray, 1 CPU each, 2 at a time" in text
     assert json.dumps(sweep.model_dump())  # the resolved sweep is JSON (results/<name>/sweep.json)
+
+
+def test_evaluations_of_a_trained_policy_follow_its_training_configuration():
+    def keys(train_extra):
+        sweep = parse_sweep({"name": "t", "stages": {
+            "train": {"policies": ["endurl_safety"], "envs": ["ring"], "iterations": 5, **train_extra},
+            "evaluate": {"envs": {"ring": {}}, "controllers": ["idm", "endurl_safety"], "penetrations": [0.05],
+                         "seeds": [0]},
+            "stability": {"controllers": ["idm", "endurl_safety"], "max_rvs": 1}}})
+        plan = build_plan(sweep, check_available=False)
+        return {t.params["controller"] + "/" + t.stage: t.key for sp in plan if sp.name in ("evaluate", "stability")
+                for t in sp.trials}
+
+    a, b = keys({}), keys({"perturb": True})
+    assert a["idm/evaluate"] == b["idm/evaluate"] and a["idm/stability"] == b["idm/stability"]
+    # another training configuration is another policy: its results must not be reused
+    assert a["endurl_safety/evaluate"] != b["endurl_safety/evaluate"]
+    assert a["endurl_safety/stability"] != b["endurl_safety/stability"]

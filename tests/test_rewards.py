@@ -80,3 +80,14 @@ def test_ring_leader_reward_dispatches_on_kind():
     assert R.ring_leader_reward("efficiency", speeds, 0.5, C.CONGESTED) == pytest.approx(0.75 * 48 / 9 - 1.0 - 5.0)
     with pytest.raises(ValueError, match="reward"):
         R.ring_leader_reward("speed", speeds, 0.0, C.FORMING)
+
+
+def test_charged_accel_commanded_realised_or_the_larger():
+    from endurl.envs.rewards import charged_accel
+
+    cmd, real = np.array([0.0, -3.0, 0.5]), np.array([-2.0, 0.0, 0.5])  # SUMO brakes; standing still; followed
+    assert np.array_equal(charged_accel("commanded", cmd, real), cmd)
+    assert np.array_equal(charged_accel("realised", cmd, real), real)
+    assert np.array_equal(charged_accel("larger", cmd, real), [-2.0, -3.0, 0.5])
+    with pytest.raises(ValueError, match="reward_accel"):
+        charged_accel("sumo", cmd, real)

@@ -6,15 +6,20 @@
 #
 #   .venv/bin/python jobs/launch.py tune_configs/ring-leader.yaml
 #
-# Budget: 60 PPO iterations of 9000 env steps (two 4500-step episodes) with 16 sub-envs (540 k
-# steps, 10-25 minutes here depending on the load), with a 28-minute cap (time_budget_s). SPEC
-# §5's entropy coefficient 0.1 → 0.01 is tuned for 8-12 M steps; within this budget it keeps the
-# policy's action noise near ±3 m/s² and the return falls (measured, docs/rl.md), so it is 0.01 →
-# 0.0064 here, the schedule of the first 60 iterations of a 150-iteration pilot run (whose policy at
-# iteration 70-80 stabilised the ring with worst TTC 15-25 s; longer training under the SPEC
-# reward drives faster and closer: 1.2 M steps gave WAR ≈ 0.5 and a worst TTC below IDM's;
-# docs/rl.md). Every other hyperparameter is SPEC §5's
-# (lr 5e-5, γ 0.999, λ 0.97, KL 0.02, vf clip 20, 2 epochs, tanh [64, 32, 16]).
+# Budget: 80 PPO iterations of 9000 env steps (two 4500-step episodes) with 16 sub-envs (720 k
+# steps, 8-15 minutes here depending on the load), with a 28-minute cap (time_budget_s). Where
+# the recipe leaves SPEC §5 (docs/rl.md, "What training taught", says what each choice fixed):
+# - initial_action_std 0.3 m/s²: RLlib starts a Gaussian policy at std 3 m/s² on ±3 m/s², whose
+#   noise alone costs ~10 per step under the −4|a| penalty, so the policy learns to crawl;
+# - entropy 0.01 → 0.001 (SPEC: 0.1 → 0.01, tuned for 8-12 M steps; at 0.1 the noise is never shed);
+# - perturb: the HVs get SPEC §2.2's real-world perturbations in training too (they are what the
+#   RV is evaluated under);
+# - reward_accel larger: a_n is the larger of the commanded and the realised acceleration, so the
+#   RV pays for SUMO's safe-speed braking (with the commanded one it never brakes for a stopped
+#   leader and lets SUMO do it: worst TTC 1-2 s) and for commands it cannot follow (with the
+#   realised one braking at a standstill is free and it learns to stop the ring).
+# Every other hyperparameter is SPEC §5's (lr 5e-5, γ 0.999, λ 0.97, KL 0.02, vf clip 20,
+# 2 epochs, tanh [64, 32, 16]).
 name: ring-leader
 description: ring safety+stability leader - 30-minute PPO training, evaluation against IDM at 5 %
 tracking:
@@ -30,11 +35,14 @@ stages:
     policies: [endurl_safety]
     envs: [ring]
     penetrations: [0.05]
-    iterations: 60
+    iterations: 80
     time_budget_s: 1680
     num_env_runners: 0         # sample in the trial's process; the 16 sub-envs are processes of their own
+    perturb: true
+    reward_accel: larger
     ppo:
-      entropy_coeff: [0.01, 0.0064]
+      entropy_coeff: [0.01, 0.001]
+      initial_action_std: 0.3
   evaluate:
     protocol: perturbed
     envs:

@@ -39,7 +39,7 @@ RL_LOCAL_SPEED_WEIGHT = 0.2
 RL_LOCAL_ACCEL_WEIGHT = 4.0
 
 REWARD_KINDS = ("safety", "efficiency")
-REWARD_ACCELS = ("commanded", "realised")
+REWARD_ACCELS = ("commanded", "realised", "larger")
 
 
 def check_reward_kind(kind: str) -> str:
@@ -52,6 +52,18 @@ def check_reward_accel(which: str) -> str:
     if which not in REWARD_ACCELS:
         raise ValueError(f"reward_accel: must be one of {', '.join(REWARD_ACCELS)}, got {which!r}")
     return which
+
+
+def charged_accel(which: str, commanded, realised):
+    """The ``a_n`` a ring leader's reward charges: the ``commanded`` acceleration, the ``realised``
+    one (SUMO's safe-speed braking included), or the ``larger`` in magnitude of the two (SUMO's
+    braking for the RV is charged, and so is a command it could not follow, e.g. braking at a
+    standstill)."""
+    if check_reward_accel(which) == "commanded":
+        return commanded
+    if which == "realised":
+        return realised
+    return np.where(np.abs(realised) > np.abs(commanded), realised, commanded)
 
 
 def ring_target_speed(speeds_mps) -> float:

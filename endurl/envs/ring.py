@@ -34,7 +34,13 @@ from endurl.envs.observations import (
     rl_local_observation_space,
     rl_local_observations,
 )
-from endurl.envs.rewards import check_reward_accel, check_reward_kind, ring_leader_reward, rl_local_reward
+from endurl.envs.rewards import (
+    charged_accel,
+    check_reward_accel,
+    check_reward_kind,
+    ring_leader_reward,
+    rl_local_reward,
+)
 from endurl.envs.scenario import RING_WARMUP_STEPS, Scenario
 from endurl.sim.networks import RingNetwork
 from endurl.sim.session import RV
@@ -156,8 +162,7 @@ class RingLeaderEnv(gym.Env):
                           RV_ACCEL_BOUND_MPS2))
         stage = self._stage  # the stage the action was chosen upon (rewards.py)
         state = self.run.step(np.array([a]))
-        if self.reward_accel == "realised":  # what the RV did, SUMO's safe-speed braking included
-            a = float(state.accel_mps2[self.run.rv_indices[0]])
+        a = float(charged_accel(self.reward_accel, a, state.accel_mps2[self.run.rv_indices[0]]))
         reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0]))
         obs = self._observe(state)
         truncated = self.run.truncated

@@ -183,9 +183,9 @@ class TrainStage(Stage):
     time_budget_s: Annotated[float, Field(gt=0)] | None = None  # stop a policy's training after this wall time
     ppo: PPOOptions | None = None
     perturb: bool = False  # ring: train under SPEC §2.2's real-world perturbations of the HVs
-    # ring leader: the a_n its reward charges, the commanded acceleration or the realised one
-    # (SUMO's safe-speed braking included; endurl/envs/rewards.py)
-    reward_accel: Literal["commanded", "realised"] = "commanded"
+    # ring leader: the a_n its reward charges: the commanded acceleration, the realised one (SUMO's
+    # safe-speed braking included) or the larger of the two (endurl/envs/rewards.py)
+    reward_accel: Literal["commanded", "realised", "larger"] = "commanded"
 
 
 class EvaluateStage(Stage):

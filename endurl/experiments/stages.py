@@ -114,6 +114,18 @@ def _policy_param(sweep: Sweep, stage_cfg, controller: str) -> str | None:
     return None
 
 
+def _learned_params(sweep: Sweep, stage_cfg, controller: str) -> dict:
+    """``policy`` (and, for a policy of this sweep's train stage, ``trained_by``: the keys of the
+    train trials that make it, so that retraining with another configuration re-runs the
+    evaluation instead of reusing results of the old policy)."""
+    policy = _policy_param(sweep, stage_cfg, controller)
+    out = {"policy": policy}
+    if policy is not None and policy.startswith("train:"):
+        keys = sorted(t.key for ph in plan_train(sweep) for t in ph.trials if t.params["policy"] == controller)
+        out["trained_by"] = hashlib.sha1(json.dumps(keys).encode()).hexdigest()[:10]
+    return out
+
+
 def plan_evaluate(sweep: Sweep) -> list[Phase]:
     cfg = sweep.stages.evaluate
     trials: list[Trial] = []
@@ -125,7 +137,7 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
                 for seed in cfg.seeds:
                     params = {"env": env, level: value, "controller": controller, "penetration": p,
                               "seed": seed, "protocol": cfg.protocol, "horizon_s": cfg.horizon_s,
-                              "steps_scale": cfg.steps_scale, "policy": _policy_param(sweep, cfg, controller)}
+                              "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller)}
                     tags = {"stage": "evaluate", **_level_tags(env, level, value), "controller": controller,
                             "penetration": _num(p), "seed": str(seed), "protocol": cfg.protocol}
                     readable = f"{env}-{_level_code(level, value)}-{controller}-{penetration_code(p)}-s{seed}"
@@ -143,7 +155,7 @@ def plan_stability(sweep: Sweep) -> list[Phase]:
             params = {"env": "ring", "density": cfg.density, "controller": controller, "seed": seed,
                       "protocol": "stability", "rvs_from": cfg.min_rvs, "rvs_to": cfg.max_rvs,
                       "horizon_s": cfg.horizon_s,
-                      "steps_scale": cfg.steps_scale, "policy": _policy_param(sweep, cfg, controller)}
+                      "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller)}
             tags = {"stage": "stability", "env": "ring", "density": _num(cfg.density), "controller": controller,
                     "seed": str(seed), "protocol": "stability"}
             readable = f"stability-{_level_code('density', cfg.density)}-{controller}-s{seed}"

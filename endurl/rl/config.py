@@ -40,6 +40,7 @@ from endurl.envs.bottleneck import (
     GLOBAL_OBS_SIZE,
 )
 from endurl.envs.observations import FOLLOWER_OBS_SIZE, LEADER_OBS_SIZE, RL_LOCAL_OBS_SIZE
+from endurl.envs.rewards import REWARD_ACCELS
 from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS
 
 CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
@@ -111,7 +112,7 @@ class TrainSpec:
     # action space, i.e. 3 m/s²)
     initial_action_std: float | None = None
     perturb: bool = False  # ring: SPEC §2.2 real-world perturbations of the HVs in training episodes
-    # ring leader (a follower's: its leader's): a_n of the reward, "commanded" or "realised" (envs/rewards.py)
+    # ring leader (a follower's: its leader's): a_n of the reward: commanded, realised or larger (envs/rewards.py)
     reward_accel: str = "commanded"
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
@@ -154,8 +155,8 @@ class TrainSpec:
             raise ValueError(f"initial_action_std: must be in (0, {RV_ACCEL_BOUND_MPS2:g}] m/s², got {std!r}")
         if not isinstance(self.perturb, bool):
             raise ValueError(f"perturb: must be true or false, got {self.perturb!r}")
-        if self.reward_accel not in ("commanded", "realised"):
-            raise ValueError(f"reward_accel: must be commanded or realised, got {self.reward_accel!r}")
+        if self.reward_accel not in REWARD_ACCELS:
+            raise ValueError(f"reward_accel: must be one of {', '.join(REWARD_ACCELS)}, got {self.reward_accel!r}")
         if self.reward_accel != "commanded" and self.role not in ("leader", "follower"):
             raise ValueError("reward_accel: only the ring leader's reward (also of a platoon's leader) can charge "
                              "the realised acceleration")
