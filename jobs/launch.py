@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from endurl.experiments.schema import SweepError, load_sweep  # noqa: E402  (light: pydantic + yaml)
+from endurl.experiments.schema import SweepError, load_sweep
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:

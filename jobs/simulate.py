@@ -26,14 +26,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from endurl.drivers.perturbation import PerturbationProfile, Perturber  # noqa: E402
-from endurl.envs.rollout import rollout  # noqa: E402
-from endurl.envs.scenario import (BOTTLENECK_WARMUP_STEPS, RING_WARMUP_STEPS, Scenario,  # noqa: E402
-                                  validate_penetration)
-from endurl.experiments.controllers import check_controller, controller_names, make_controller  # noqa: E402
-from endurl.experiments.protocol import PROTOCOLS, check_inputs, evaluate, window_flags, window_metrics  # noqa: E402
-from endurl.metrics.traffic import window  # noqa: E402
-from endurl.sim.networks import BottleneckNetwork, RingNetwork  # noqa: E402
+from endurl.drivers.perturbation import PerturbationProfile, Perturber
+from endurl.envs.rollout import rollout
+from endurl.envs.scenario import BOTTLENECK_WARMUP_STEPS, RING_WARMUP_STEPS, Scenario, validate_penetration
+from endurl.experiments.controllers import check_controller, controller_names, make_controller
+from endurl.experiments.protocol import PROTOCOLS, check_inputs, evaluate, window_flags, window_metrics
+from endurl.metrics.traffic import window
+from endurl.sim.networks import BottleneckNetwork, RingNetwork
 
 ENVS = ("ring", "bottleneck")
 CONTROLLERS = controller_names()

@@ -18,7 +18,7 @@ def run_job(*args: str, timeout: float = 600):
     import subprocess
 
     env = dict(os.environ)
-    return subprocess.run([PYTHON, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+    return subprocess.run([PYTHON, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env, check=False)
 
 
 def run_result_script(script: str, *args: str, file: Path | None = None, timeout: float = 900) -> dict:

@@ -95,7 +95,7 @@ def test_main_table_layout_and_row_merges():
         {"env": "ring", "density": 84.615, "controller": "endurl_efficiency", "penetration": 0.05, "seed": 0,
          "ttc_worst_s": 1.0, "fuel_mpg": 20.0},
     ])
-    table, long = main_table(df)
+    table, _long = main_table(df)
     assert list(table["Controller"]) == ["FS", "RL+L / RL+G", "EnduRL"]
     assert table.columns[:3].tolist() == ["Penetration", "Controller", "Ring 84.6 veh/km: TTC (s)"]
     fs = table.iloc[0]

@@ -15,7 +15,7 @@ The episode is that of :mod:`endurl.envs.ring` (warm-up 2500 steps all IDM, hori
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv

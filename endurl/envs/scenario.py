@@ -27,7 +27,7 @@ def ring_rv_count(penetration: float, n_vehicles: int = 22) -> int:
     """RVs in the ring platoon: ``round(22·p)``, one at 5 % (SPEC §1.1); 0 for p = 0."""
     if penetration <= 0:
         return 0
-    return max(1, int(round(n_vehicles * penetration)))
+    return max(1, round(n_vehicles * penetration))
 
 
 def validate_penetration(penetration: float) -> float:
@@ -85,7 +85,7 @@ class Scenario:
     def close(self) -> None:
         self.session.close()
 
-    def __enter__(self) -> "Scenario":
+    def __enter__(self) -> Scenario:
         self.reset()
         return self
 

@@ -219,8 +219,8 @@ def _plan(env, controller, penetration, seed, density, inflow, protocol, options
         raise ValueError("profile: the stability protocol has no random perturbations")
     warmup = _integer("warmup_steps", own.get("warmup_steps", RING_WARMUP_STEPS if ring else BOTTLENECK_WARMUP_STEPS))
     fill = _integer("fill_steps", own.get("fill_steps", BOTTLENECK_FILL_STEPS))
-    steps = lambda name, default, minimum=0: max(minimum, int(round(_number(name, own.get(name, default),  # noqa: E731
-                                                                              allow_zero=minimum == 0) / dt)))
+    steps = lambda name, default, minimum=0: max(minimum, round(_number(name, own.get(name, default),
+                                                                              allow_zero=minimum == 0) / dt))
     response = steps("response_s", RESPONSE_S, 1)
     if not ring and fill < warmup + response:
         raise ValueError(f"fill_steps: must leave the response window ({response} steps) after the warm-up "
@@ -307,7 +307,7 @@ class _Phases:
         self.plan, self.dt = plan, dt
         self.ring = plan.env == "ring"
         self.takeover = plan.warmup_steps
-        self.std_steps = max(1, int(round(STANDARD_PERTURBATION_S / dt)))
+        self.std_steps = max(1, round(STANDARD_PERTURBATION_S / dt))
         self.speed_std: list[float] = []
         self._checked = 0  # how many values the last stability check saw
         self.searching = self.ring
@@ -503,7 +503,7 @@ def write_figures(result: EvalResult, out_dir: Path) -> dict[str, Path]:
         figures["wave_attenuation"] = wave_attenuation_figure(
             result.trajectory, out_dir / "wave_attenuation.png", lead_id=result.wave["lead"],
             rv_ids=result.wave["rvs"], behind_ids=result.wave["behind"],
-            start_step=start - int(round(5 / dt)), end_step=ph["response_end_step"], perturbation_step=start,
+            start_step=start - round(5 / dt), end_step=ph["response_end_step"], perturbation_step=start,
             title=f"standard perturbation: {title}, WAR = {_fmt(result.metrics['war'])}")
     return figures
 

@@ -117,7 +117,7 @@ class EnvGrid(Strict):
     bottleneck: BottleneckLevels | None = None
 
     @model_validator(mode="after")
-    def _some_env(self) -> "EnvGrid":
+    def _some_env(self) -> EnvGrid:
         if self.ring is None and self.bottleneck is None:
             raise ValueError("give at least one environment (ring and/or bottleneck)")
         return self
@@ -225,7 +225,7 @@ class StabilityStage(Stage):
         return v
 
     @model_validator(mode="after")
-    def _range(self) -> "StabilityStage":
+    def _range(self) -> StabilityStage:
         if self.min_rvs > self.max_rvs:
             raise _FieldError(("stages", "stability", "min_rvs"),
                               f"must not exceed max_rvs ({self.min_rvs} > {self.max_rvs})")
@@ -267,7 +267,7 @@ class Sweep(Strict):
         return v
 
     @model_validator(mode="after")
-    def _policies_exist(self) -> "Sweep":
+    def _policies_exist(self) -> Sweep:
         """A learned controller needs its policy: from an enabled ``train`` stage or given explicitly."""
         train = self.stages.train
         trained = set(train.policies) if train is not None and train.enabled else set()
@@ -397,7 +397,7 @@ def load_sweep(path: str | Path) -> Sweep:
     except OSError as e:
         raise SweepError(f"{path}: cannot read the sweep file ({e.strerror})") from None
     try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
         where = f" line {mark.line + 1}, column {mark.column + 1}" if mark else ""

@@ -23,9 +23,9 @@ import hashlib
 import importlib
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from endurl.experiments.schema import CONTROLLER_ENVS, ENVS, RING_VEHICLES, STAGE_ORDER, Sweep, SweepError
 from endurl.sim.networks import BottleneckNetwork
@@ -114,21 +114,33 @@ def _policy_param(sweep: Sweep, stage_cfg, controller: str) -> str | None:
     return None
 
 
-def _learned_params(sweep: Sweep, stage_cfg, controller: str) -> dict:
-    """``policy`` (and, for a policy of this sweep's train stage, ``trained_by``: the keys of the
+def _train_digests(sweep: Sweep) -> dict[str, str]:
+    """Per learned controller, a digest of the keys of this sweep's train trials that make its
+    policies (planned once per stage)."""
+    if sweep.stages.train is None or not sweep.stages.train.enabled:
+        return {}
+    keys: dict[str, list[str]] = {}
+    for ph in plan_train(sweep):
+        for t in ph.trials:
+            keys.setdefault(t.params["policy"], []).append(t.key)
+    return {c: hashlib.sha1(json.dumps(sorted(k)).encode()).hexdigest()[:10] for c, k in keys.items()}
+
+
+def _learned_params(sweep: Sweep, stage_cfg, controller: str, train_digests: dict[str, str]) -> dict:
+    """``policy`` (and, for a policy of this sweep's train stage, ``trained_by``: the digest of the
     train trials that make it, so that retraining with another configuration re-runs the
     evaluation instead of reusing results of the old policy)."""
     policy = _policy_param(sweep, stage_cfg, controller)
     out = {"policy": policy}
     if policy is not None and policy.startswith("train:"):
-        keys = sorted(t.key for ph in plan_train(sweep) for t in ph.trials if t.params["policy"] == controller)
-        out["trained_by"] = hashlib.sha1(json.dumps(keys).encode()).hexdigest()[:10]
+        out["trained_by"] = train_digests.get(controller, "")
     return out
 
 
 def plan_evaluate(sweep: Sweep) -> list[Phase]:
     cfg = sweep.stages.evaluate
     trials: list[Trial] = []
+    digests = _train_digests(sweep)
     for env, level, value in cfg.envs.levels():
         for controller in cfg.controllers:
             if env not in CONTROLLER_ENVS.get(controller, ENVS):
@@ -137,7 +149,7 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
                 for seed in cfg.seeds:
                     params = {"env": env, level: value, "controller": controller, "penetration": p,
                               "seed": seed, "protocol": cfg.protocol, "horizon_s": cfg.horizon_s,
-                              "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller)}
+                              "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller, digests)}
                     tags = {"stage": "evaluate", **_level_tags(env, level, value), "controller": controller,
                             "penetration": _num(p), "seed": str(seed), "protocol": cfg.protocol}
                     readable = f"{env}-{_level_code(level, value)}-{controller}-{penetration_code(p)}-s{seed}"
@@ -150,12 +162,13 @@ def plan_stability(sweep: Sweep) -> list[Phase]:
     the RV count upwards with ``protocol.min_stabilizing_rvs``."""
     cfg = sweep.stages.stability
     trials: list[Trial] = []
+    digests = _train_digests(sweep)
     for controller in cfg.controllers:
         for seed in cfg.seeds:
             params = {"env": "ring", "density": cfg.density, "controller": controller, "seed": seed,
                       "protocol": "stability", "rvs_from": cfg.min_rvs, "rvs_to": cfg.max_rvs,
                       "horizon_s": cfg.horizon_s,
-                      "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller)}
+                      "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller, digests)}
             tags = {"stage": "stability", "env": "ring", "density": _num(cfg.density), "controller": controller,
                     "seed": str(seed), "protocol": "stability"}
             readable = f"stability-{_level_code('density', cfg.density)}-{controller}-s{seed}"

@@ -29,10 +29,10 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from endurl.experiments.progress import Progress, format_duration
 from endurl.experiments.schema import Sweep, SweepError

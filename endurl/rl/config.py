@@ -40,7 +40,7 @@ from endurl.envs.bottleneck import (
     GLOBAL_OBS_SIZE,
 )
 from endurl.envs.observations import FOLLOWER_OBS_SIZE, LEADER_OBS_SIZE, RL_LOCAL_OBS_SIZE
-from endurl.envs.rewards import REWARD_ACCELS
+from endurl.envs.rewards import check_reward_accel
 from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS
 
 CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
@@ -155,8 +155,7 @@ class TrainSpec:
             raise ValueError(f"initial_action_std: must be in (0, {RV_ACCEL_BOUND_MPS2:g}] m/s², got {std!r}")
         if not isinstance(self.perturb, bool):
             raise ValueError(f"perturb: must be true or false, got {self.perturb!r}")
-        if self.reward_accel not in REWARD_ACCELS:
-            raise ValueError(f"reward_accel: must be one of {', '.join(REWARD_ACCELS)}, got {self.reward_accel!r}")
+        check_reward_accel(self.reward_accel)
         if self.reward_accel != "commanded" and self.role not in ("leader", "follower"):
             raise ValueError("reward_accel: only the ring leader's reward (also of a platoon's leader) can charge "
                              "the realised acceleration")
@@ -191,7 +190,7 @@ class TrainSpec:
         """RL+L is trained with one RV (Wu et al.); above 5 % its policy is shared by every RV."""
         return LEADER_PENETRATION if self.role == "local" else self.penetration
 
-    def leader_spec(self) -> "TrainSpec":
+    def leader_spec(self) -> TrainSpec:
         """The frozen 5 % leader a follower policy trains behind (same kind, budget and seed)."""
         return TrainSpec(**{**self.fields(), "penetration": LEADER_PENETRATION})
 

@@ -226,7 +226,7 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
             r = rows[-1]
             echo(f"  iter {done}/{spec.iterations}: steps {r['env_steps']:.0f}, return {r['episode_return_mean']:.1f}, "
                  f"entropy {r['entropy']:.3f}, kl {r['mean_kl']:.4f}, {r['steps_per_s']:.0f} steps/s")
-            if out_of_time and not done == spec.iterations:
+            if out_of_time and done != spec.iterations:
                 stopped_early = True
                 break
         train_time = elapsed_before + time.perf_counter() - t0
@@ -277,8 +277,8 @@ def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = 
             return json.loads((target / POLICY_FILE).read_text()), True
         leader_dir = None
         if spec.role == "follower":
-            leader_meta, _ = ensure_policy(spec.leader_spec(), cache_dir, cache_dir / spec.leader_spec().key(),
-                                           reuse=True, echo=echo, tracking_uri=tracking_uri)
+            ensure_policy(spec.leader_spec(), cache_dir, cache_dir / spec.leader_spec().key(),
+                          reuse=True, echo=echo, tracking_uri=tracking_uri)
             leader_dir = target / "leader"
             target.mkdir(parents=True, exist_ok=True)
             _copy_dir(cache_dir / spec.leader_spec().key(), leader_dir)

@@ -71,7 +71,7 @@ def _cached_net(key: str, write_inputs, netconvert_args: list[str]) -> Path:
         inputs = write_inputs(Path(tmp))
         out = Path(tmp) / "net.net.xml"
         res = subprocess.run([_netconvert(), *inputs, "-o", str(out), *netconvert_args],
-                             capture_output=True, text=True)
+                             capture_output=True, text=True, check=False)
         if res.returncode != 0:
             raise RuntimeError(f"netconvert failed for {key}: {res.stderr.strip()}")
         os.replace(out, net)
@@ -111,7 +111,7 @@ class RingNetwork:
             )
 
     @classmethod
-    def from_density(cls, density_veh_per_km: float, n_vehicles: int = 22) -> "RingNetwork":
+    def from_density(cls, density_veh_per_km: float, n_vehicles: int = 22) -> RingNetwork:
         """Ring length ``L = 1000·n/ρ`` (22000/ρ for 22 cars)."""
         if not (density_veh_per_km > 0):
             raise ValueError(f"density: must be positive, got {density_veh_per_km}")
