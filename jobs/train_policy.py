@@ -42,6 +42,11 @@ def parse(argv=None) -> argparse.Namespace:
                    help="train under SPEC §2.2 real-world perturbations of the HVs")
     p.add_argument("--reward-accel", choices=("commanded", "realised", "larger"), default=None,
                    help="the a_n the ring leader's reward charges (default commanded)")
+    p.add_argument("--forming-penalty", choices=("always", "accelerating"), default=None,
+                   help="ring safety+stability leader: Forming penalty always (SPEC §5, default) or only when a_n >= 0")
+    p.add_argument("--select-seeds", type=int, nargs="+", default=None, metavar="SEED",
+                   help="ring leader: keep the checkpoint that scores best under the perturbed protocol on these "
+                        "validation seeds (endurl/experiments/selection.py)")
     p.add_argument("--csc", default=None, help="trained CSC (path or MLflow URI); default: ground-truth labels")
     p.add_argument("--warmup-steps", type=int, default=2500)
     p.add_argument("--horizon-steps", type=int, default=4500)
@@ -73,6 +78,10 @@ def main(argv=None) -> int:
         options["perturb"] = True
     if args.reward_accel is not None:
         options["reward_accel"] = args.reward_accel
+    if args.forming_penalty is not None:
+        options["forming_penalty"] = args.forming_penalty
+    if args.select_seeds:
+        options["select_seeds"] = tuple(args.select_seeds)
     try:
         spec = TrainSpec(args.policy, env=args.env, penetration=args.penetration, iterations=args.iterations,
                          seed=args.seed, num_env_runners=args.num_env_runners, **options)
@@ -80,6 +89,10 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = args.out or ROOT / "results" / "policies" / spec.key()
+    if spec.select_seeds:
+        from endurl.experiments.selection import ring_leader_validator
+
+        options["validator"] = ring_leader_validator(spec.controller, spec.select_seeds, spec.ring_length_m)
     uri = None
     if not args.no_mlflow:
         uri = args.tracking_uri or f"sqlite:///{(ROOT / 'mlruns' / 'mlflow.db').resolve()}"

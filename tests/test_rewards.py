@@ -91,3 +91,17 @@ def test_charged_accel_commanded_realised_or_the_larger():
     assert np.array_equal(charged_accel("larger", cmd, real), [-2.0, -3.0, 0.5])
     with pytest.raises(ValueError, match="reward_accel"):
         charged_accel("sumo", cmd, real)
+
+
+def test_forming_penalty_always_or_only_when_not_braking():
+    v_star = 4.0
+    braking, holding = -0.4, 0.0
+    always = R.safety_stability_ring_reward(v_star, braking, C.FORMING)
+    assert always == pytest.approx(0.6 - 1.6 - 2.0)  # SPEC §5: min(−1, −5·0.4) = −2
+    accelerating = R.safety_stability_ring_reward(v_star, braking, C.FORMING, "accelerating")
+    assert accelerating == pytest.approx(0.6 - 1.6)  # braking while Forming: no Forming penalty
+    assert R.safety_stability_ring_reward(v_star, holding, C.FORMING, "accelerating") == pytest.approx(0.6 - 1.0)
+    assert R.ring_leader_reward("safety", [3.0, 3.0, 6.0], -0.4, C.FORMING, "accelerating") == \
+        pytest.approx(0.15 * 48 / 9 - 1.6)
+    with pytest.raises(ValueError, match="forming_penalty"):
+        R.safety_stability_ring_reward(v_star, braking, C.FORMING, "never")

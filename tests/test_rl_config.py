@@ -42,6 +42,15 @@ def test_key_changes_with_what_changes_the_policy_only():
     follower = TrainSpec("endurl_safety", penetration=0.2, reward_accel="realised")
     assert follower.leader_spec().key() == TrainSpec("endurl_safety", reward_accel="realised").key()
     assert "reward_accel" not in follower.env_config(leader_policy_dir="x")
+    # the Forming-penalty rule and checkpoint selection change the policy; a follower carries them
+    assert a.key() != TrainSpec("endurl_safety", iterations=10, forming_penalty="accelerating").key()
+    assert TrainSpec("endurl_safety", forming_penalty="accelerating").env_config()["forming_penalty"] == "accelerating"
+    sel = TrainSpec("endurl_safety", iterations=10, select_seeds=[1000, 1001])
+    assert sel.select_seeds == (1000, 1001) and a.key() != sel.key()
+    # with selection the snapshot interval matters, without it not
+    assert sel.key() != TrainSpec("endurl_safety", iterations=10, select_seeds=[1000, 1001], checkpoint_every=5).key()
+    f2 = TrainSpec("endurl_safety", penetration=0.2, select_seeds=[1000])
+    assert f2.leader_spec().key() == TrainSpec("endurl_safety", select_seeds=[1000]).key()
 
 
 def test_options_added_later_keep_the_keys_of_policies_trained_before():
@@ -72,6 +81,12 @@ def test_perturbed_training_reaches_the_env_config():
     ({"controller": "endurl_safety", "reward_accel": "sumo"}, "reward_accel"),
     ({"controller": "rl_local", "reward_accel": "realised"}, "reward_accel"),
     ({"controller": "endurl_safety", "env": "bottleneck", "perturb": True}, "perturb"),
+    ({"controller": "endurl_safety", "forming_penalty": "never"}, "forming_penalty"),
+    ({"controller": "endurl_efficiency", "forming_penalty": "accelerating"}, "forming_penalty"),
+    ({"controller": "endurl_safety", "select_seeds": 5}, "select_seeds"),
+    ({"controller": "endurl_safety", "select_seeds": [1, 1]}, "select_seeds"),
+    ({"controller": "endurl_safety", "select_seeds": [-1]}, "select_seeds"),
+    ({"controller": "rl_local", "select_seeds": [1000]}, "select_seeds"),
 ])
 def test_bad_requests_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):

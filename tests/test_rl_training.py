@@ -30,7 +30,24 @@ def main(tmp):
     calm = train_policy("endurl_safety", iterations=1, out_dir=tmp / "calm", initial_action_std=0.3, perturb=True,
                         **tiny)
     out["calm"] = calm.metrics
+    scores = {1: 0.9, 2: 0.5}  # checkpoint selection: the first checkpoint scores best
+    seen = []
+    def fake_validator(d):
+        it = json.loads((d / "policy.json").read_text())["iterations_done"]
+        seen.append([it, (d / "checkpoint").is_dir(), (d / "csc_state.pt").is_file() or None])
+        return {"score": scores[it], "war_mean": scores[it], "ttc_worst_min_s": 5.0, "mean_speed_min_mps": 3.0}
+    try:
+        train_policy("endurl_safety", iterations=2, out_dir=tmp / "nosel", select_seeds=[1000], **tiny)
+        out["no_validator"] = "no error"
+    except ValueError as e:
+        out["no_validator"] = str(e)
+    sel = train_policy("endurl_safety", iterations=2, out_dir=tmp / "selected", select_seeds=[1000],
+                       checkpoint_every=1, validator=fake_validator, **tiny)
+    out["selected"] = {**sel.metrics, "seen": seen, "figures": sorted(sel.figures)}
     ray.shutdown()
+    from endurl.experiments.selection import ring_leader_validator
+    short = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
+    out["real_validator"] = ring_leader_validator("endurl_safety", [3], 260.0, **short)(tmp / "leader" / "policy")
 
     from endurl.rl.policy import load_policy
     p = load_policy(tmp / "leader" / "policy")
@@ -128,3 +145,36 @@ def test_reloaded_policies_run_in_the_evaluation_protocol(trained):
             assert e["steps"] > 300 and e["mean_speed"] >= 0
     assert ev["repeat"] == ev["endurl_safety@0.05"]["mean_speed"]  # seeded: the same run twice
     assert "follower policy" in out["leader_only_platoon"]
+
+
+@pytest.mark.integration
+def test_checkpoint_selection_keeps_the_best_validated_checkpoint(trained):
+    tmp, out = trained
+    assert "needs a validator" in out["no_validator"]
+    sel = out["selected"]
+    # each checkpoint reached the validator as a loadable policy directory (checkpoint + policy.json)
+    assert [s[:2] for s in sel["seen"]] == [[1, True], [2, True]]
+    assert sel["selected_iteration"] == 1 and sel["selected_score"] == 0.9
+    assert sel["figures"] == ["selection", "training_curve"]
+    pdir = tmp / "selected" / "policy"
+    meta = json.loads((pdir / "policy.json").read_text())
+    assert meta["checkpoint"] == "selected_checkpoint" and meta["iterations_done"] == 2
+    rows = (pdir / "selection.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("iteration,score")
+    from endurl.rl.policy import read_policy_info
+    assert "selected_checkpoint" in str(read_policy_info(pdir).module_dir)
+    # the kept checkpoint is iteration 1's, not the last one
+    import filecmp
+    kept = pdir / "selected_checkpoint" / "learner_group" / "learner" / "rl_module" / "default_policy"
+    last = pdir / "checkpoint" / "learner_group" / "learner" / "rl_module" / "default_policy"
+    assert filecmp.dircmp(kept, last).diff_files or filecmp.dircmp(kept, last).common_funny
+    assert out["selected"]["policy_key"] != out["leader"]["policy_key"]
+
+
+@pytest.mark.integration
+def test_the_protocol_validator_scores_a_policy_directory(trained):
+    _, out = trained
+    v = out["real_validator"]
+    assert set(v) >= {"score", "war_mean", "ttc_worst_min_s", "mean_speed_min_mps", "stable_runs", "note"}
+    assert v["stable_runs"] in (0, 1)
+    assert (v["score"] is None) == (v["note"] != "eligible")

@@ -233,3 +233,18 @@ def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_gri
     assert {t.params["seed"] for t in plans["evaluate"].trials} == {0, 1}
     train = plans["train"].trials
     assert [t.params["penetration"] for t in train] == sorted(t.params["penetration"] for t in train)  # leaders first
+
+
+def test_validation_seeds_must_not_be_the_evaluation_seeds():
+    data = with_("stages.evaluate.controllers", ["idm", "endurl_safety"])
+    data["stages"]["train"] = {"policies": ["endurl_safety"], "envs": ["ring"], "select_seeds": [1000, 1]}
+    msg = error_of(data)
+    assert msg.startswith("s.yaml: stages.train.select_seeds[1]: seed 1 is also one of stages.evaluate.seeds")
+    data["stages"]["train"]["select_seeds"] = [1000, 1001]
+    data["stages"]["train"]["forming_penalty"] = "accelerating"
+    plan = {sp.name: sp for sp in build_plan(parse_sweep(data), check_available=False)}
+    train = plan["train"].trials
+    assert train and all(t.params["select_seeds"] == [1000, 1001] for t in train)
+    assert all(t.params["forming_penalty"] == "accelerating" for t in train)
+    assert "forming_penalty" in error_of(with_("stages.train", {"policies": ["endurl_safety"],
+                                                                "forming_penalty": "never"}))

@@ -40,6 +40,9 @@ RL_LOCAL_ACCEL_WEIGHT = 4.0
 
 REWARD_KINDS = ("safety", "efficiency")
 REWARD_ACCELS = ("commanded", "realised", "larger")
+# ring safety+stability: when the Forming penalty applies (SPEC §5: always; the reference code:
+# only while the RV does not brake, ``a_n ≥ 0``, "if congestion is forming, penalize acceleration")
+FORMING_PENALTIES = ("always", "accelerating")
 
 
 def check_reward_kind(kind: str) -> str:
@@ -51,6 +54,12 @@ def check_reward_kind(kind: str) -> str:
 def check_reward_accel(which: str) -> str:
     if which not in REWARD_ACCELS:
         raise ValueError(f"reward_accel: must be one of {', '.join(REWARD_ACCELS)}, got {which!r}")
+    return which
+
+
+def check_forming_penalty(which: str) -> str:
+    if which not in FORMING_PENALTIES:
+        raise ValueError(f"forming_penalty: must be one of {', '.join(FORMING_PENALTIES)}, got {which!r}")
     return which
 
 
@@ -84,11 +93,16 @@ def efficiency_reward(v_star, accel, stage):
     return r + ((c == CongestionStage.LEAVING) & (a < 0)) * (LAMBDA_2 * mag)
 
 
-def safety_stability_ring_reward(v_star, accel, stage):
-    """``0.15·v* − 4|a|``; Forming: ``+ min(−1, λ3|a|)`` (SPEC §5, ring)."""
-    mag = np.abs(np.asarray(accel, dtype=float))
+def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "always"):
+    """``0.15·v* − 4|a|``; Forming: ``+ min(−1, λ3|a|)`` (SPEC §5, ring). ``forming_penalty``
+    "accelerating" applies that term only when ``a ≥ 0`` (the reference code's rule)."""
+    a = np.asarray(accel, dtype=float)
+    mag = np.abs(a)
     r = 0.15 * np.asarray(v_star, dtype=float) - 4.0 * mag
-    return r + (np.asarray(stage) == CongestionStage.FORMING) * np.minimum(-1.0, LAMBDA_3 * mag)
+    forming = np.asarray(stage) == CongestionStage.FORMING
+    if check_forming_penalty(forming_penalty) == "accelerating":
+        forming = forming & (a >= 0)
+    return r + forming * np.minimum(-1.0, LAMBDA_3 * mag)
 
 
 def safety_stability_bottleneck_reward(v_star, speed, accel, stage):
@@ -102,11 +116,11 @@ def safety_stability_bottleneck_reward(v_star, speed, accel, stage):
     return r + (risky & (a >= 0)) * np.minimum(-2.0, LAMBDA_5 * mag)
 
 
-def ring_leader_reward(kind: str, speeds_mps, accel, stage):
+def ring_leader_reward(kind: str, speeds_mps, accel, stage, forming_penalty: str = "always"):
     """The ring leader's reward of ``kind`` ("safety": safety+stability, "efficiency")."""
     v_star = ring_target_speed(speeds_mps)
     if check_reward_kind(kind) == "safety":
-        return safety_stability_ring_reward(v_star, accel, stage)
+        return safety_stability_ring_reward(v_star, accel, stage, forming_penalty)
     return efficiency_reward(v_star, accel, stage)
 
 

@@ -36,6 +36,7 @@ from endurl.envs.observations import (
 )
 from endurl.envs.rewards import (
     charged_accel,
+    check_forming_penalty,
     check_reward_accel,
     check_reward_kind,
     ring_leader_reward,
@@ -136,9 +137,10 @@ class RingLeaderEnv(gym.Env):
 
     def __init__(self, reward: str = "safety", csc=None, ring_length_m: float = RING_LENGTH_M,
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
-                 perturb: bool = False, reward_accel: str = "commanded") -> None:
+                 perturb: bool = False, reward_accel: str = "commanded", forming_penalty: str = "always") -> None:
         self.reward_kind = check_reward_kind(reward)
         self.reward_accel = check_reward_accel(reward_accel)
+        self.forming_penalty = check_forming_penalty(forming_penalty)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
         self.stage_source = make_stage_source(csc, "ring")
         self.csc_source = self.stage_source.name
@@ -163,7 +165,7 @@ class RingLeaderEnv(gym.Env):
         stage = self._stage  # the stage the action was chosen upon (rewards.py)
         state = self.run.step(np.array([a]))
         a = float(charged_accel(self.reward_accel, a, state.accel_mps2[self.run.rv_indices[0]]))
-        reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0]))
+        reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0], self.forming_penalty))
         obs = self._observe(state)
         truncated = self.run.truncated
         return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})

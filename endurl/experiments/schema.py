@@ -186,6 +186,12 @@ class TrainStage(Stage):
     # ring leader: the a_n its reward charges: the commanded acceleration, the realised one (SUMO's
     # safe-speed braking included) or the larger of the two (endurl/envs/rewards.py)
     reward_accel: Literal["commanded", "realised", "larger"] = "commanded"
+    # ring safety+stability leader: the Forming penalty always (SPEC §5) or only when a_n ≥ 0
+    # (the reference code's rule)
+    forming_penalty: Literal["always", "accelerating"] = "always"
+    # ring leader: keep the checkpoint that scores best under the perturbed protocol on these
+    # validation seeds (endurl/experiments/selection.py); none: keep the last iteration
+    select_seeds: Annotated[list[Seed], Field(min_length=1), AfterValidator(_unique)] | None = None
 
 
 class EvaluateStage(Stage):
@@ -284,6 +290,12 @@ class Sweep(Strict):
                     raise _FieldError(("stages", stage_name, "controllers", i),
                                       f"{c} needs a trained policy: enable stages.train with {c} in its "
                                       f"policies, or give stages.{stage_name}.policies.{c}")
+            if train is not None and train.enabled and train.select_seeds:
+                for i, seed in enumerate(train.select_seeds):
+                    if seed in stage.seeds:
+                        raise _FieldError(("stages", "train", "select_seeds", i),
+                                          f"seed {seed} is also one of stages.{stage_name}.seeds: validation seeds "
+                                          "must not be the evaluation's (selecting on them would report the selection)")
             if stage_name == "evaluate":
                 for i, c in enumerate(stage.controllers):
                     allowed = CONTROLLER_ENVS.get(c, ENVS)

@@ -262,6 +262,10 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                     params["perturb"] = True
                 if cfg.reward_accel != "commanded" and env == "ring" and policy != "rl_local":
                     params["reward_accel"] = cfg.reward_accel
+                if cfg.forming_penalty != "always" and env == "ring" and policy == "endurl_safety":
+                    params["forming_penalty"] = cfg.forming_penalty
+                if cfg.select_seeds and env == "ring" and policy != "rl_local":  # a follower's: its leader's
+                    params["select_seeds"] = list(cfg.select_seeds)
                 tags = {"stage": "train", "env": env, "controller": policy, "penetration": _num(p),
                         "seed": str(cfg.seed)}
                 readable = f"train-{env}-{policy}-{penetration_code(p)}"
@@ -492,9 +496,17 @@ def train_policy_trial(params: dict, out_dir: Path, context: dict) -> dict:
     from endurl.rl.train import train_policy
 
     tags = {"trial_key": context["key"], "sweep": context["sweep"]} if "key" in context else {}
+    validator = None
+    if params.get("select_seeds"):
+        from endurl.envs.ring import RING_LENGTH_M
+        from endurl.experiments.selection import ring_leader_validator
+
+        validator = ring_leader_validator(params["policy"], params["select_seeds"],
+                                          params.get("ring_length_m", RING_LENGTH_M))
     out = train_policy(out_dir=out_dir, mlflow_tracking_uri=context.get("tracking_uri"),
                        mlflow_experiment=context.get("experiment", "train"),
-                       mlflow_artifact_root=context.get("artifact_root"), mlflow_tags=tags, csc="auto", **params)
+                       mlflow_artifact_root=context.get("artifact_root"), mlflow_tags=tags, csc="auto",
+                       validator=validator, **params)
     return {"metrics": {k: _plain(v) for k, v in out.metrics.items()},
             "figures": {k: str(v) for k, v in out.figures.items()}, "run_id": out.metrics.get("mlflow_run_id")}
 

@@ -40,7 +40,7 @@ from endurl.envs.bottleneck import (
     GLOBAL_OBS_SIZE,
 )
 from endurl.envs.observations import FOLLOWER_OBS_SIZE, LEADER_OBS_SIZE, RL_LOCAL_OBS_SIZE
-from endurl.envs.rewards import check_reward_accel
+from endurl.envs.rewards import check_forming_penalty, check_reward_accel
 from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS
 
 CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
@@ -114,6 +114,12 @@ class TrainSpec:
     perturb: bool = False  # ring: SPEC §2.2 real-world perturbations of the HVs in training episodes
     # ring leader (a follower's: its leader's): a_n of the reward: commanded, realised or larger (envs/rewards.py)
     reward_accel: str = "commanded"
+    # ring safety+stability leader: Forming penalty "always" (SPEC §5) or only when a_n ≥ 0
+    # ("accelerating", the reference code's rule; envs/rewards.py)
+    forming_penalty: str = "always"
+    # ring leader: validation seeds (never the evaluation's) on which every checkpoint is evaluated
+    # under the perturbed protocol; the policy keeps the best one (rl/train.py). Empty: the last.
+    select_seeds: tuple[int, ...] = ()
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -159,6 +165,21 @@ class TrainSpec:
         if self.reward_accel != "commanded" and self.role not in ("leader", "follower"):
             raise ValueError("reward_accel: only the ring leader's reward (also of a platoon's leader) can charge "
                              "the realised acceleration")
+        check_forming_penalty(self.forming_penalty)
+        seeds = self.select_seeds
+        if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (list, tuple)):
+            raise ValueError(f"select_seeds: must be a list of seeds, got {seeds!r}")
+        for s in seeds:
+            _int("select_seeds", s, 0)
+        if len(set(seeds)) != len(seeds):
+            raise ValueError(f"select_seeds: repeated seed in {list(seeds)}")
+        object.__setattr__(self, "select_seeds", tuple(seeds))
+        if seeds and self.role not in ("leader", "follower"):  # a follower's: its leader's
+            raise ValueError("select_seeds: checkpoint selection is built for the ring leader only")
+        if self.forming_penalty != "always" and (self.role not in ("leader", "follower")
+                                                 or REWARD_OF.get(self.controller) != "safety"):
+            raise ValueError("forming_penalty: only the ring safety+stability leader's reward (also of a platoon's "
+                             "leader) has a Forming penalty")
         if self.perturb and self.env != "ring":
             raise ValueError("perturb: training under perturbations is built for the ring envs only")
         if self.minibatch_size > self.train_batch_size:
@@ -203,9 +224,10 @@ class TrainSpec:
                 "hyper": {**PPO_HYPERPARAMETERS, "lr": self.lr}, "hidden": HIDDEN[self.role], "format": FORMAT[self.role]}
         if self.role == "follower":
             data["leader"] = self.leader_spec().key()
-        for k in ("checkpoint_every",):
-            data.pop(k)
-        for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded")):  # keys from before these options
+        if not self.select_seeds:  # with selection, the snapshot interval changes the result
+            data.pop("checkpoint_every")
+        for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded"),
+                           ("forming_penalty", "always"), ("select_seeds", ())):  # keys from before these options
             if data[k] == default:
                 data.pop(k)
         digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
@@ -229,6 +251,8 @@ class TrainSpec:
             cfg["perturb"] = True
         if self.reward_accel != "commanded" and self.role == "leader":
             cfg["reward_accel"] = self.reward_accel
+        if self.forming_penalty != "always" and self.role == "leader":
+            cfg["forming_penalty"] = self.forming_penalty
         if self.role == "follower":
             if leader_policy_dir is None:
                 raise ValueError("leader_policy_dir: a follower policy trains behind a leader policy")

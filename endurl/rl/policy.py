@@ -46,7 +46,8 @@ class PolicyInfo:
 
     @property
     def module_dir(self) -> Path:
-        return self.path / CHECKPOINT_DIR / "learner_group" / "learner" / "rl_module" / self.module_id
+        # a checkpoint-selected policy keeps its validated checkpoint apart from the last one
+        return self.path / self.meta.get("checkpoint", CHECKPOINT_DIR) / "learner_group" / "learner" / "rl_module" / self.module_id
 
 
 def read_policy_info(policy_dir) -> PolicyInfo:

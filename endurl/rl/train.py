@@ -41,10 +41,14 @@ from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
 
 SPEC_OPTIONS = ("num_envs_per_env_runner", "train_batch_size", "minibatch_size", "csc", "ring_length_m",
                 "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff", "inflow_veh_per_h",
-                "initial_action_std", "perturb", "reward_accel")
+                "initial_action_std", "perturb", "reward_accel", "forming_penalty", "select_seeds")
 STATE_FILE = "train_state.json"
+SELECTION_FILE = "selection.csv"  # one row per validated checkpoint
+SELECTED_DIR = "selected_checkpoint"  # the validated checkpoint the policy keeps
+SNAPSHOT_DIR = ".snapshot"  # a checkpoint as a policy directory, for the validator
 PROGRESS_FILE = "progress.csv"
 CURVE_FILE = "training_curve.png"
+SELECTION_FIGURE = "selection.png"
 
 
 @dataclass
@@ -169,9 +173,74 @@ def _local_csc(csc: str | None, policy_dir: Path, tracking_uri: str | None) -> s
     return str(path)
 
 
+class Selection:
+    """Checkpoint selection on validation seeds: each checkpoint of the run, as a policy
+    directory, goes to ``validator`` (supplied by the caller, e.g. the evaluation protocol of
+    :mod:`endurl.experiments.selection`), which returns its metrics with a ``score`` (None: not
+    eligible). The best score so far (ties: the later checkpoint) is kept in ``selected_checkpoint/``;
+    every row is in ``selection.csv``, so a resumed run knows its best."""
+
+    def __init__(self, spec: TrainSpec, policy_dir: Path, validator, echo) -> None:
+        import pandas as pd
+
+        self.spec, self.dir, self.validator, self.echo = spec, policy_dir, validator, echo
+        f = policy_dir / SELECTION_FILE
+        self.rows = pd.read_csv(f).to_dict("records") if f.is_file() else []
+        self.validation_s = sum(float(r.get("validation_s", 0.0)) for r in self.rows)
+
+    def best(self) -> dict | None:
+        scored = [r for r in self.rows if r.get("score") is not None and math.isfinite(float(r["score"]))]
+        return max(reversed(scored), key=lambda r: float(r["score"])) if scored else None
+
+    def forget_after(self, iteration: int) -> None:
+        self.rows = [r for r in self.rows if int(r["iteration"]) <= iteration]
+
+    def validate(self, iteration: int, ckpt: Path, csc_path: str | None) -> None:
+        import pandas as pd
+
+        t0 = time.perf_counter()
+        snap = self.dir / SNAPSHOT_DIR
+        shutil.rmtree(snap, ignore_errors=True)
+        snap.mkdir(parents=True)
+        shutil.copytree(ckpt, snap / CHECKPOINT_DIR)
+        if csc_path:
+            shutil.copyfile(csc_path, snap / CSC_FILE)
+        _write_meta(self.spec, snap, {"iterations_done": iteration}, None)
+        out = dict(self.validator(snap))
+        score = out.get("score")
+        best = self.best()
+        row = {"iteration": iteration, **out, "validation_s": time.perf_counter() - t0}
+        self.rows.append(row)
+        if score is not None and math.isfinite(score) and (best is None or score >= float(best["score"])):
+            tmp = self.dir / f".{SELECTED_DIR}.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            os.replace(snap / CHECKPOINT_DIR, tmp)
+            shutil.rmtree(self.dir / SELECTED_DIR, ignore_errors=True)
+            os.replace(tmp, self.dir / SELECTED_DIR)
+        shutil.rmtree(snap, ignore_errors=True)
+        self.validation_s += row["validation_s"]
+        pd.DataFrame(self.rows).to_csv(self.dir / SELECTION_FILE, index=False)
+        kept = self.best()
+        self.echo(f"  validation at iteration {iteration}: score {score if score is not None else 'not eligible'}"
+                  f" ({out.get('note', '')}); kept: {kept['iteration'] if kept else 'none yet'}")
+
+    def summary(self) -> dict:
+        best = self.best()
+        if best is None:
+            return {"selected_iteration": None, "validation_time_s": self.validation_s,
+                    "selection_note": "no checkpoint was eligible on the validation seeds: the last one is kept"}
+        return {"selected_iteration": int(best["iteration"]), "selected_score": float(best["score"]),
+                "validation_time_s": self.validation_s, "checkpoint": SELECTED_DIR}
+
+
 def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget_s: float | None,
-         echo, tracking_uri: str | None = None) -> dict:
-    """Train (or resume) ``spec`` into ``policy_dir``; returns the summary of the run."""
+         echo, tracking_uri: str | None = None, validator=None) -> dict:
+    """Train (or resume) ``spec`` into ``policy_dir``; returns the summary of the run. With
+    ``spec.select_seeds``, every checkpoint goes through ``validator`` (:class:`Selection`)."""
+    select = bool(spec.select_seeds) and spec.role == "leader"  # a follower's select_seeds are its leader's
+    if select and validator is None:
+        raise ValueError("select_seeds: checkpoint selection needs a validator (the sweep's train stage and "
+                         "jobs/train_policy.py supply the evaluation protocol's)")
     import pandas as pd
     import torch
 
@@ -192,6 +261,7 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
     algo = ppo_config(spec, str(leader_dir) if leader_dir else None, csc_path, remote_runners=remote).build_algo()
     rows: list[dict] = []
     done, elapsed_before = 0, 0.0
+    selection = Selection(spec, policy_dir, validator, echo) if select else None
     try:
         if state_path.is_file() and ckpt.is_dir():
             state = json.loads(state_path.read_text())
@@ -201,6 +271,8 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
                 if (policy_dir / PROGRESS_FILE).is_file():
                     rows = pd.read_csv(policy_dir / PROGRESS_FILE).to_dict("records")[:done]
                 echo(f"resumed {spec.key()} at iteration {done}")
+        if selection is not None:
+            selection.forget_after(done)
         if done == 0 and spec.initial_action_std is not None:
             set_initial_action_std(algo, MODULE_ID[spec.role], spec.initial_action_std)
         t0 = time.perf_counter()
@@ -221,8 +293,10 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
                     shutil.rmtree(ckpt)
                 os.replace(tmp, ckpt)
                 pd.DataFrame(rows).to_csv(policy_dir / PROGRESS_FILE, index=False)
+                if selection is not None:
+                    selection.validate(done, ckpt, csc_path)
                 state_path.write_text(json.dumps({"key": spec.key(), "iterations_done": done,
-                                                  "train_time_s": elapsed_before + now - t0}))
+                                                  "train_time_s": elapsed_before + time.perf_counter() - t0}))
             r = rows[-1]
             echo(f"  iter {done}/{spec.iterations}: steps {r['env_steps']:.0f}, return {r['episode_return_mean']:.1f}, "
                  f"entropy {r['entropy']:.3f}, kl {r['mean_kl']:.4f}, {r['steps_per_s']:.0f} steps/s")
@@ -242,7 +316,7 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
             # the last iteration that completed episodes (16 sub-envs finish theirs together)
             "final_episode_return_mean": next((r["episode_return_mean"] for r in reversed(rows)
                                                if math.isfinite(r["episode_return_mean"])), float("nan")),
-            "stopped_by_time_budget": stopped_early}
+            "stopped_by_time_budget": stopped_early, **(selection.summary() if selection else {})}
 
 
 def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Path | None) -> dict:
@@ -263,7 +337,8 @@ def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Pa
 
 
 def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = True,
-                  time_budget_s: float | None = None, echo=print, tracking_uri: str | None = None) -> tuple[dict, bool]:
+                  time_budget_s: float | None = None, echo=print, tracking_uri: str | None = None,
+                  validator=None) -> tuple[dict, bool]:
     """``target`` holds the policy of ``spec`` afterwards: copied from the cache (reused) or
     trained (resuming a partial run in ``target``) and published to the cache. Returns the
     policy's metadata and whether it was reused."""
@@ -278,11 +353,11 @@ def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = 
         leader_dir = None
         if spec.role == "follower":
             ensure_policy(spec.leader_spec(), cache_dir, cache_dir / spec.leader_spec().key(),
-                          reuse=True, echo=echo, tracking_uri=tracking_uri)
+                          reuse=True, echo=echo, tracking_uri=tracking_uri, validator=validator)
             leader_dir = target / "leader"
             target.mkdir(parents=True, exist_ok=True)
             _copy_dir(cache_dir / spec.leader_spec().key(), leader_dir)
-        summary = _fit(spec, target, leader_dir, time_budget_s, echo, tracking_uri)
+        summary = _fit(spec, target, leader_dir, time_budget_s, echo, tracking_uri, validator)
         meta = _write_meta(spec, target, summary, leader_dir)
         if target.resolve() != cached.resolve():
             _copy_dir(target, cached)
@@ -309,6 +384,35 @@ def training_curve_figure(progress_csv: Path, path: Path, title: str) -> Path:
     ax2.set_title("training throughput")
     fig.tight_layout()
     fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def selection_figure(selection_csv: Path, path: Path, selected: int | None) -> Path:
+    """The validation metrics of every checkpoint against the iteration, the kept one marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    df = pd.read_csv(selection_csv)
+    panels = [c for c in ("war_mean", "ttc_worst_min_s", "mean_speed_min_mps") if c in df]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(6.5, 2.2 * len(panels)), sharex=True, squeeze=False)
+    labels = {"war_mean": "WAR (mean)", "ttc_worst_min_s": "worst TTC (s)", "mean_speed_min_mps": "ring speed, min (m/s)"}
+    for ax, col in zip(axes[:, 0], panels):
+        y = df[col].replace([float("inf")], float("nan"))
+        ax.plot(df["iteration"], y, "o-", ms=3)
+        ok = df["score"].notna()
+        ax.plot(df["iteration"][~ok], y[~ok], "x", color="tab:red", label="not eligible")
+        if selected is not None:
+            ax.axvline(selected, color="tab:green", lw=1, label=f"kept: iteration {selected}")
+        ax.set_ylabel(labels[col])
+    axes[0, 0].legend(fontsize=7)
+    axes[-1, 0].set_xlabel("PPO iteration")
+    fig.suptitle("checkpoint selection on the validation seeds", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
@@ -347,6 +451,15 @@ def log_to_mlflow(result: TrainResult, spec: TrainSpec, tracking_uri: str, exper
                 v = row.get(name)
                 if v is not None and math.isfinite(v):
                     client.log_metric(rid, f"train/{name}", float(v), step=int(row["env_steps"]))
+    selection = result.policy_dir / SELECTION_FILE
+    if selection.is_file():
+        import pandas as pd
+
+        for row in pd.read_csv(selection).to_dict("records"):
+            for name in ("war_mean", "ttc_worst_min_s", "mean_speed_min_mps", "score"):
+                v = row.get(name)
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    client.log_metric(rid, f"validation/{name}", float(v), step=int(row["iteration"]))
     client.log_artifacts(rid, str(result.policy_dir), artifact_path="policy")
     for path in result.figures.values():
         client.log_artifact(rid, str(path), artifact_path="figures")
@@ -358,12 +471,14 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
                  num_env_runners: int = 0, seed: int = 0, reuse: bool = True, out_dir=None, cache_dir=None,
                  time_budget_s: float | None = None, mlflow_tracking_uri: str | None = None,
                  mlflow_experiment: str = "train", mlflow_artifact_root=None, mlflow_tags: dict | None = None,
-                 echo=print, **options) -> TrainResult:
+                 echo=print, validator=None, **options) -> TrainResult:
     """Train (or reuse) the policy of learned controller ``policy`` for ``env`` at
     ``penetration`` (SPEC §5) into ``out_dir/policy``. ``options``: the other
     :class:`TrainSpec` fields (``num_envs_per_env_runner``, ``train_batch_size``,
     ``minibatch_size``, ``csc``, ``ring_length_m``, ``warmup_steps``, ``horizon_steps``,
-    ``checkpoint_every``); ``csc="auto"`` takes the newest ring CSC of ``mlflow_experiment``."""
+    ``checkpoint_every``, ...); ``csc="auto"`` takes the newest ring CSC of ``mlflow_experiment``.
+    With ``select_seeds``, ``validator(policy_dir) -> {"score": float | None, ...}`` scores each
+    checkpoint and the best one is kept (:class:`Selection`)."""
     if options.get("csc") == "auto":  # the sweep's own CSC, else the ground-truth-label fallback
         options["csc"] = find_csc(mlflow_tracking_uri, mlflow_experiment, env)
     unknown = [k for k in options if k not in SPEC_OPTIONS]
@@ -381,7 +496,7 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
     policy_dir = out / "policy"
     t0 = time.perf_counter()
     meta, reused = ensure_policy(spec, cache, policy_dir, reuse=reuse, time_budget_s=time_budget_s, echo=echo,
-                                 tracking_uri=mlflow_tracking_uri)
+                                 tracking_uri=mlflow_tracking_uri, validator=validator)
     figures = {}
     if (policy_dir / PROGRESS_FILE).is_file():
         figures["training_curve"] = training_curve_figure(
@@ -395,6 +510,12 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
         "role": spec.role, "csc_source": meta.get("csc_source"), "policy_dir": str(policy_dir),
         "policy_key": spec.key(), "trained_penetration": spec.trained_penetration,
     }
+    if spec.select_seeds and spec.role == "leader":
+        metrics.update(selected_iteration=meta.get("selected_iteration"), selected_score=meta.get("selected_score"),
+                       validation_time_s=meta.get("validation_time_s"))
+        if (policy_dir / SELECTION_FILE).is_file():
+            figures["selection"] = selection_figure(policy_dir / SELECTION_FILE, out / SELECTION_FIGURE,
+                                                    meta.get("selected_iteration"))
     result = TrainResult(metrics=metrics, figures=figures, policy_dir=policy_dir)
     if mlflow_tracking_uri:
         metrics["mlflow_run_id"] = log_to_mlflow(result, spec, mlflow_tracking_uri, mlflow_experiment,

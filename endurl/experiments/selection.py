@@ -1,0 +1,71 @@
+"""Checkpoint selection of a ring leader on validation seeds (issue 7).
+
+PPO's checkpoints of one run differ a lot in what the study measures (docs/rl.md: WAR swings
+between 0.3 and 0.95 from one snapshot to the next). Like the CSC keeps its best validation
+checkpoint (SPEC §4), a ring leader trained with ``select_seeds`` keeps the checkpoint that does
+best under the evaluation's own perturbed protocol (SPEC §7) on **validation seeds**, which the
+sweep schema keeps apart from the evaluation's seeds (selecting on the test seeds would report
+the selection, not the policy).
+
+Criterion, fixed before any evaluation (:func:`selection_score`):
+
+- a checkpoint is **eligible** when, on every validation seed, one RV stabilises the ring, WAR is
+  defined, the worst TTC of the RV in the perturbed window is at least 4 s (SPEC §6's critical
+  threshold) and the ring still moves (mean speed in the window ≥ 1 m/s: a halted ring is
+  "stable" with WAR ≈ 1 and TTC ∞, the degenerate pass the SPEC reward can lead to);
+- its **score** is the mean WAR over the validation seeds; the best score is kept (ties: the
+  later checkpoint). With no eligible checkpoint the run keeps its last one and says so.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+CRITICAL_TTC_S = 4.0  # SPEC §6
+MIN_MOVING_SPEED_MPS = 1.0  # a ring below this mean speed in the window has been stopped by the RV
+
+
+def selection_score(runs: Sequence[dict]) -> dict:
+    """Score one checkpoint from its perturbed-protocol metrics on the validation seeds (one dict
+    per seed with ``stable``, ``war``, ``ttc_worst_s``, ``mean_speed``). Returns ``score`` (None
+    if not eligible), the aggregates and a ``note`` saying why a checkpoint is not eligible."""
+    if not runs:
+        raise ValueError("runs: need the metrics of at least one validation seed")
+    wars = [r.get("war") for r in runs]
+    ttcs = [float(r["ttc_worst_s"]) if r.get("ttc_worst_s") is not None else math.nan for r in runs]
+    speeds = [float(r["mean_speed"]) if r.get("mean_speed") is not None else math.nan for r in runs]
+    why = []
+    if not all(r.get("stable") for r in runs):
+        why.append(f"not stable on {sum(not r.get('stable') for r in runs)} of {len(runs)} seeds")
+    if any(w is None or not math.isfinite(float(w)) for w in wars):
+        why.append("WAR undefined")
+    if not all(t >= CRITICAL_TTC_S for t in ttcs):
+        why.append(f"worst TTC {min(ttcs):.2f} s < {CRITICAL_TTC_S:g} s")
+    if not all(v >= MIN_MOVING_SPEED_MPS for v in speeds):
+        why.append(f"ring speed {min(speeds):.2f} m/s < {MIN_MOVING_SPEED_MPS:g} m/s (stopped)")
+    defined = [float(w) for w in wars if w is not None and math.isfinite(float(w))]
+    war_mean = sum(defined) / len(defined) if defined else math.nan
+    return {"score": None if why else war_mean, "war_mean": war_mean,
+            "war_min": min(defined) if defined else math.nan, "ttc_worst_min_s": min(ttcs),
+            "mean_speed_min_mps": min(speeds), "stable_runs": sum(bool(r.get("stable")) for r in runs),
+            "note": "; ".join(why) if why else "eligible"}
+
+
+def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: float,
+                          penetration: float = 0.05, **protocol_options) -> Callable[[Path], dict]:
+    """``validator(policy_dir)`` for :func:`endurl.rl.train.train_policy`: the perturbed protocol
+    on each of ``seeds`` with the checkpoint as the RV's policy, scored by :func:`selection_score`.
+    ``protocol_options`` (e.g. a shorter ``window_s`` in tests) go to ``evaluate``."""
+    from endurl.experiments.protocol import evaluate
+
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("select_seeds: give at least one validation seed")
+
+    def validate(policy_dir: Path) -> dict:
+        runs = [evaluate("ring", controller, penetration, seed, protocol="perturbed", ring_length_m=ring_length_m,
+                         policy=str(policy_dir), **protocol_options).metrics for seed in seeds]
+        return selection_score(runs)
+
+    return validate

@@ -1,0 +1,35 @@
+"""Checkpoint selection on validation seeds (endurl/experiments/selection.py): the criterion on
+hand-made protocol metrics."""
+import math
+
+import pytest
+
+from endurl.experiments.selection import selection_score
+
+
+def run(stable=True, war=0.9, ttc=6.0, speed=4.0):
+    return {"stable": stable, "war": war, "ttc_worst_s": ttc, "mean_speed": speed}
+
+
+def test_an_eligible_checkpoint_scores_its_mean_war():
+    out = selection_score([run(war=0.9), run(war=0.7, ttc=math.inf), run(war=0.8)])
+    assert out["score"] == pytest.approx(0.8) and out["war_min"] == pytest.approx(0.7)
+    assert out["ttc_worst_min_s"] == 6.0 and out["mean_speed_min_mps"] == 4.0
+    assert out["stable_runs"] == 3 and out["note"] == "eligible"
+
+
+@pytest.mark.parametrize("bad, words", [
+    (run(stable=False), "not stable on 1 of 2"),
+    (run(war=None), "WAR undefined"),
+    (run(ttc=3.9), "worst TTC 3.90 s < 4 s"),
+    # a halted ring: "stable", WAR ≈ 1 and no closing-in (TTC ∞), but nobody moves
+    (run(war=0.99, ttc=math.inf, speed=0.01), "(stopped)"),
+])
+def test_a_checkpoint_failing_on_any_seed_is_not_eligible(bad, words):
+    out = selection_score([run(), bad])
+    assert out["score"] is None and words in out["note"]
+
+
+def test_no_runs_is_an_error():
+    with pytest.raises(ValueError, match="runs"):
+        selection_score([])
