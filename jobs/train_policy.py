@@ -44,6 +44,8 @@ def parse(argv=None) -> argparse.Namespace:
                    help="the a_n the ring leader's reward charges (default commanded)")
     p.add_argument("--forming-penalty", choices=("always", "accelerating"), default=None,
                    help="ring safety+stability leader: Forming penalty always (SPEC §5, default) or only when a_n >= 0")
+    p.add_argument("--ttc-penalty", action="store_true",
+                   help="ring leader: add -max(0, 4 s - TTC) to the reward (not in SPEC §5)")
     p.add_argument("--select-seeds", type=int, nargs="+", default=None, metavar="SEED",
                    help="ring leader: keep the checkpoint that scores best under the perturbed protocol on these "
                         "validation seeds (endurl/experiments/selection.py)")
@@ -80,6 +82,8 @@ def main(argv=None) -> int:
         options["reward_accel"] = args.reward_accel
     if args.forming_penalty is not None:
         options["forming_penalty"] = args.forming_penalty
+    if args.ttc_penalty:
+        options["ttc_penalty"] = True
     if args.select_seeds:
         options["select_seeds"] = tuple(args.select_seeds)
     try:

@@ -146,6 +146,10 @@ def test_bad_configuration_is_a_clear_error_before_sumo_starts():
         RingRun(perturb="sometimes")
     with pytest.raises(ValueError, match="reward_accel"):
         RingLeaderEnv(reward_accel="sumo")
+    with pytest.raises(ValueError, match="forming_penalty"):
+        RingLeaderEnv(forming_penalty="never")
+    with pytest.raises(ValueError, match="ttc_penalty"):
+        RingLeaderEnv(ttc_penalty="yes")
     with pytest.raises(ValueError, match="density"):
         RingLeaderEnv(ring_length_m=100.0)  # 220 veh/km: at or above the jam density
 

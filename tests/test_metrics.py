@@ -176,3 +176,11 @@ def test_sumo_reports_the_hbefa3_class_and_fuel():
     assert set(out["kinds"].values()) == {"hv", "rv"}
     assert set(out["classes"].values()) == {"HBEFA3/PC_G_EU4"}
     assert out["fuel_min"] >= 0 and 5 < out["mpg"] < 60  # a plausible passenger-car figure
+
+
+def test_ttc_s_is_the_tables_ttc_elementwise():
+    from endurl.metrics.safety import ttc_s
+
+    out = ttc_s([8.0, 8.0, 0.0, np.inf], [5.0, 3.0, 2.0, 5.0], [3.0, 4.0, 1.0, np.nan])
+    assert out[0] == 4.0 and np.isinf(out[1]) and np.isinf(out[3])
+    assert out[2] == pytest.approx(1e-3)  # the gap is floored at 1 mm, as in the IDM

@@ -105,3 +105,9 @@ def test_forming_penalty_always_or_only_when_not_braking():
         pytest.approx(0.15 * 48 / 9 - 1.6)
     with pytest.raises(ValueError, match="forming_penalty"):
         R.safety_stability_ring_reward(v_star, braking, C.FORMING, "never")
+
+
+def test_ttc_penalty_charges_each_second_below_the_critical_four():
+    # gap 10 m closing at 5 m/s: TTC 2 s → −2; at 2 m/s: TTC 5 s → 0; opening or no leader → 0
+    out = R.ttc_penalty([10.0, 10.0, 10.0, np.inf], [6.0, 6.0, 4.0, 6.0], [1.0, 4.0, 5.0, np.nan])
+    assert np.allclose(out, [-2.0, 0.0, 0.0, 0.0])

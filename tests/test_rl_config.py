@@ -49,6 +49,8 @@ def test_key_changes_with_what_changes_the_policy_only():
     assert sel.select_seeds == (1000, 1001) and a.key() != sel.key()
     # with selection the snapshot interval matters, without it not
     assert sel.key() != TrainSpec("endurl_safety", iterations=10, select_seeds=[1000, 1001], checkpoint_every=5).key()
+    ttc = TrainSpec("endurl_safety", iterations=10, ttc_penalty=True)
+    assert a.key() != ttc.key() and ttc.env_config()["ttc_penalty"] is True and "ttc_penalty" not in a.env_config()
     f2 = TrainSpec("endurl_safety", penetration=0.2, select_seeds=[1000])
     assert f2.leader_spec().key() == TrainSpec("endurl_safety", select_seeds=[1000]).key()
 
@@ -87,6 +89,8 @@ def test_perturbed_training_reaches_the_env_config():
     ({"controller": "endurl_safety", "select_seeds": [1, 1]}, "select_seeds"),
     ({"controller": "endurl_safety", "select_seeds": [-1]}, "select_seeds"),
     ({"controller": "rl_local", "select_seeds": [1000]}, "select_seeds"),
+    ({"controller": "endurl_safety", "ttc_penalty": 1}, "ttc_penalty"),
+    ({"controller": "rl_local", "ttc_penalty": True}, "ttc_penalty"),
 ])
 def test_bad_requests_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):

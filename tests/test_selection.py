@@ -11,8 +11,11 @@ def run(stable=True, war=0.9, ttc=6.0, speed=4.0):
     return {"stable": stable, "war": war, "ttc_worst_s": ttc, "mean_speed": speed}
 
 
+IDM = run(stable=False, war=None, ttc=2.2, speed=3.3)  # the human baseline on a validation seed
+
+
 def test_an_eligible_checkpoint_scores_its_mean_war():
-    out = selection_score([run(war=0.9), run(war=0.7, ttc=math.inf), run(war=0.8)])
+    out = selection_score([run(war=0.9), run(war=0.7, ttc=math.inf), run(war=0.8)], [IDM] * 3)
     assert out["score"] == pytest.approx(0.8) and out["war_min"] == pytest.approx(0.7)
     assert out["ttc_worst_min_s"] == 6.0 and out["mean_speed_min_mps"] == 4.0
     assert out["stable_runs"] == 3 and out["note"] == "eligible"
@@ -21,15 +24,17 @@ def test_an_eligible_checkpoint_scores_its_mean_war():
 @pytest.mark.parametrize("bad, words", [
     (run(stable=False), "not stable on 1 of 2"),
     (run(war=None), "WAR undefined"),
-    (run(ttc=3.9), "worst TTC 3.90 s < 4 s"),
+    (run(ttc=2.1), "worst TTC 2.10 s not above IDM's 2.20 s"),
     # a halted ring: "stable", WAR ≈ 1 and no closing-in (TTC ∞), but nobody moves
     (run(war=0.99, ttc=math.inf, speed=0.01), "(stopped)"),
 ])
 def test_a_checkpoint_failing_on_any_seed_is_not_eligible(bad, words):
-    out = selection_score([run(), bad])
+    out = selection_score([run(), bad], [IDM, IDM])
     assert out["score"] is None and words in out["note"]
 
 
-def test_no_runs_is_an_error():
+def test_no_runs_or_a_missing_baseline_is_an_error():
     with pytest.raises(ValueError, match="runs"):
-        selection_score([])
+        selection_score([], [])
+    with pytest.raises(ValueError, match="idm_runs"):
+        selection_score([run(), run()], [IDM])

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from endurl.csc.labels import CongestionStage
+from endurl.metrics.safety import CRITICAL_TTC_S, ttc_s
 
 # SPEC §5
 LAMBDA_1 = -10.0  # efficiency: accelerating while Congested
@@ -73,6 +74,14 @@ def charged_accel(which: str, commanded, realised):
     if which == "realised":
         return realised
     return np.where(np.abs(realised) > np.abs(commanded), realised, commanded)
+
+
+def ttc_penalty(gap_m, speed_mps, leader_speed_mps):
+    """``−max(0, 4 − TTC)``: 1 per second of time to collision below SPEC §6's critical 4 s
+    (an option of the ring leader's reward, not in SPEC §5). The SPEC reward charges ``|a|``
+    whatever the braking profile, so braking late for a stopped leader (or letting SUMO brake)
+    costs no more than braking early; this term is what makes early braking pay."""
+    return -np.maximum(0.0, CRITICAL_TTC_S - ttc_s(gap_m, speed_mps, leader_speed_mps))
 
 
 def ring_target_speed(speeds_mps) -> float:

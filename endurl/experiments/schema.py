@@ -192,6 +192,8 @@ class TrainStage(Stage):
     # ring leader: keep the checkpoint that scores best under the perturbed protocol on these
     # validation seeds (endurl/experiments/selection.py); none: keep the last iteration
     select_seeds: Annotated[list[Seed], Field(min_length=1), AfterValidator(_unique)] | None = None
+    # ring leader: add −max(0, 4 s − TTC) to its reward (not in SPEC §5; endurl/envs/rewards.py)
+    ttc_penalty: bool = False
 
 
 class EvaluateStage(Stage):

@@ -10,8 +10,8 @@ the selection, not the policy).
 Criterion, fixed before any evaluation (:func:`selection_score`):
 
 - a checkpoint is **eligible** when, on every validation seed, one RV stabilises the ring, WAR is
-  defined, the worst TTC of the RV in the perturbed window is at least 4 s (SPEC §6's critical
-  threshold) and the ring still moves (mean speed in the window ≥ 1 m/s: a halted ring is
+  defined, the worst TTC of the RV in the perturbed window is above the IDM baseline's on the
+  same seed (issue 7's safety bar; the IDM runs are made once per validator) and the ring still moves (mean speed in the window ≥ 1 m/s: a halted ring is
   "stable" with WAR ≈ 1 and TTC ∞, the degenerate pass the SPEC reward can lead to);
 - its **score** is the mean WAR over the validation seeds; the best score is kept (ties: the
   later checkpoint). With no eligible checkpoint the run keeps its last one and says so.
@@ -22,26 +22,30 @@ import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-CRITICAL_TTC_S = 4.0  # SPEC §6
 MIN_MOVING_SPEED_MPS = 1.0  # a ring below this mean speed in the window has been stopped by the RV
 
 
-def selection_score(runs: Sequence[dict]) -> dict:
+def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
     """Score one checkpoint from its perturbed-protocol metrics on the validation seeds (one dict
-    per seed with ``stable``, ``war``, ``ttc_worst_s``, ``mean_speed``). Returns ``score`` (None
-    if not eligible), the aggregates and a ``note`` saying why a checkpoint is not eligible."""
+    per seed with ``stable``, ``war``, ``ttc_worst_s``, ``mean_speed``) against the IDM baseline's
+    on the same seeds (``idm_runs``, same order). Returns ``score`` (None if not eligible), the
+    aggregates and a ``note`` saying why a checkpoint is not eligible."""
     if not runs:
         raise ValueError("runs: need the metrics of at least one validation seed")
+    if len(idm_runs) != len(runs):
+        raise ValueError(f"idm_runs: need one IDM run per validation seed ({len(runs)}), got {len(idm_runs)}")
     wars = [r.get("war") for r in runs]
     ttcs = [float(r["ttc_worst_s"]) if r.get("ttc_worst_s") is not None else math.nan for r in runs]
+    idm_ttcs = [float(r["ttc_worst_s"]) if r.get("ttc_worst_s") is not None else math.nan for r in idm_runs]
     speeds = [float(r["mean_speed"]) if r.get("mean_speed") is not None else math.nan for r in runs]
     why = []
     if not all(r.get("stable") for r in runs):
         why.append(f"not stable on {sum(not r.get('stable') for r in runs)} of {len(runs)} seeds")
     if any(w is None or not math.isfinite(float(w)) for w in wars):
         why.append("WAR undefined")
-    if not all(t >= CRITICAL_TTC_S for t in ttcs):
-        why.append(f"worst TTC {min(ttcs):.2f} s < {CRITICAL_TTC_S:g} s")
+    unsafe = [(t, b) for t, b in zip(ttcs, idm_ttcs) if not t > b]
+    if unsafe:
+        why.append(f"worst TTC {unsafe[0][0]:.2f} s not above IDM's {unsafe[0][1]:.2f} s")
     if not all(v >= MIN_MOVING_SPEED_MPS for v in speeds):
         why.append(f"ring speed {min(speeds):.2f} m/s < {MIN_MOVING_SPEED_MPS:g} m/s (stopped)")
     defined = [float(w) for w in wars if w is not None and math.isfinite(float(w))]
@@ -63,9 +67,14 @@ def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: 
     if not seeds:
         raise ValueError("select_seeds: give at least one validation seed")
 
+    idm: list[dict] = []  # the baseline on the validation seeds, run at the first call
+
     def validate(policy_dir: Path) -> dict:
+        if not idm:
+            idm.extend(evaluate("ring", "idm", penetration, seed, protocol="perturbed", ring_length_m=ring_length_m,
+                                **protocol_options).metrics for seed in seeds)
         runs = [evaluate("ring", controller, penetration, seed, protocol="perturbed", ring_length_m=ring_length_m,
                          policy=str(policy_dir), **protocol_options).metrics for seed in seeds]
-        return selection_score(runs)
+        return selection_score(runs, idm)
 
     return validate

@@ -264,6 +264,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                     params["reward_accel"] = cfg.reward_accel
                 if cfg.forming_penalty != "always" and env == "ring" and policy == "endurl_safety":
                     params["forming_penalty"] = cfg.forming_penalty
+                if cfg.ttc_penalty and env == "ring" and policy != "rl_local":
+                    params["ttc_penalty"] = True
                 if cfg.select_seeds and env == "ring" and policy != "rl_local":  # a follower's: its leader's
                     params["select_seeds"] = list(cfg.select_seeds)
                 tags = {"stage": "train", "env": env, "controller": policy, "penetration": _num(p),

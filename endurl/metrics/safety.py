@@ -27,17 +27,27 @@ def _closing(traj: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     return dv, np.maximum(np.where(np.isfinite(gap), gap, np.inf), MIN_GAP_FLOOR_M)
 
 
-def time_to_collision(traj: pd.DataFrame) -> np.ndarray:
-    """TTC per row: ``gap/(v_f − v_l)`` when closing in (v_f > v_l), else ∞ (SPEC §6).
+CRITICAL_TTC_S = 4.0  # SPEC §6: TTC at or below this is critical
+
+
+def ttc_s(gap_m, speed_mps, leader_speed_mps) -> np.ndarray:
+    """TTC ``gap/(v_f − v_l)`` when closing in (v_f > v_l), else ∞ (SPEC §6), elementwise.
 
     ``gap_m`` is bumper-to-bumper (``s − l`` in the SPEC's front-to-front notation), floored
-    at 1 mm like the IDM's gap.
+    at 1 mm like the IDM's gap; a missing leader (gap or speed not finite) is never closed in on.
     """
-    dv, gap = _closing(traj)
-    out = np.full(len(dv), np.inf)
+    gap = np.asarray(gap_m, dtype=float)
+    dv = np.asarray(speed_mps, dtype=float) - np.asarray(leader_speed_mps, dtype=float)
+    dv = np.where(np.isfinite(gap) & np.isfinite(dv), dv, 0.0)
+    gap = np.maximum(np.where(np.isfinite(gap), gap, np.inf), MIN_GAP_FLOOR_M)
     closing = dv > 0
-    out[closing] = gap[closing] / dv[closing]
-    return out
+    return np.where(closing, gap / np.where(closing, dv, 1.0), np.inf)
+
+
+def time_to_collision(traj: pd.DataFrame) -> np.ndarray:
+    """TTC per row of the trajectory table (:func:`ttc_s`)."""
+    return ttc_s(traj["gap_m"].to_numpy(dtype=float), traj["speed_mps"].to_numpy(dtype=float),
+                 traj["leader_speed_mps"].to_numpy(dtype=float))
 
 
 def drac(traj: pd.DataFrame) -> np.ndarray:

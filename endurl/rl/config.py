@@ -120,6 +120,8 @@ class TrainSpec:
     # ring leader: validation seeds (never the evaluation's) on which every checkpoint is evaluated
     # under the perturbed protocol; the policy keeps the best one (rl/train.py). Empty: the last.
     select_seeds: tuple[int, ...] = ()
+    # ring leader: add −max(0, 4 s − TTC) to its reward (envs/rewards.py; not in SPEC §5)
+    ttc_penalty: bool = False
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -166,6 +168,10 @@ class TrainSpec:
             raise ValueError("reward_accel: only the ring leader's reward (also of a platoon's leader) can charge "
                              "the realised acceleration")
         check_forming_penalty(self.forming_penalty)
+        if not isinstance(self.ttc_penalty, bool):
+            raise ValueError(f"ttc_penalty: must be true or false, got {self.ttc_penalty!r}")
+        if self.ttc_penalty and self.role not in ("leader", "follower"):
+            raise ValueError("ttc_penalty: only the ring leader's reward (also of a platoon's leader) takes it")
         seeds = self.select_seeds
         if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (list, tuple)):
             raise ValueError(f"select_seeds: must be a list of seeds, got {seeds!r}")
@@ -227,7 +233,8 @@ class TrainSpec:
         if not self.select_seeds:  # with selection, the snapshot interval changes the result
             data.pop("checkpoint_every")
         for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded"),
-                           ("forming_penalty", "always"), ("select_seeds", ())):  # keys from before these options
+                           ("forming_penalty", "always"), ("select_seeds", ()),
+                           ("ttc_penalty", False)):  # keys from before these options
             if data[k] == default:
                 data.pop(k)
         digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
@@ -253,6 +260,8 @@ class TrainSpec:
             cfg["reward_accel"] = self.reward_accel
         if self.forming_penalty != "always" and self.role == "leader":
             cfg["forming_penalty"] = self.forming_penalty
+        if self.ttc_penalty and self.role == "leader":
+            cfg["ttc_penalty"] = True
         if self.role == "follower":
             if leader_policy_dir is None:
                 raise ValueError("leader_policy_dir: a follower policy trains behind a leader policy")
