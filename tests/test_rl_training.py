@@ -44,10 +44,14 @@ def main(tmp):
     sel = train_policy("endurl_safety", iterations=2, out_dir=tmp / "selected", select_seeds=[1000],
                        checkpoint_every=1, validator=fake_validator, **tiny)
     out["selected"] = {**sel.metrics, "seen": seen, "figures": sorted(sel.figures)}
-    ray.shutdown()
+    # the protocol's validator runs SUMO in the training process, beside the live algorithm
     from endurl.experiments.selection import ring_leader_validator
     short = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
-    out["real_validator"] = ring_leader_validator("endurl_safety", [3], 260.0, **short)(tmp / "leader" / "policy")
+    real = train_policy("endurl_safety", iterations=1, out_dir=tmp / "validated", select_seeds=[3],
+                        validator=ring_leader_validator("endurl_safety", [3], 260.0, **short), **tiny)
+    out["validated"] = real.metrics
+    out["validated_rows"] = (tmp / "validated" / "policy" / "selection.csv").read_text()
+    ray.shutdown()
 
     from endurl.rl.policy import load_policy
     p = load_policy(tmp / "leader" / "policy")
@@ -172,9 +176,13 @@ def test_checkpoint_selection_keeps_the_best_validated_checkpoint(trained):
 
 
 @pytest.mark.integration
-def test_the_protocol_validator_scores_a_policy_directory(trained):
+def test_the_protocol_validator_scores_checkpoints_during_training(trained):
     _, out = trained
-    v = out["real_validator"]
-    assert set(v) >= {"score", "war_mean", "ttc_worst_min_s", "mean_speed_min_mps", "stable_runs", "note"}
-    assert v["stable_runs"] in (0, 1)
-    assert (v["score"] is None) == (v["note"] != "eligible")
+    header, row = out["validated_rows"].splitlines()
+    cols = dict(zip(header.split(","), row.split(",")))
+    assert set(cols) >= {"iteration", "score", "war_mean", "ttc_worst_min_s", "mean_speed_min_mps", "stable_runs",
+                         "note", "validation_s"}
+    assert cols["iteration"] == "1" and cols["stable_runs"] in ("0", "1") and float(cols["validation_s"]) > 0
+    # a 1-iteration policy on a 15 s horizon is not eligible: the run keeps its last checkpoint and says so
+    if cols["note"] != "eligible":
+        assert out["validated"]["selected_iteration"] is None
