@@ -242,9 +242,10 @@ def test_validation_seeds_must_not_be_the_evaluation_seeds():
     assert msg.startswith("s.yaml: stages.train.select_seeds[1]: seed 1 is also one of stages.evaluate.seeds")
     data["stages"]["train"]["select_seeds"] = [1000, 1001]
     data["stages"]["train"]["forming_penalty"] = "accelerating"
+    data["stages"]["train"]["checkpoint_every"] = 20
     plan = {sp.name: sp for sp in build_plan(parse_sweep(data), check_available=False)}
     train = plan["train"].trials
     assert train and all(t.params["select_seeds"] == [1000, 1001] for t in train)
-    assert all(t.params["forming_penalty"] == "accelerating" for t in train)
+    assert all(t.params["forming_penalty"] == "accelerating" and t.params["checkpoint_every"] == 20 for t in train)
     assert "forming_penalty" in error_of(with_("stages.train", {"policies": ["endurl_safety"],
                                                                 "forming_penalty": "never"}))

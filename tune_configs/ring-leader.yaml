@@ -6,9 +6,14 @@
 #
 #   .venv/bin/python jobs/launch.py tune_configs/ring-leader.yaml
 #
-# Budget: 80 PPO iterations of 9000 env steps (two 4500-step episodes) with 16 sub-envs (720 k
-# steps, 8-15 minutes here depending on the load), with a 28-minute cap (time_budget_s). Where
-# the recipe leaves SPEC §5 (docs/rl.md, "What training taught", says what each choice fixed):
+# Budget: 250 PPO iterations of 9000 env steps (two 4500-step episodes) with 16 sub-envs (2.25 M
+# steps, ~20-22 minutes here), with a 28-minute cap (time_budget_s) that includes the checkpoint
+# selection: every 20 iterations (and the last) the checkpoint runs the perturbed protocol on
+# the validation seeds 1000-1003 (never the evaluation's 0-2) and the policy keeps the best one
+# (endurl/experiments/selection.py: stable, moving, mean worst TTC above IDM's; then mean WAR).
+# Long PPO runs of this reward swing between driving and crawling or halting the ring (docs/rl.md),
+# so the last iteration alone is a lottery.
+# Where the recipe leaves SPEC §5 (docs/rl.md, "What training taught", says what each choice fixed):
 # - initial_action_std 0.3 m/s²: RLlib starts a Gaussian policy at std 3 m/s² on ±3 m/s², whose
 #   noise alone costs ~10 per step under the −4|a| penalty, so the policy learns to crawl;
 # - entropy 0.01 → 0.001 (SPEC: 0.1 → 0.01, tuned for 8-12 M steps; at 0.1 the noise is never shed);
@@ -17,7 +22,8 @@
 # - reward_accel larger: a_n is the larger of the commanded and the realised acceleration, so the
 #   RV pays for SUMO's safe-speed braking (with the commanded one it never brakes for a stopped
 #   leader and lets SUMO do it: worst TTC 1-2 s) and for commands it cannot follow (with the
-#   realised one braking at a standstill is free and it learns to stop the ring).
+#   realised one braking at a standstill is free and it learns to stop the ring);
+# - select_seeds: checkpoint selection on validation seeds (above).
 # Every other hyperparameter is SPEC §5's (lr 5e-5, γ 0.999, λ 0.97, KL 0.02, vf clip 20,
 # 2 epochs, tanh [64, 32, 16]).
 name: ring-leader
@@ -35,11 +41,13 @@ stages:
     policies: [endurl_safety]
     envs: [ring]
     penetrations: [0.05]
-    iterations: 80
+    iterations: 250
+    checkpoint_every: 20
     time_budget_s: 1680
     num_env_runners: 0         # sample in the trial's process; the 16 sub-envs are processes of their own
     perturb: true
     reward_accel: larger
+    select_seeds: [1000, 1001, 1002, 1003]
     ppo:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3

@@ -181,6 +181,7 @@ class TrainStage(Stage):
     seed: Seed = 0
     reuse: bool = True  # reuse a policy trained earlier with the same configuration
     time_budget_s: Annotated[float, Field(gt=0)] | None = None  # stop a policy's training after this wall time
+    checkpoint_every: Annotated[int, Field(ge=1)] | None = None  # iterations between checkpoints (default 10)
     ppo: PPOOptions | None = None
     perturb: bool = False  # ring: train under SPEC §2.2's real-world perturbations of the HVs
     # ring leader: the a_n its reward charges: the commanded acceleration, the realised one (SUMO's

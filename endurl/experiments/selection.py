@@ -43,17 +43,26 @@ def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
         why.append(f"not stable on {sum(not r.get('stable') for r in runs)} of {len(runs)} seeds")
     if any(w is None or not math.isfinite(float(w)) for w in wars):
         why.append("WAR undefined")
-    unsafe = [(t, b) for t, b in zip(ttcs, idm_ttcs) if not t > b]
-    if unsafe:
-        why.append(f"worst TTC {unsafe[0][0]:.2f} s not above IDM's {unsafe[0][1]:.2f} s")
+    ttc_mean, idm_mean = _table_mean(ttcs), _table_mean(idm_ttcs)
+    if not ttc_mean > idm_mean:
+        why.append(f"mean worst TTC {ttc_mean:.2f} s not above IDM's {idm_mean:.2f} s")
     if not all(v >= MIN_MOVING_SPEED_MPS for v in speeds):
         why.append(f"ring speed {min(speeds):.2f} m/s < {MIN_MOVING_SPEED_MPS:g} m/s (stopped)")
     defined = [float(w) for w in wars if w is not None and math.isfinite(float(w))]
     war_mean = sum(defined) / len(defined) if defined else math.nan
     return {"score": None if why else war_mean, "war_mean": war_mean,
-            "war_min": min(defined) if defined else math.nan, "ttc_worst_min_s": min(ttcs),
+            "war_min": min(defined) if defined else math.nan, "ttc_worst_mean_s": ttc_mean,
+            "ttc_worst_min_s": min(ttcs), "idm_ttc_worst_mean_s": idm_mean,
             "mean_speed_min_mps": min(speeds), "stable_runs": sum(bool(r.get("stable")) for r in runs),
             "note": "; ".join(why) if why else "eligible"}
+
+
+def _table_mean(values: Sequence[float]) -> float:
+    """Mean over the finite values, as the results table reports a cell; ∞ if all are ∞."""
+    finite = [v for v in values if math.isfinite(v)]
+    if finite:
+        return sum(finite) / len(finite)
+    return math.inf if values and all(v == math.inf for v in values) else math.nan
 
 
 def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: float,

@@ -256,6 +256,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                           "num_env_runners": cfg.num_env_runners, "seed": cfg.seed, "reuse": cfg.reuse}
                 if cfg.time_budget_s is not None:  # only when given: other sweeps keep their trial keys
                     params["time_budget_s"] = cfg.time_budget_s
+                if cfg.checkpoint_every is not None:
+                    params["checkpoint_every"] = cfg.checkpoint_every
                 if cfg.ppo is not None:
                     params.update({k: v for k, v in cfg.ppo.model_dump().items() if v is not None})
                 if cfg.perturb and env == "ring":  # only when asked for: other sweeps keep their trial keys
