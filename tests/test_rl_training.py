@@ -33,6 +33,8 @@ def main(tmp):
     scores = {1: 0.9, 2: 0.5}  # checkpoint selection: the first checkpoint scores best
     seen = []
     def fake_validator(d):
+        import torch
+        torch.randn(1000), np.random.rand(10)  # as building an RLModule does: draws from the global RNGs
         it = json.loads((d / "policy.json").read_text())["iterations_done"]
         seen.append([it, (d / "checkpoint").is_dir(), (d / "csc_state.pt").is_file() or None])
         return {"score": scores[it], "war_mean": scores[it], "ttc_worst_min_s": 5.0, "mean_speed_min_mps": 3.0}
@@ -44,6 +46,16 @@ def main(tmp):
     sel = train_policy("endurl_safety", iterations=2, out_dir=tmp / "selected", select_seeds=[1000],
                        checkpoint_every=1, validator=fake_validator, **tiny)
     out["selected"] = {**sel.metrics, "seen": seen, "figures": sorted(sel.figures)}
+    # selection only observes: the last checkpoint is the one of the same run without selection
+    import torch
+    from ray.rllib.core.rl_module.rl_module import RLModule
+    probe = torch.from_numpy(np.random.default_rng(1).uniform(0, 1, size=(4, 9)).astype(np.float32))
+    def last_actions(run):
+        m = RLModule.from_checkpoint(str(tmp / run / "policy" / "checkpoint" / "learner_group" / "learner" /
+                                         "rl_module" / "default_policy"))
+        with torch.no_grad():
+            return m.forward_inference({"obs": probe})["action_dist_inputs"].numpy()
+    out["selection_observes_only"] = bool(np.array_equal(last_actions("selected"), last_actions("leader")))
     # the protocol's validator runs SUMO in the training process, beside the live algorithm
     from endurl.experiments.selection import ring_leader_validator
     short = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
@@ -173,6 +185,7 @@ def test_checkpoint_selection_keeps_the_best_validated_checkpoint(trained):
     last = pdir / "checkpoint" / "learner_group" / "learner" / "rl_module" / "default_policy"
     assert filecmp.dircmp(kept, last).diff_files or filecmp.dircmp(kept, last).common_funny
     assert out["selected"]["policy_key"] != out["leader"]["policy_key"]
+    assert out["selection_observes_only"]
 
 
 @pytest.mark.integration

@@ -269,7 +269,10 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                 if cfg.ttc_penalty and env == "ring" and policy != "rl_local":
                     params["ttc_penalty"] = True
                 if cfg.select_seeds and env == "ring" and policy != "rl_local":  # a follower's: its leader's
+                    from endurl.rl.config import SELECTION_FORMAT
+
                     params["select_seeds"] = list(cfg.select_seeds)
+                    params["selection_format"] = SELECTION_FORMAT  # a new selection code trains anew
                 tags = {"stage": "train", "env": env, "controller": policy, "penetration": _num(p),
                         "seed": str(cfg.seed)}
                 readable = f"train-{env}-{policy}-{penetration_code(p)}"
@@ -500,6 +503,7 @@ def train_policy_trial(params: dict, out_dir: Path, context: dict) -> dict:
     from endurl.rl.train import train_policy
 
     tags = {"trial_key": context["key"], "sweep": context["sweep"]} if "key" in context else {}
+    params = {k: v for k, v in params.items() if k != "selection_format"}  # in the trial key only
     validator = None
     if params.get("select_seeds"):
         from endurl.envs.ring import RING_LENGTH_M

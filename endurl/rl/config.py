@@ -47,6 +47,9 @@ CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
 # bumped whenever an env or reward changes what a role's policy learns, so the policy cache never
 # hands back a policy trained on other code (leader 2 was the realised-acceleration reward, since
 # withdrawn); a follower's key also holds its leader's key
+# checkpoint selection's behaviour (in the policy key and the sweep's train trial key when
+# select_seeds is set): 2 = the validation leaves the trainer's RNGs as they were (rl/train.py)
+SELECTION_FORMAT = 2
 FORMAT = {"leader": 1, "follower": 1, "local": 1, "dispersed": 1, "global": 1}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
 LEADER_PENETRATION = 0.05  # SPEC §1.1: one RV; the leader policy of every platoon
@@ -232,6 +235,8 @@ class TrainSpec:
             data["leader"] = self.leader_spec().key()
         if not self.select_seeds:  # with selection, the snapshot interval changes the result
             data.pop("checkpoint_every")
+        else:
+            data["selection_format"] = SELECTION_FORMAT
         for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded"),
                            ("forming_penalty", "always"), ("select_seeds", ()),
                            ("ttc_penalty", False)):  # keys from before these options

@@ -173,6 +173,26 @@ def _local_csc(csc: str | None, policy_dir: Path, tracking_uri: str | None) -> s
     return str(path)
 
 
+def _without_touching_rngs(fn, *args) -> dict:
+    """``fn(*args)`` with the global torch, numpy and Python RNG states put back afterwards: the
+    validator builds RLModules (whose initialisation draws from torch's global RNG, which the
+    env runner samples its actions from), so without this a run with selection would follow
+    another training trajectory than the same run without it (measured: identical up to the
+    first validation, then diverging)."""
+    import random
+
+    import numpy as np
+    import torch
+
+    py_state, np_state = random.getstate(), np.random.get_state()
+    try:
+        with torch.random.fork_rng(devices=[]):
+            return dict(fn(*args))
+    finally:
+        random.setstate(py_state)
+        np.random.set_state(np_state)
+
+
 class Selection:
     """Checkpoint selection on validation seeds: each checkpoint of the run, as a policy
     directory, goes to ``validator`` (supplied by the caller, e.g. the evaluation protocol of
@@ -206,7 +226,7 @@ class Selection:
         if csc_path:
             shutil.copyfile(csc_path, snap / CSC_FILE)
         _write_meta(self.spec, snap, {"iterations_done": iteration}, None)
-        out = dict(self.validator(snap))
+        out = _without_touching_rngs(self.validator, snap)
         score = out.get("score")
         best = self.best()
         row = {"iteration": iteration, **out, "validation_s": time.perf_counter() - t0}
