@@ -7,7 +7,7 @@
 #   .venv/bin/python jobs/launch.py tune_configs/ring-leader.yaml
 #
 # Budget: 250 PPO iterations of 9000 env steps (two 4500-step episodes) with 16 sub-envs (2.25 M
-# steps, ~20-22 minutes here), with a 28-minute cap (time_budget_s) that includes the checkpoint
+# steps, ~27 minutes here with the selection), with a 28-minute cap (time_budget_s) that includes the checkpoint
 # selection: every 20 iterations (and the last) the checkpoint runs the perturbed protocol on
 # the validation seeds 1000-1003 (never the evaluation's 0-2) and the policy keeps the best one
 # (endurl/experiments/selection.py: stable, moving, mean worst TTC above IDM's; then mean WAR).

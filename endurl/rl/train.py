@@ -417,9 +417,10 @@ def selection_figure(selection_csv: Path, path: Path, selected: int | None) -> P
     import pandas as pd
 
     df = pd.read_csv(selection_csv)
-    panels = [c for c in ("war_mean", "ttc_worst_min_s", "mean_speed_min_mps") if c in df]
+    panels = [c for c in ("war_mean", "ttc_worst_mean_s", "mean_speed_min_mps") if c in df]
     fig, axes = plt.subplots(len(panels), 1, figsize=(6.5, 2.2 * len(panels)), sharex=True, squeeze=False)
-    labels = {"war_mean": "WAR (mean)", "ttc_worst_min_s": "worst TTC (s)", "mean_speed_min_mps": "ring speed, min (m/s)"}
+    labels = {"war_mean": "WAR (mean)", "ttc_worst_mean_s": "worst TTC, mean (s)",
+              "mean_speed_min_mps": "ring speed, min (m/s)"}
     for ax, col in zip(axes[:, 0], panels):
         y = df[col].replace([float("inf")], float("nan"))
         ax.plot(df["iteration"], y, "o-", ms=3)
@@ -427,6 +428,9 @@ def selection_figure(selection_csv: Path, path: Path, selected: int | None) -> P
         ax.plot(df["iteration"][~ok], y[~ok], "x", color="tab:red", label="not eligible")
         if selected is not None:
             ax.axvline(selected, color="tab:green", lw=1, label=f"kept: iteration {selected}")
+        if col == "ttc_worst_mean_s" and "idm_ttc_worst_mean_s" in df:
+            ax.axhline(float(df["idm_ttc_worst_mean_s"].iloc[0]), color="0.5", ls="--", lw=1, label="IDM")
+            ax.set_yscale("log")
         ax.set_ylabel(labels[col])
     axes[0, 0].legend(fontsize=7)
     axes[-1, 0].set_xlabel("PPO iteration")
@@ -476,7 +480,7 @@ def log_to_mlflow(result: TrainResult, spec: TrainSpec, tracking_uri: str, exper
         import pandas as pd
 
         for row in pd.read_csv(selection).to_dict("records"):
-            for name in ("war_mean", "ttc_worst_min_s", "mean_speed_min_mps", "score"):
+            for name in ("war_mean", "ttc_worst_mean_s", "ttc_worst_min_s", "mean_speed_min_mps", "score"):
                 v = row.get(name)
                 if isinstance(v, (int, float)) and math.isfinite(v):
                     client.log_metric(rid, f"validation/{name}", float(v), step=int(row["iteration"]))
