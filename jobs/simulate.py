@@ -95,8 +95,8 @@ def protocol_call(args: argparse.Namespace) -> dict:
         raise ValueError("perturb: with --protocol, use --protocol perturbed for perturbations")
     if args.protocol == "perturbed" and args.n_rv is None and args.penetration == 0 and args.controller != "idm":
         raise ValueError(f"penetration: controller {args.controller!r} needs RVs (penetration > 0 or --n-rv)")
-    call = dict(env=args.env, controller=args.controller, penetration=args.penetration, seed=args.seed,
-                density=args.density, inflow=args.inflow, protocol=args.protocol)
+    call = {"env": args.env, "controller": args.controller, "penetration": args.penetration, "seed": args.seed,
+                "density": args.density, "inflow": args.inflow, "protocol": args.protocol}
     for name, value in (("n_rv", args.n_rv), ("ring_length_m", args.length), ("profile", args.profile),
                         ("warmup_steps", args.warmup_steps), ("stabilization_horizon_s", args.horizon_s),
                         ("window_s", args.window_s)):

@@ -67,9 +67,9 @@ def main(argv=None) -> int:
     from endurl.rl.config import TrainSpec
     from endurl.rl.train import train_policy
 
-    options = dict(num_envs_per_env_runner=args.num_envs_per_env_runner, train_batch_size=args.train_batch_size,
-                   minibatch_size=args.minibatch_size, csc=args.csc, warmup_steps=args.warmup_steps,
-                   horizon_steps=args.horizon_steps)
+    options = {"num_envs_per_env_runner": args.num_envs_per_env_runner, "train_batch_size": args.train_batch_size,
+                   "minibatch_size": args.minibatch_size, "csc": args.csc, "warmup_steps": args.warmup_steps,
+                   "horizon_steps": args.horizon_steps}
     if args.lr is not None:
         options["lr"] = args.lr
     if args.entropy_coeff is not None:

@@ -40,13 +40,13 @@ def table(rows):
 def test_ttc_and_drac_worked_over_the_rvs():
     t = table([
         # RV closing in: gap 10, 8 vs 6 m/s → TTC 10/2 = 5 s, DRAC 2²/10 = 0.4
-        dict(step=0, vehicle_id="rv_a", kind="rv", speed_mps=8.0, leader_speed_mps=6.0, gap_m=10.0),
+        {"step": 0, "vehicle_id": "rv_a", "kind": "rv", "speed_mps": 8.0, "leader_speed_mps": 6.0, "gap_m": 10.0},
         # RV closing in harder: gap 4, 7 vs 5 → TTC 2 s, DRAC 4/4 = 1
-        dict(step=1, vehicle_id="rv_a", kind="rv", speed_mps=7.0, leader_speed_mps=5.0, gap_m=4.0),
+        {"step": 1, "vehicle_id": "rv_a", "kind": "rv", "speed_mps": 7.0, "leader_speed_mps": 5.0, "gap_m": 4.0},
         # RV opening the gap: TTC ∞, DRAC 0
-        dict(step=0, vehicle_id="rv_b", kind="rv", speed_mps=5.0, leader_speed_mps=6.0, gap_m=3.0),
+        {"step": 0, "vehicle_id": "rv_b", "kind": "rv", "speed_mps": 5.0, "leader_speed_mps": 6.0, "gap_m": 3.0},
         # an HV about to crash does not count: the metrics are about the RVs
-        dict(step=0, vehicle_id="hv_c", kind="hv", speed_mps=10.0, leader_speed_mps=0.0, gap_m=1.0),
+        {"step": 0, "vehicle_id": "hv_c", "kind": "hv", "speed_mps": 10.0, "leader_speed_mps": 0.0, "gap_m": 1.0},
     ])
     assert time_to_collision(t).tolist() == [5.0, 2.0, INF, 0.1]
     assert drac(t) == pytest.approx([0.4, 1.0, 0.0, 100.0])
@@ -55,15 +55,15 @@ def test_ttc_and_drac_worked_over_the_rvs():
 
 def test_no_closing_approach_gives_infinite_ttc_and_zero_drac():
     t = table([
-        dict(step=0, vehicle_id="rv", kind="rv", speed_mps=5.0, leader_speed_mps=5.0, gap_m=6.0),  # equal speeds
-        dict(step=1, vehicle_id="rv", kind="rv", speed_mps=5.0, leader_speed_mps=7.0, gap_m=6.0),  # opening
-        dict(step=2, vehicle_id="rv", kind="rv", speed_mps=9.0),  # no leader: gap ∞, leader speed nan
+        {"step": 0, "vehicle_id": "rv", "kind": "rv", "speed_mps": 5.0, "leader_speed_mps": 5.0, "gap_m": 6.0},  # equal speeds
+        {"step": 1, "vehicle_id": "rv", "kind": "rv", "speed_mps": 5.0, "leader_speed_mps": 7.0, "gap_m": 6.0},  # opening
+        {"step": 2, "vehicle_id": "rv", "kind": "rv", "speed_mps": 9.0},  # no leader: gap ∞, leader speed nan
     ])
     assert worst_ttc(t) == INF and worst_drac(t) == 0.0
 
 
 def test_without_rvs_every_vehicle_is_measured():
-    t = table([dict(step=0, vehicle_id="hv_0", kind="hv", speed_mps=6.0, leader_speed_mps=4.0, gap_m=8.0)])
+    t = table([{"step": 0, "vehicle_id": "hv_0", "kind": "hv", "speed_mps": 6.0, "leader_speed_mps": 4.0, "gap_m": 8.0}])
     assert worst_ttc(t) == 4.0 and worst_drac(t) == pytest.approx(0.5)
 
 
@@ -72,12 +72,12 @@ def test_fuel_economy_worked_and_a_vehicle_leaving_and_reentering():
     dt = 0.5
     rows = []
     for k in range(4):  # A: 10 m/s for 4 steps = 20 m, 250 mg per step = 1000 mg
-        rows.append(dict(step=k, vehicle_id="A", kind="hv", speed_mps=10.0, fuel_mg=250.0))
+        rows.append({"step": k, "vehicle_id": "A", "kind": "hv", "speed_mps": 10.0, "fuel_mg": 250.0})
     for k in (0, 1, 6, 7):  # B leaves after step 1 and re-enters at 6: 4 rows × 8 m/s × 0.5 s = 16 m, 400 mg
-        rows.append(dict(step=k, vehicle_id="B", kind="rv", speed_mps=8.0, fuel_mg=100.0))
-    rows.append(dict(step=0, vehicle_id="C", kind="hv", speed_mps=3.0, fuel_mg=0.0))  # fuel cut-off: no mpg
+        rows.append({"step": k, "vehicle_id": "B", "kind": "rv", "speed_mps": 8.0, "fuel_mg": 100.0})
+    rows.append({"step": 0, "vehicle_id": "C", "kind": "hv", "speed_mps": 3.0, "fuel_mg": 0.0})  # fuel cut-off: no mpg
     per = fuel_economy_per_vehicle(table(rows), dt)
-    gallons = lambda mg: mg * 1e-6 / 0.737 / 3.785411784  # noqa: E731  mg → kg → L (0.737 kg/L) → US gal
+    gallons = lambda mg: mg * 1e-6 / 0.737 / 3.785411784
     mpg_a = (20 / 1609.344) / gallons(1000)
     mpg_b = (16 / 1609.344) / gallons(400)
     assert per.loc["A", "miles"] == pytest.approx(20 / 1609.344)
@@ -92,18 +92,18 @@ def test_fuel_economy_worked_and_a_vehicle_leaving_and_reentering():
 # -- throughput -------------------------------------------------------------------------------------
 def test_ring_throughput_counts_passes_of_the_fixed_point():
     L, dt = 100.0, 0.1
-    rows = [dict(step=k, vehicle_id="a", kind="hv", x_m=(90.0 + 5 * k) % L) for k in range(10)]  # passes 0 once
+    rows = [{"step": k, "vehicle_id": "a", "kind": "hv", "x_m": (90.0 + 5 * k) % L} for k in range(10)]  # passes 0 once
     # b leaves the table over the point (steps 3..5 missing) and re-enters behind it: no pass is seen
-    rows += [dict(step=k, vehicle_id="b", kind="hv", x_m=(95.0 + 2 * k) % L) for k in (0, 1, 2, 6, 7, 8, 9)]
+    rows += [{"step": k, "vehicle_id": "b", "kind": "hv", "x_m": (95.0 + 2 * k) % L} for k in (0, 1, 2, 6, 7, 8, 9)]
     # 1 pass in 10 steps of 0.1 s = 1 s → 3600 veh/h
     assert ring_throughput_veh_per_h(table(rows), L, dt) == pytest.approx(3600.0)
 
 
 def test_exit_throughput_counts_vehicles_that_leave_once():
     dt = 0.5
-    rows = [dict(step=k, vehicle_id="a", kind="hv") for k in range(4)]  # leaves after step 3
-    rows += [dict(step=k, vehicle_id="b", kind="hv") for k in (0, 1, 6, 7, 8, 9)]  # gap, still there at the end
-    rows += [dict(step=k, vehicle_id="c", kind="rv") for k in range(10)]  # still on the road
+    rows = [{"step": k, "vehicle_id": "a", "kind": "hv"} for k in range(4)]  # leaves after step 3
+    rows += [{"step": k, "vehicle_id": "b", "kind": "hv"} for k in (0, 1, 6, 7, 8, 9)]  # gap, still there at the end
+    rows += [{"step": k, "vehicle_id": "c", "kind": "rv"} for k in range(10)]  # still on the road
     # 1 vehicle left in 10 steps × 0.5 s = 5 s → 720 veh/h
     assert exit_throughput_veh_per_h(table(rows), dt) == pytest.approx(720.0)
 
@@ -121,7 +121,7 @@ def test_stabilization_worked_on_a_table():
     rows = []
     for k in range(10):
         speeds = [4.0, 5.0, 6.0] if k < 5 else [5.0 + 0.1 * k] * 3
-        rows += [dict(step=k, vehicle_id=f"v{i}", kind="hv", speed_mps=s) for i, s in enumerate(speeds)]
+        rows += [{"step": k, "vehicle_id": f"v{i}", "kind": "hv", "speed_mps": s} for i, s in enumerate(speeds)]
     t = table(rows)
     st = stabilization(t, takeover_step=2, dt=0.1, run_steps=3)
     assert st.stable and st.stable_step == 5
@@ -134,17 +134,17 @@ def test_stabilization_worked_on_a_table():
 
 # -- CAV and WAR ------------------------------------------------------------------------------------
 def test_cav_is_the_worst_rv_acceleration_spread():
-    rows = [dict(step=k, vehicle_id="rv_a", kind="rv", accel_mps2=a) for k, a in enumerate([1, -1, 1, -1])]
-    rows += [dict(step=k, vehicle_id="rv_b", kind="rv", accel_mps2=0.5) for k in range(4)]
-    rows += [dict(step=k, vehicle_id="hv", kind="hv", accel_mps2=a) for k, a in enumerate([3, -3, 3, -3])]
+    rows = [{"step": k, "vehicle_id": "rv_a", "kind": "rv", "accel_mps2": a} for k, a in enumerate([1, -1, 1, -1])]
+    rows += [{"step": k, "vehicle_id": "rv_b", "kind": "rv", "accel_mps2": 0.5} for k in range(4)]
+    rows += [{"step": k, "vehicle_id": "hv", "kind": "hv", "accel_mps2": a} for k, a in enumerate([3, -3, 3, -3])]
     # rv_a: mean 0, Σ(a−0)² = 4, ddof 1 → √(4/3) = 1.1547; rv_b: 0; the HV does not count
     assert controller_acceleration_variation(table(rows)) == pytest.approx(math.sqrt(4 / 3))
 
 
 def test_war_worked_and_its_edge_cases():
-    rows = [dict(step=k, vehicle_id="lead", kind="hv", speed_mps=v) for k, v in enumerate([9, 5, 3, 4, 5])]
-    rows += [dict(step=k, vehicle_id="rv", kind="rv", speed_mps=5.0) for k in range(5)]
-    rows += [dict(step=k, vehicle_id="follow", kind="hv", speed_mps=v) for k, v in enumerate([1, 5, 4.5, 5, 5])]
+    rows = [{"step": k, "vehicle_id": "lead", "kind": "hv", "speed_mps": v} for k, v in enumerate([9, 5, 3, 4, 5])]
+    rows += [{"step": k, "vehicle_id": "rv", "kind": "rv", "speed_mps": 5.0} for k in range(5)]
+    rows += [{"step": k, "vehicle_id": "follow", "kind": "hv", "speed_mps": v} for k, v in enumerate([1, 5, 4.5, 5, 5])]
     t = table(rows)
     # window steps 1..4: lead drops 5 → 3 (Δ 2), follow 5 → 4.5 (Δ 0.5): WAR = 1 − 0.5/2 = 0.75
     assert wave_attenuation_ratio(t, "lead", "follow", 1, 5) == pytest.approx(0.75)

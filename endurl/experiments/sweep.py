@@ -322,7 +322,7 @@ class Driver:
         logging.getLogger("ray.tune.tune").setLevel(logging.CRITICAL)
 
         t0 = time.perf_counter()
-        common = dict(log_to_driver=self.verbose, logging_level=logging.WARNING)
+        common = {"log_to_driver": self.verbose, "logging_level": logging.WARNING}
         if self.address:
             ray.init(address=self.address, **common)
         else:
