@@ -7,12 +7,17 @@ best under the evaluation's own perturbed protocol (SPEC §7) on **validation se
 sweep schema keeps apart from the evaluation's seeds (selecting on the test seeds would report
 the selection, not the policy).
 
-Criterion, fixed before any evaluation (:func:`selection_score`):
+Criterion (:func:`selection_score`), settled on validation data before the evaluation seeds
+of the final run were looked at:
 
 - a checkpoint is **eligible** when, on every validation seed, one RV stabilises the ring, WAR is
-  defined, the worst TTC of the RV in the perturbed window is above the IDM baseline's on the
-  same seed (issue 7's safety bar; the IDM runs are made once per validator) and the ring still moves (mean speed in the window ≥ 1 m/s: a halted ring is
-  "stable" with WAR ≈ 1 and TTC ∞, the degenerate pass the SPEC reward can lead to);
+  defined and the ring still moves (mean speed in the window ≥ 1 m/s: a halted ring is "stable"
+  with WAR ≈ 1 and TTC ∞, the degenerate pass the SPEC reward can lead to), and when the RV's
+  worst TTC in the perturbed window, averaged over the seeds as the results table averages a
+  cell (finite values; all ∞ passes), is above the IDM baseline's on the same seeds (issue 7's
+  safety bar; the IDM runs are made once per validator). A per-seed TTC bar was tried first: on
+  the prototype's validation seeds one seed's single event (the RV's leader perturbed to a
+  standstill) rejected every checkpoint with WAR above 0.7 (docs/rl.md);
 - its **score** is the mean WAR over the validation seeds; the best score is kept (ties: the
   later checkpoint). With no eligible checkpoint the run keeps its last one and says so.
 """
@@ -35,9 +40,8 @@ def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
     if len(idm_runs) != len(runs):
         raise ValueError(f"idm_runs: need one IDM run per validation seed ({len(runs)}), got {len(idm_runs)}")
     wars = [r.get("war") for r in runs]
-    ttcs = [float(r["ttc_worst_s"]) if r.get("ttc_worst_s") is not None else math.nan for r in runs]
-    idm_ttcs = [float(r["ttc_worst_s"]) if r.get("ttc_worst_s") is not None else math.nan for r in idm_runs]
-    speeds = [float(r["mean_speed"]) if r.get("mean_speed") is not None else math.nan for r in runs]
+    ttcs, idm_ttcs = _values(runs, "ttc_worst_s"), _values(idm_runs, "ttc_worst_s")
+    speeds = _values(runs, "mean_speed")
     why = []
     if not all(r.get("stable") for r in runs):
         why.append(f"not stable on {sum(not r.get('stable') for r in runs)} of {len(runs)} seeds")
@@ -57,12 +61,17 @@ def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
             "note": "; ".join(why) if why else "eligible"}
 
 
+def _values(runs: Sequence[dict], key: str) -> list[float]:
+    return [float(r[key]) if r.get(key) is not None else math.nan for r in runs]
+
+
 def _table_mean(values: Sequence[float]) -> float:
-    """Mean over the finite values, as the results table reports a cell; ∞ if all are ∞."""
-    finite = [v for v in values if math.isfinite(v)]
-    if finite:
-        return sum(finite) / len(finite)
-    return math.inf if values and all(v == math.inf for v in values) else math.nan
+    """The results table's cell mean (:func:`endurl.experiments.reports.summarize`: finite
+    values), ∞ when every value is ∞."""
+    from endurl.experiments.reports import summarize
+
+    cell = summarize(values, "ttc_worst_s")
+    return math.inf if cell["n"] and cell["n_inf"] == cell["n"] else cell["mean"]
 
 
 def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: float,

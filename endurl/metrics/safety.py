@@ -19,44 +19,40 @@ def controlled_rows(traj: pd.DataFrame) -> pd.DataFrame:
     return traj[rv] if rv.any() else traj
 
 
-def _closing(traj: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
-    """``(closing speed v_f − v_l, gap)``; the closing speed is 0 without a leader."""
-    gap = traj["gap_m"].to_numpy(dtype=float)
-    dv = traj["speed_mps"].to_numpy(dtype=float) - traj["leader_speed_mps"].to_numpy(dtype=float)
+CRITICAL_TTC_S = 4.0  # SPEC §6: TTC at or below this is critical
+
+
+def _closing(gap_m, speed_mps, leader_speed_mps) -> tuple[np.ndarray, np.ndarray]:
+    """``(closing speed v_f − v_l, gap)`` as arrays: the closing speed is 0 without a leader (gap
+    or leader speed not finite); the gap is floored at 1 mm like the IDM's."""
+    gap = np.asarray(gap_m, dtype=float)
+    dv = np.asarray(speed_mps, dtype=float) - np.asarray(leader_speed_mps, dtype=float)
     dv = np.where(np.isfinite(gap) & np.isfinite(dv), dv, 0.0)
     return dv, np.maximum(np.where(np.isfinite(gap), gap, np.inf), MIN_GAP_FLOOR_M)
 
 
-CRITICAL_TTC_S = 4.0  # SPEC §6: TTC at or below this is critical
+def _columns(traj: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The table's ``(gap, speed, leader speed)`` columns."""
+    return tuple(traj[c].to_numpy(dtype=float) for c in ("gap_m", "speed_mps", "leader_speed_mps"))
 
 
 def ttc_s(gap_m, speed_mps, leader_speed_mps) -> np.ndarray:
     """TTC ``gap/(v_f − v_l)`` when closing in (v_f > v_l), else ∞ (SPEC §6), elementwise.
-
-    ``gap_m`` is bumper-to-bumper (``s − l`` in the SPEC's front-to-front notation), floored
-    at 1 mm like the IDM's gap; a missing leader (gap or speed not finite) is never closed in on.
-    """
-    gap = np.asarray(gap_m, dtype=float)
-    dv = np.asarray(speed_mps, dtype=float) - np.asarray(leader_speed_mps, dtype=float)
-    dv = np.where(np.isfinite(gap) & np.isfinite(dv), dv, 0.0)
-    gap = np.maximum(np.where(np.isfinite(gap), gap, np.inf), MIN_GAP_FLOOR_M)
+    ``gap_m`` is bumper-to-bumper (``s − l`` in the SPEC's front-to-front notation)."""
+    dv, gap = _closing(gap_m, speed_mps, leader_speed_mps)
     closing = dv > 0
     return np.where(closing, gap / np.where(closing, dv, 1.0), np.inf)
 
 
 def time_to_collision(traj: pd.DataFrame) -> np.ndarray:
     """TTC per row of the trajectory table (:func:`ttc_s`)."""
-    return ttc_s(traj["gap_m"].to_numpy(dtype=float), traj["speed_mps"].to_numpy(dtype=float),
-                 traj["leader_speed_mps"].to_numpy(dtype=float))
+    return ttc_s(*_columns(traj))
 
 
 def drac(traj: pd.DataFrame) -> np.ndarray:
     """DRAC per row: ``(v_f − v_l)²/gap`` when closing in, else 0 (SPEC §6), in m/s²."""
-    dv, gap = _closing(traj)
-    out = np.zeros(len(dv))
-    closing = dv > 0
-    out[closing] = dv[closing] ** 2 / gap[closing]
-    return out
+    dv, gap = _closing(*_columns(traj))
+    return np.where(dv > 0, dv**2 / gap, 0.0)
 
 
 def worst_ttc(traj: pd.DataFrame) -> float:
