@@ -45,7 +45,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--forming-penalty", choices=("always", "accelerating"), default=None,
                    help="ring safety+stability leader: Forming penalty always (SPEC §5, default) or only when a_n >= 0")
     p.add_argument("--ttc-penalty", action="store_true",
-                   help="ring leader: add -max(0, 4 s - TTC) to the reward (not in SPEC §5)")
+                   help="ring leader: add -max(0, T - TTC) to the reward, T = --ttc-penalty-below (not in SPEC §5)")
+    p.add_argument("--ttc-penalty-below", type=float, default=None, metavar="S",
+                   help="the TTC penalty's threshold T in seconds (default 4, SPEC §6's critical TTC)")
     p.add_argument("--select-seeds", type=int, nargs="+", default=None, metavar="SEED",
                    help="ring leader: keep the checkpoint that scores best under the perturbed protocol on these "
                         "validation seeds (endurl/experiments/selection.py)")
@@ -84,6 +86,8 @@ def main(argv=None) -> int:
         options["forming_penalty"] = args.forming_penalty
     if args.ttc_penalty:
         options["ttc_penalty"] = True
+    if args.ttc_penalty_below is not None:
+        options["ttc_penalty_below_s"] = args.ttc_penalty_below
     if args.select_seeds:
         options["select_seeds"] = tuple(args.select_seeds)
     try:

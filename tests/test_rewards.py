@@ -111,3 +111,8 @@ def test_ttc_penalty_charges_each_second_below_the_critical_four():
     # gap 10 m closing at 5 m/s: TTC 2 s → −2; at 2 m/s: TTC 5 s → 0; opening or no leader → 0
     out = R.ttc_penalty([10.0, 10.0, 10.0, np.inf], [6.0, 6.0, 4.0, 6.0], [1.0, 4.0, 5.0, np.nan])
     assert np.allclose(out, [-2.0, 0.0, 0.0, 0.0])
+    # with a 3 s threshold: TTC 2 s → −1; TTC 2.5 s (10 m at 4 m/s) → −0.5; TTC 5 s → 0
+    out = R.ttc_penalty([10.0, 10.0, 10.0], [6.0, 5.0, 4.0], [1.0, 1.0, 2.0], below_s=3.0)
+    assert np.allclose(out, [-1.0, -0.5, 0.0])
+    with pytest.raises(ValueError, match="ttc_penalty_below_s"):
+        R.check_ttc_penalty_below(0)

@@ -51,6 +51,9 @@ def test_key_changes_with_what_changes_the_policy_only():
     assert sel.key() != TrainSpec("endurl_safety", iterations=10, select_seeds=[1000, 1001], checkpoint_every=5).key()
     ttc = TrainSpec("endurl_safety", iterations=10, ttc_penalty=True)
     assert a.key() != ttc.key() and ttc.env_config()["ttc_penalty"] is True and "ttc_penalty" not in a.env_config()
+    ttc3 = TrainSpec("endurl_safety", iterations=10, ttc_penalty=True, ttc_penalty_below_s=3)
+    assert ttc3.key() not in (a.key(), ttc.key()) and ttc3.env_config()["ttc_penalty_below_s"] == 3.0
+    assert "ttc_penalty_below_s" not in ttc.env_config()  # the default 4 s: the env's own default
     f2 = TrainSpec("endurl_safety", penetration=0.2, select_seeds=[1000])
     assert f2.leader_spec().key() == TrainSpec("endurl_safety", select_seeds=[1000]).key()
 
@@ -91,6 +94,8 @@ def test_perturbed_training_reaches_the_env_config():
     ({"controller": "rl_local", "select_seeds": [1000]}, "select_seeds"),
     ({"controller": "endurl_safety", "ttc_penalty": 1}, "ttc_penalty"),
     ({"controller": "rl_local", "ttc_penalty": True}, "ttc_penalty"),
+    ({"controller": "endurl_safety", "ttc_penalty": True, "ttc_penalty_below_s": -1}, "ttc_penalty_below_s"),
+    ({"controller": "endurl_safety", "ttc_penalty_below_s": 3}, "ttc_penalty_below_s"),  # without the penalty
 ])
 def test_bad_requests_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):

@@ -15,8 +15,10 @@ IDM = run(stable=False, war=None, ttc=2.2, speed=3.3)  # the human baseline on a
 
 
 def test_an_eligible_checkpoint_scores_its_mean_war():
-    out = selection_score([run(war=0.9), run(war=0.7, ttc=math.inf), run(war=0.8)], [IDM] * 3)
-    assert out["score"] == pytest.approx(0.8) and out["war_min"] == pytest.approx(0.7)
+    # safe on every seed, but the mean WAR 0.7 is under the 0.8 bar: no bonus
+    out = selection_score([run(war=0.8), run(war=0.6, ttc=math.inf), run(war=0.7)], [IDM] * 3)
+    assert out["score"] == pytest.approx(0.7) and out["war_min"] == pytest.approx(0.6)
+    assert out["safe_every_seed"]
     assert out["ttc_worst_min_s"] == 6.0 and out["mean_speed_min_mps"] == 4.0
     assert out["stable_runs"] == 3 and out["note"] == "eligible"
 
@@ -36,10 +38,23 @@ def test_the_safety_bar_is_the_mean_worst_ttc_as_the_table_reports_it():
     # one seed's close call (1.1 s) is outweighed by the others, as in the table's mean cell
     out = selection_score([run(ttc=1.1), run(ttc=6.0), run(ttc=math.inf)], [IDM] * 3)
     assert out["score"] == pytest.approx(0.9) and out["ttc_worst_mean_s"] == pytest.approx(3.55)
+    assert not out["safe_every_seed"]
     assert out["ttc_worst_min_s"] == 1.1 and out["idm_ttc_worst_mean_s"] == pytest.approx(2.2)
     out = selection_score([run(ttc=1.1), run(ttc=2.0)], [IDM] * 2)
     assert out["score"] is None and "mean worst TTC 1.55 s" in out["note"]
     assert selection_score([run(ttc=math.inf)], [IDM])["ttc_worst_mean_s"] == math.inf
+
+
+def test_a_checkpoint_meeting_both_bars_on_every_seed_outranks_one_safe_only_on_the_mean():
+    # each seed compared with IDM's on the same seed: 2.3 > 2.2 and 2.1 > 2.0
+    idm = [IDM, run(stable=False, war=None, ttc=2.0, speed=3.3)]
+    every = selection_score([run(war=0.82, ttc=2.3), run(war=0.82, ttc=2.1)], idm)
+    on_mean = selection_score([run(war=0.95, ttc=1.9), run(war=0.95, ttc=9.0)], idm)
+    assert every["safe_every_seed"] and not on_mean["safe_every_seed"]
+    assert every["score"] == pytest.approx(1.82) and on_mean["score"] == pytest.approx(0.95)
+    assert every["score"] > on_mean["score"]
+    # 2.1 s is above the mean IDM TTC but not above IDM's 2.2 s on the first seed
+    assert not selection_score([run(war=0.9, ttc=2.1), run(war=0.9, ttc=9.0)], idm)["safe_every_seed"]
 
 
 def test_no_runs_or_a_missing_baseline_is_an_error():

@@ -76,12 +76,18 @@ def charged_accel(which: str, commanded, realised):
     return np.where(np.abs(realised) > np.abs(commanded), realised, commanded)
 
 
-def ttc_penalty(gap_m, speed_mps, leader_speed_mps):
-    """``−max(0, 4 − TTC)``: 1 per second of time to collision below SPEC §6's critical 4 s
-    (an option of the ring leader's reward, not in SPEC §5). The SPEC reward charges ``|a|``
-    whatever the braking profile, so braking late for a stopped leader (or letting SUMO brake)
-    costs no more than braking early; this term is what makes early braking pay."""
-    return -np.maximum(0.0, CRITICAL_TTC_S - ttc_s(gap_m, speed_mps, leader_speed_mps))
+def ttc_penalty(gap_m, speed_mps, leader_speed_mps, below_s: float = CRITICAL_TTC_S):
+    """``−max(0, below_s − TTC)``: 1 per second of time to collision below ``below_s`` (default
+    SPEC §6's critical 4 s; an option of the ring leader's reward, not in SPEC §5). The SPEC
+    reward charges ``|a|`` whatever the braking profile, so braking late for a slowing leader (or
+    letting SUMO brake) costs no more than braking early; this term is what makes early braking pay."""
+    return -np.maximum(0.0, below_s - ttc_s(gap_m, speed_mps, leader_speed_mps))
+
+
+def check_ttc_penalty_below(below_s) -> float:
+    if isinstance(below_s, bool) or not isinstance(below_s, (int, float)) or not 0 < below_s <= 60:
+        raise ValueError(f"ttc_penalty_below_s: must be a number of seconds in (0, 60], got {below_s!r}")
+    return float(below_s)
 
 
 def ring_target_speed(speeds_mps) -> float:

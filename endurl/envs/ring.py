@@ -39,11 +39,13 @@ from endurl.envs.rewards import (
     check_forming_penalty,
     check_reward_accel,
     check_reward_kind,
+    check_ttc_penalty_below,
     ring_leader_reward,
     rl_local_reward,
     ttc_penalty,
 )
 from endurl.envs.scenario import RING_WARMUP_STEPS, Scenario
+from endurl.metrics.safety import CRITICAL_TTC_S
 from endurl.sim.networks import RingNetwork
 from endurl.sim.session import RV
 
@@ -139,13 +141,14 @@ class RingLeaderEnv(gym.Env):
     def __init__(self, reward: str = "safety", csc=None, ring_length_m: float = RING_LENGTH_M,
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
                  perturb: bool = False, reward_accel: str = "commanded", forming_penalty: str = "always",
-                 ttc_penalty: bool = False) -> None:
+                 ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S) -> None:
         self.reward_kind = check_reward_kind(reward)
         self.reward_accel = check_reward_accel(reward_accel)
         self.forming_penalty = check_forming_penalty(forming_penalty)
         if not isinstance(ttc_penalty, bool):
             raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")
         self.ttc_penalty = ttc_penalty
+        self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
         self.stage_source = make_stage_source(csc, "ring")
         self.csc_source = self.stage_source.name
@@ -173,7 +176,8 @@ class RingLeaderEnv(gym.Env):
         reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0], self.forming_penalty))
         if self.ttc_penalty:
             rv = self.run.rv_indices[0]
-            reward += float(ttc_penalty(state.gap_m[rv], state.speed_mps[rv], state.leader_speed_mps[rv]))
+            reward += float(ttc_penalty(state.gap_m[rv], state.speed_mps[rv], state.leader_speed_mps[rv],
+                                        self.ttc_penalty_below_s))
         obs = self._observe(state)
         truncated = self.run.truncated
         return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})

@@ -193,8 +193,17 @@ class TrainStage(Stage):
     # ring leader: keep the checkpoint that scores best under the perturbed protocol on these
     # validation seeds (endurl/experiments/selection.py); none: keep the last iteration
     select_seeds: Annotated[list[Seed], Field(min_length=1), AfterValidator(_unique)] | None = None
-    # ring leader: add −max(0, 4 s − TTC) to its reward (not in SPEC §5; endurl/envs/rewards.py)
+    # ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (not in SPEC §5;
+    # endurl/envs/rewards.py); the threshold defaults to SPEC §6's critical 4 s
     ttc_penalty: bool = False
+    ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60)] = 4.0
+
+    @model_validator(mode="after")
+    def _ttc_threshold_needs_the_penalty(self) -> TrainStage:
+        if self.ttc_penalty_below_s != 4.0 and not self.ttc_penalty:
+            raise _FieldError(("stages", "train", "ttc_penalty_below_s"),
+                              "sets the TTC penalty's threshold: turn on ttc_penalty with it")
+        return self
 
 
 class EvaluateStage(Stage):

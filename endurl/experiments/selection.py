@@ -18,8 +18,11 @@ of the final run were looked at:
   safety bar; the IDM runs are made once per validator). A per-seed TTC bar was tried first: on
   the prototype's validation seeds one seed's single event (the RV's leader perturbed to a
   standstill) rejected every checkpoint with WAR above 0.7 (docs/rl.md);
-- its **score** is the mean WAR over the validation seeds; the best score is kept (ties: the
-  later checkpoint). With no eligible checkpoint the run keeps its last one and says so.
+- its **score** is the mean WAR over the validation seeds, plus 1 when the checkpoint meets the
+  study's bars on every validation seed (worst TTC above IDM's on each seed, mean WAR at least
+  ``TARGET_WAR``): such a checkpoint beats any that is safe only on the mean. The best score is
+  kept (ties: the later checkpoint). With no eligible checkpoint the run keeps its last one and
+  says so.
 """
 from __future__ import annotations
 
@@ -28,13 +31,15 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 MIN_MOVING_SPEED_MPS = 1.0  # a ring below this mean speed in the window has been stopped by the RV
+TARGET_WAR = 0.8  # issue 7's wave-attenuation bar for the ring leader
 
 
 def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
     """Score one checkpoint from its perturbed-protocol metrics on the validation seeds (one dict
     per seed with ``stable``, ``war``, ``ttc_worst_s``, ``mean_speed``) against the IDM baseline's
     on the same seeds (``idm_runs``, same order). Returns ``score`` (None if not eligible), the
-    aggregates and a ``note`` saying why a checkpoint is not eligible."""
+    aggregates, ``safe_every_seed`` (worst TTC above IDM's on each seed) and a ``note`` saying why
+    a checkpoint is not eligible."""
     if not runs:
         raise ValueError("runs: need the metrics of at least one validation seed")
     if len(idm_runs) != len(runs):
@@ -54,7 +59,9 @@ def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
         why.append(f"ring speed {min(speeds):.2f} m/s < {MIN_MOVING_SPEED_MPS:g} m/s (stopped)")
     defined = [float(w) for w in wars if w is not None and math.isfinite(float(w))]
     war_mean = sum(defined) / len(defined) if defined else math.nan
-    return {"score": None if why else war_mean, "war_mean": war_mean,
+    safe_every_seed = all(t > i for t, i in zip(ttcs, idm_ttcs))  # NaN compares False
+    bonus = 1.0 if safe_every_seed and war_mean >= TARGET_WAR else 0.0
+    return {"score": None if why else war_mean + bonus, "war_mean": war_mean, "safe_every_seed": safe_every_seed,
             "war_min": min(defined) if defined else math.nan, "ttc_worst_mean_s": ttc_mean,
             "ttc_worst_min_s": min(ttcs), "idm_ttc_worst_mean_s": idm_mean,
             "mean_speed_min_mps": min(speeds), "stable_runs": sum(bool(r.get("stable")) for r in runs),

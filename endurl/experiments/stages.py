@@ -268,6 +268,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                     params["forming_penalty"] = cfg.forming_penalty
                 if cfg.ttc_penalty and env == "ring" and policy != "rl_local":
                     params["ttc_penalty"] = True
+                    if cfg.ttc_penalty_below_s != 4.0:
+                        params["ttc_penalty_below_s"] = cfg.ttc_penalty_below_s
                 if cfg.select_seeds and env == "ring" and policy != "rl_local":  # a follower's: its leader's
                     from endurl.rl.config import SELECTION_FORMAT
 

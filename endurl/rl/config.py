@@ -40,7 +40,7 @@ from endurl.envs.bottleneck import (
     GLOBAL_OBS_SIZE,
 )
 from endurl.envs.observations import FOLLOWER_OBS_SIZE, LEADER_OBS_SIZE, RL_LOCAL_OBS_SIZE
-from endurl.envs.rewards import check_forming_penalty, check_reward_accel
+from endurl.envs.rewards import check_forming_penalty, check_reward_accel, check_ttc_penalty_below
 from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS
 
 CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
@@ -48,8 +48,9 @@ CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
 # hands back a policy trained on other code (leader 2 was the realised-acceleration reward, since
 # withdrawn); a follower's key also holds its leader's key
 # checkpoint selection's behaviour (in the policy key and the sweep's train trial key when
-# select_seeds is set): 2 = the validation leaves the trainer's RNGs as they were (rl/train.py)
-SELECTION_FORMAT = 2
+# select_seeds is set): 2 = the validation leaves the trainer's RNGs as they were (rl/train.py);
+# 3 = a checkpoint safe on every validation seed with WAR ≥ 0.8 outranks one safe only on the mean
+SELECTION_FORMAT = 3
 FORMAT = {"leader": 1, "follower": 1, "local": 1, "dispersed": 1, "global": 1}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
 LEADER_PENETRATION = 0.05  # SPEC §1.1: one RV; the leader policy of every platoon
@@ -123,8 +124,9 @@ class TrainSpec:
     # ring leader: validation seeds (never the evaluation's) on which every checkpoint is evaluated
     # under the perturbed protocol; the policy keeps the best one (rl/train.py). Empty: the last.
     select_seeds: tuple[int, ...] = ()
-    # ring leader: add −max(0, 4 s − TTC) to its reward (envs/rewards.py; not in SPEC §5)
+    # ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (envs/rewards.py; not in SPEC §5)
     ttc_penalty: bool = False
+    ttc_penalty_below_s: float = 4.0
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -175,6 +177,9 @@ class TrainSpec:
             raise ValueError(f"ttc_penalty: must be true or false, got {self.ttc_penalty!r}")
         if self.ttc_penalty and self.role not in ("leader", "follower"):
             raise ValueError("ttc_penalty: only the ring leader's reward (also of a platoon's leader) takes it")
+        object.__setattr__(self, "ttc_penalty_below_s", check_ttc_penalty_below(self.ttc_penalty_below_s))
+        if self.ttc_penalty_below_s != 4.0 and not self.ttc_penalty:
+            raise ValueError("ttc_penalty_below_s: sets the TTC penalty's threshold; turn on ttc_penalty with it")
         seeds = self.select_seeds
         if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (list, tuple)):
             raise ValueError(f"select_seeds: must be a list of seeds, got {seeds!r}")
@@ -239,7 +244,7 @@ class TrainSpec:
             data["selection_format"] = SELECTION_FORMAT
         for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded"),
                            ("forming_penalty", "always"), ("select_seeds", ()),
-                           ("ttc_penalty", False)):  # keys from before these options
+                           ("ttc_penalty", False), ("ttc_penalty_below_s", 4.0)):  # keys from before these options
             if data[k] == default:
                 data.pop(k)
         digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
@@ -267,6 +272,8 @@ class TrainSpec:
             cfg["forming_penalty"] = self.forming_penalty
         if self.ttc_penalty and self.role == "leader":
             cfg["ttc_penalty"] = True
+            if self.ttc_penalty_below_s != 4.0:
+                cfg["ttc_penalty_below_s"] = self.ttc_penalty_below_s
         if self.role == "follower":
             if leader_policy_dir is None:
                 raise ValueError("leader_policy_dir: a follower policy trains behind a leader policy")

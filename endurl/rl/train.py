@@ -41,7 +41,8 @@ from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
 
 SPEC_OPTIONS = ("num_envs_per_env_runner", "train_batch_size", "minibatch_size", "csc", "ring_length_m",
                 "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff", "inflow_veh_per_h",
-                "initial_action_std", "perturb", "reward_accel", "forming_penalty", "select_seeds", "ttc_penalty")
+                "initial_action_std", "perturb", "reward_accel", "forming_penalty", "select_seeds", "ttc_penalty",
+                "ttc_penalty_below_s")
 STATE_FILE = "train_state.json"
 SELECTION_FILE = "selection.csv"  # one row per validated checkpoint
 SELECTED_DIR = "selected_checkpoint"  # the validated checkpoint the policy keeps
