@@ -160,3 +160,37 @@ def test_registry_rejects_unknown_names(args, field):
 def test_classic_controllers_reject_options():
     with pytest.raises(ValueError, match="^checkpoint: unknown option"):
         make_controller("fs", "ring", RingNetwork(), checkpoint="/tmp/x")
+
+
+# -- the safe-approach bound of a learned leader (drivers/base.py) -----------------------------------
+def test_safe_approach_brakes_at_the_needed_rate_once_it_reaches_the_onset():
+    from endurl.drivers.base import safe_approach
+
+    # 4 m/s on a stopped leader 15 m ahead: (4 − 0)²/(2·(15 − 2)) = 0.615 m/s² ≥ 0.3 → at most −0.615;
+    # closing at 0.1 m/s: need 0.0004 → the command is kept; no leader, or opening: kept; a braking
+    # command harder than the need is kept; gap at the margin: the need is huge (the caller bounds to −3)
+    a = safe_approach([1.0, 1.0, 0.5, 0.2, -2.0, 0.0], [4, 4, 4, 4, 4, 4], [15, 15, INF, 5, 15, 2.0],
+                      [0, 3.9, NAN, 4.5, 0, 0])
+    assert a[:5] == pytest.approx([-16 / 26, 1.0, 0.5, 0.2, -2.0]) and a[5] < -1000
+
+
+def test_safe_approach_to_a_stopped_leader_keeps_ttc_above_the_sqrt_2_margin_over_onset():
+    from endurl.drivers.base import SAFE_APPROACH_MARGIN_M, SAFE_APPROACH_ONSET_MPS2, safe_approach
+
+    from endurl.drivers.idm import idm_acceleration
+
+    def approach(law):  # 3.8 m/s onto a stopped leader 30 m ahead, dt 0.1 s: (worst TTC, v, gap at the end)
+        v, gap, dt, worst = 3.8, 30.0, 0.1, np.inf
+        for _ in range(400):
+            v = max(0.0, v + max(float(law(v, gap)), -3.0) * dt)
+            gap -= v * dt
+            if v > 0:
+                worst = min(worst, gap / v)
+        return worst, v, gap
+
+    worst, v, gap = approach(lambda v, gap: safe_approach(0.0, v, gap, 0.0))  # a policy that coasts
+    floor = np.sqrt(2 * SAFE_APPROACH_MARGIN_M / SAFE_APPROACH_ONSET_MPS2)  # 3.65 s
+    assert v == 0.0 and gap > SAFE_APPROACH_MARGIN_M - 0.1  # stopped at the margin, no collision
+    assert worst == pytest.approx(floor, rel=0.05)
+    idm_worst, _, _ = approach(lambda v, gap: idm_acceleration(np.array([v]), np.array([gap]), np.array([0.0]))[0])
+    assert idm_worst < floor - 1.0  # the IDM brakes later and harder

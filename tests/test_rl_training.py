@@ -28,8 +28,11 @@ def main(tmp):
     loc = train_policy("rl_local", iterations=1, out_dir=tmp / "local", **tiny)
     out["local"] = loc.metrics
     calm = train_policy("endurl_safety", iterations=1, out_dir=tmp / "calm", initial_action_std=0.3, perturb=True,
-                        **tiny)
+                        safe_approach=True, **tiny)
     out["calm"] = calm.metrics
+    from endurl.rl.controller import LearnedRVController
+    out["safe_approach"] = [LearnedRVController("endurl_safety", {"leader": tmp / d / "policy"}, 260.0).leader_safe_approach
+                            for d in ("calm", "leader")]
     scores = {1: 0.9, 2: 0.5}  # checkpoint selection: the first checkpoint scores best
     seen = []
     def fake_validator(d):
@@ -130,6 +133,14 @@ def test_initial_action_std_sets_the_exploration_noise_training_starts_from(trai
     assert all(0.2 < s < 0.45 for s in out["action_std"]["calm"]), out["action_std"]["calm"]
     assert all(s > 1.5 for s in out["action_std"]["leader"]), out["action_std"]["leader"]
     assert out["calm"]["policy_key"] != out["leader"]["policy_key"]
+
+
+@pytest.mark.integration
+def test_a_leader_trained_with_the_safe_approach_bound_drives_with_it(trained):
+    tmp, out = trained
+    assert json.loads((tmp / "calm" / "policy" / "policy.json").read_text())["safe_approach"] is True
+    assert "safe_approach" not in json.loads((tmp / "leader" / "policy" / "policy.json").read_text())
+    assert out["safe_approach"] == [True, False]  # the evaluation's controller reads it from the policy
 
 
 @pytest.mark.integration

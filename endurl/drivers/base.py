@@ -53,3 +53,26 @@ class RVController(Protocol):
 
 def bound_rv_accel(accel: np.ndarray) -> np.ndarray:
     return np.clip(accel, -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2)
+
+
+SAFE_APPROACH_MARGIN_M = 2.0  # the IDM's jam gap s0 (SPEC §2.1)
+SAFE_APPROACH_ONSET_MPS2 = 0.3  # needed deceleration at which the bound starts to brake
+
+
+def safe_approach(accel, speed, gap, leader_speed, margin_m: float = SAFE_APPROACH_MARGIN_M,
+                  onset_mps2: float = SAFE_APPROACH_ONSET_MPS2) -> np.ndarray:
+    """An RV's acceleration bounded by a safe approach to its leader (an option of the learned
+    ring leader, not in SPEC §5; docs/rl.md). The deceleration that brings the RV down to its
+    leader's speed ``margin_m`` behind it, if the leader keeps its speed, is
+    ``(v − v_l)²/(2·(gap − margin))``; once it reaches ``onset_mps2`` the RV brakes at least that
+    hard. Braking at the needed rate keeps the need constant, so closing in on a stopped leader
+    bottoms out at a TTC of ``√(2·margin/onset)`` (3.7 s with the defaults) where the IDM, which
+    brakes late and harder, gets ~2 s. Without a leader (gap ∞, leader speed nan) or when not
+    closing in, ``accel`` is returned unchanged."""
+    a = np.asarray(accel, dtype=float)
+    gap = np.asarray(gap, dtype=float)
+    closing = np.asarray(speed, dtype=float) - np.asarray(leader_speed, dtype=float)
+    closing = np.where(np.isfinite(gap) & np.isfinite(closing) & (closing > 0), closing, 0.0)
+    room = np.maximum(np.where(np.isfinite(gap), gap, np.inf) - margin_m, 1e-3)
+    need = closing * closing / (2.0 * room)
+    return np.where(need >= onset_mps2, np.minimum(a, -need), a)

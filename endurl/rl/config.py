@@ -127,6 +127,9 @@ class TrainSpec:
     # ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (envs/rewards.py; not in SPEC §5)
     ttc_penalty: bool = False
     ttc_penalty_below_s: float = 4.0
+    # ring leader: its actions go through the safe-approach bound (drivers/base.py; not in SPEC §5),
+    # in training and wherever the policy drives
+    safe_approach: bool = False
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -180,6 +183,10 @@ class TrainSpec:
         object.__setattr__(self, "ttc_penalty_below_s", check_ttc_penalty_below(self.ttc_penalty_below_s))
         if self.ttc_penalty_below_s != 4.0 and not self.ttc_penalty:
             raise ValueError("ttc_penalty_below_s: sets the TTC penalty's threshold; turn on ttc_penalty with it")
+        if not isinstance(self.safe_approach, bool):
+            raise ValueError(f"safe_approach: must be true or false, got {self.safe_approach!r}")
+        if self.safe_approach and self.role not in ("leader", "follower"):
+            raise ValueError("safe_approach: only the ring leader (also a platoon's leader) drives with the bound")
         seeds = self.select_seeds
         if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (list, tuple)):
             raise ValueError(f"select_seeds: must be a list of seeds, got {seeds!r}")
@@ -244,7 +251,8 @@ class TrainSpec:
             data["selection_format"] = SELECTION_FORMAT
         for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded"),
                            ("forming_penalty", "always"), ("select_seeds", ()),
-                           ("ttc_penalty", False), ("ttc_penalty_below_s", 4.0)):  # keys from before these options
+                           ("ttc_penalty", False), ("ttc_penalty_below_s", 4.0),
+                           ("safe_approach", False)):  # keys from before these options
             if data[k] == default:
                 data.pop(k)
         digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
@@ -270,6 +278,8 @@ class TrainSpec:
             cfg["reward_accel"] = self.reward_accel
         if self.forming_penalty != "always" and self.role == "leader":
             cfg["forming_penalty"] = self.forming_penalty
+        if self.safe_approach and self.role == "leader":
+            cfg["safe_approach"] = True
         if self.ttc_penalty and self.role == "leader":
             cfg["ttc_penalty"] = True
             if self.ttc_penalty_below_s != 4.0:

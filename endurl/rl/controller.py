@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endurl.drivers.base import CONTROLLER_ENVS, RVInputs
+from endurl.drivers.base import CONTROLLER_ENVS, RVInputs, safe_approach
 from endurl.envs.observations import (
     follower_observations,
     leader_observations,
@@ -126,6 +126,8 @@ class LearnedRVController:
         # the ring's 5 % leader, or the bottleneck's shared policy of the dispersed RVs
         self.leader: LoadedPolicy | None = loaded.get("leader") or loaded.get("dispersed")
         self.follower: LoadedPolicy | None = loaded.get("follower")
+        # a leader trained with the safe-approach bound drives with it (drivers/base.py)
+        self.leader_safe_approach = bool(self.leader is not None and self.leader.info.meta.get("safe_approach"))
         if name == "rl_local" and self.local is None:
             raise ValueError("policy: rl_local needs its one-RV (local) policy")
         if name != "rl_local" and self.leader is None:
@@ -155,6 +157,9 @@ class LearnedRVController:
         if len(alone):
             stages = self.stage_source.stages(state, alone, self.ring_length_m)
             a = self.leader(leader_observations(state, alone, stages))
+            if self.leader_safe_approach:
+                k = [slot[int(i)] for i in alone]
+                a = safe_approach(a, rv.speed[k], rv.gap[k], rv.leader_speed[k])
             for i, ai in zip(alone, a):
                 out[slot[int(i)]] = ai
         if len(members) > 1:

@@ -47,7 +47,9 @@ def make_single_env(kind: str, kwargs: dict):
         leader_dir = kwargs.pop("leader_policy_dir", None)
         if leader_dir is None:
             raise ValueError("leader_policy_dir: the platoon env needs the leader policy trained at 5 %")
-        return RingPlatoonEnv(leader_policy=load_policy(leader_dir), **kwargs)
+        leader = load_policy(leader_dir)
+        return RingPlatoonEnv(leader_policy=leader, leader_safe_approach=bool(leader.info.meta.get("safe_approach")),
+                              **kwargs)
     if kind == "bottleneck_rv":
         from endurl.envs.bottleneck_agents import BottleneckRVEnv
 

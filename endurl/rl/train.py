@@ -42,7 +42,7 @@ from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
 SPEC_OPTIONS = ("num_envs_per_env_runner", "train_batch_size", "minibatch_size", "csc", "ring_length_m",
                 "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff", "inflow_veh_per_h",
                 "initial_action_std", "perturb", "reward_accel", "forming_penalty", "select_seeds", "ttc_penalty",
-                "ttc_penalty_below_s")
+                "ttc_penalty_below_s", "safe_approach")
 STATE_FILE = "train_state.json"
 SELECTION_FILE = "selection.csv"  # one row per validated checkpoint
 SELECTED_DIR = "selected_checkpoint"  # the validated checkpoint the policy keeps
@@ -352,6 +352,8 @@ def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Pa
         "csc_source": None if spec.role in ("local", "global") else CSC_SOURCES[0] if spec.csc else CSC_SOURCES[1],
         "leader": "leader" if leader_dir is not None else None, "key": spec.key(),
         "spec": spec.fields(), "ppo": PPO_HYPERPARAMETERS, **summary,
+        # the leader's actions go through the safe-approach bound wherever it drives (rl/controller.py)
+        **({"safe_approach": True} if spec.safe_approach and spec.role == "leader" else {}),
     }
     (policy_dir / POLICY_FILE).write_text(json.dumps(meta, indent=1, default=str))
     return meta
