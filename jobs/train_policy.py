@@ -48,8 +48,9 @@ def parse(argv=None) -> argparse.Namespace:
                    help="ring leader: add -max(0, T - TTC) to the reward, T = --ttc-penalty-below (not in SPEC §5)")
     p.add_argument("--ttc-penalty-below", type=float, default=None, metavar="S",
                    help="the TTC penalty's threshold T in seconds (default 4, SPEC §6's critical TTC)")
-    p.add_argument("--safe-approach", action="store_true",
-                   help="ring leader: its actions go through the safe-approach bound (endurl/drivers/base.py)")
+    p.add_argument("--safe-approach", choices=("none", "deployed", "always"), default=None,
+                   help="ring leader: the safe-approach bound (endurl/drivers/base.py) where the trained policy "
+                        "drives (deployed) or in training too (always)")
     p.add_argument("--select-seeds", type=int, nargs="+", default=None, metavar="SEED",
                    help="ring leader: keep the checkpoint that scores best under the perturbed protocol on these "
                         "validation seeds (endurl/experiments/selection.py)")
@@ -90,8 +91,8 @@ def main(argv=None) -> int:
         options["ttc_penalty"] = True
     if args.ttc_penalty_below is not None:
         options["ttc_penalty_below_s"] = args.ttc_penalty_below
-    if args.safe_approach:
-        options["safe_approach"] = True
+    if args.safe_approach is not None:
+        options["safe_approach"] = args.safe_approach
     if args.select_seeds:
         options["select_seeds"] = tuple(args.select_seeds)
     try:

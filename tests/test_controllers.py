@@ -20,7 +20,7 @@ INF, NAN = np.inf, np.nan
 def rv(speed, leader_speed, gap, follower_speed=None, follower_gap=None, dt=1.0, ids=None):
     speed = np.atleast_1d(np.asarray(speed, float))
     n = len(speed)
-    full = lambda x, fill: np.full(n, fill) if x is None else np.atleast_1d(np.asarray(x, float))  # noqa: E731
+    full = lambda x, fill: np.full(n, fill) if x is None else np.atleast_1d(np.asarray(x, float))
     return RVInputs(ids=ids or [f"rv_{i:02d}" for i in range(n)], speed=speed,
                     leader_speed=full(leader_speed, NAN), gap=full(gap, INF),
                     follower_speed=full(follower_speed, NAN), follower_gap=full(follower_gap, INF), dt=dt)
@@ -176,7 +176,6 @@ def test_safe_approach_brakes_at_the_needed_rate_once_it_reaches_the_onset():
 
 def test_safe_approach_to_a_stopped_leader_keeps_ttc_above_the_sqrt_2_margin_over_onset():
     from endurl.drivers.base import SAFE_APPROACH_MARGIN_M, SAFE_APPROACH_ONSET_MPS2, safe_approach
-
     from endurl.drivers.idm import idm_acceleration
 
     def approach(law):  # 3.8 m/s onto a stopped leader 30 m ahead, dt 0.1 s: (worst TTC, v, gap at the end)

@@ -54,11 +54,13 @@ def test_key_changes_with_what_changes_the_policy_only():
     ttc3 = TrainSpec("endurl_safety", iterations=10, ttc_penalty=True, ttc_penalty_below_s=3)
     assert ttc3.key() not in (a.key(), ttc.key()) and ttc3.env_config()["ttc_penalty_below_s"] == 3.0
     assert "ttc_penalty_below_s" not in ttc.env_config()  # the default 4 s: the env's own default
-    safe = TrainSpec("endurl_safety", iterations=10, safe_approach=True)
+    safe = TrainSpec("endurl_safety", iterations=10, safe_approach="always")
     assert safe.key() != a.key() and safe.env_config()["safe_approach"] is True and "safe_approach" not in a.env_config()
+    deployed = TrainSpec("endurl_safety", iterations=10, safe_approach="deployed")  # not in the training episodes
+    assert deployed.key() not in (a.key(), safe.key()) and "safe_approach" not in deployed.env_config()
     # a follower trains behind the bounded leader (its key carries it) but is not bounded itself
-    f_safe = TrainSpec("endurl_safety", penetration=0.2, safe_approach=True)
-    assert f_safe.leader_spec().key() == TrainSpec("endurl_safety", safe_approach=True).key()
+    f_safe = TrainSpec("endurl_safety", penetration=0.2, safe_approach="always")
+    assert f_safe.leader_spec().key() == TrainSpec("endurl_safety", safe_approach="always").key()
     assert "safe_approach" not in f_safe.env_config(leader_policy_dir="x")
     f2 = TrainSpec("endurl_safety", penetration=0.2, select_seeds=[1000])
     assert f2.leader_spec().key() == TrainSpec("endurl_safety", select_seeds=[1000]).key()
@@ -102,8 +104,8 @@ def test_perturbed_training_reaches_the_env_config():
     ({"controller": "rl_local", "ttc_penalty": True}, "ttc_penalty"),
     ({"controller": "endurl_safety", "ttc_penalty": True, "ttc_penalty_below_s": -1}, "ttc_penalty_below_s"),
     ({"controller": "endurl_safety", "ttc_penalty_below_s": 3}, "ttc_penalty_below_s"),  # without the penalty
-    ({"controller": "endurl_safety", "safe_approach": "yes"}, "safe_approach"),
-    ({"controller": "rl_local", "safe_approach": True}, "safe_approach"),
+    ({"controller": "endurl_safety", "safe_approach": True}, "safe_approach"),
+    ({"controller": "rl_local", "safe_approach": "deployed"}, "safe_approach"),
 ])
 def test_bad_requests_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):

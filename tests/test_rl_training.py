@@ -28,7 +28,7 @@ def main(tmp):
     loc = train_policy("rl_local", iterations=1, out_dir=tmp / "local", **tiny)
     out["local"] = loc.metrics
     calm = train_policy("endurl_safety", iterations=1, out_dir=tmp / "calm", initial_action_std=0.3, perturb=True,
-                        safe_approach=True, **tiny)
+                        safe_approach="always", **tiny)
     out["calm"] = calm.metrics
     from endurl.rl.controller import LearnedRVController
     out["safe_approach"] = [LearnedRVController("endurl_safety", {"leader": tmp / d / "policy"}, 260.0).leader_safe_approach

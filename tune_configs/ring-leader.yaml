@@ -10,7 +10,8 @@
 # steps, ~27 minutes here with the selection), with a 28-minute cap (time_budget_s) that includes the checkpoint
 # selection: every 20 iterations (and the last) the checkpoint runs the perturbed protocol on
 # the validation seeds 1000-1003 (never the evaluation's 0-2) and the policy keeps the best one
-# (endurl/experiments/selection.py: stable, moving, mean worst TTC above IDM's; then mean WAR).
+# (endurl/experiments/selection.py: stable, moving, mean worst TTC above IDM's; then mean WAR,
+# a checkpoint above IDM's worst TTC on every seed with WAR >= 0.8 first).
 # Long PPO runs of this reward swing between driving and crawling or halting the ring (docs/rl.md),
 # so the last iteration alone is a lottery.
 # Where the recipe leaves SPEC §5 (docs/rl.md, "What training taught", says what each choice fixed):
@@ -23,7 +24,13 @@
 #   RV pays for SUMO's safe-speed braking (with the commanded one it never brakes for a stopped
 #   leader and lets SUMO do it: worst TTC 1-2 s) and for commands it cannot follow (with the
 #   realised one braking at a standstill is free and it learns to stop the ring);
-# - select_seeds: checkpoint selection on validation seeds (above).
+# - select_seeds: checkpoint selection on validation seeds (above);
+# - safe_approach deployed: the trained policy drives with the safe-approach bound
+#   (endurl/drivers/base.py): once the deceleration that brings the RV to its leader's speed 2 m
+#   behind it reaches 0.3 m/s², the RV brakes at least that hard (a stopped leader is approached
+#   at TTC >= 3.7 s; the IDM gets ~2 s). It acts in the evaluation and the checkpoint validation,
+#   not in the training episodes: with it there too ("always") the runs never stabilised the ring
+#   after iteration 100 (docs/rl.md).
 # Every other hyperparameter is SPEC §5's (lr 5e-5, γ 0.999, λ 0.97, KL 0.02, vf clip 20,
 # 2 epochs, tanh [64, 32, 16]).
 name: ring-leader
@@ -48,6 +55,7 @@ stages:
     perturb: true
     reward_accel: larger
     select_seeds: [1000, 1001, 1002, 1003]
+    safe_approach: deployed
     ppo:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3

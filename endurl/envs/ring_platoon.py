@@ -65,7 +65,7 @@ class RingPlatoonEnv(MultiAgentEnv):
             raise ValueError(f"penetration: {penetration:g} gives {n_rv} RV; a platoon with followers needs "
                              f"at least 2 (p ≥ 0.07, e.g. 0.2)")
         self.leader_policy = leader_policy
-        self.leader_safe_approach = bool(leader_safe_approach)  # the leader was trained with the bound
+        self.leader_safe_approach = bool(leader_safe_approach)  # the leader drives with the bound
         self.penetration = penetration
         self.run = RingRun(ring_length_m, n_rv, warmup_steps, horizon_steps, perturb)
         self.stage_source = make_stage_source(csc, "ring")

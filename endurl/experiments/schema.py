@@ -197,9 +197,10 @@ class TrainStage(Stage):
     # endurl/envs/rewards.py); the threshold defaults to SPEC §6's critical 4 s
     ttc_penalty: bool = False
     ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60)] = 4.0
-    # ring leader: its actions go through the safe-approach bound, in training and evaluation
-    # (not in SPEC §5; endurl/drivers/base.py)
-    safe_approach: bool = False
+    # ring leader: its actions go through the safe-approach bound (not in SPEC §5;
+    # endurl/drivers/base.py): "deployed" wherever the trained policy drives (evaluation,
+    # checkpoint validation, a platoon's frozen leader), "always" in training episodes too
+    safe_approach: Literal["none", "deployed", "always"] = "none"
 
     @model_validator(mode="after")
     def _ttc_threshold_needs_the_penalty(self) -> TrainStage:

@@ -266,8 +266,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                     params["reward_accel"] = cfg.reward_accel
                 if cfg.forming_penalty != "always" and env == "ring" and policy == "endurl_safety":
                     params["forming_penalty"] = cfg.forming_penalty
-                if cfg.safe_approach and env == "ring" and policy != "rl_local":
-                    params["safe_approach"] = True
+                if cfg.safe_approach != "none" and env == "ring" and policy != "rl_local":
+                    params["safe_approach"] = cfg.safe_approach
                 if cfg.ttc_penalty and env == "ring" and policy != "rl_local":
                     params["ttc_penalty"] = True
                     if cfg.ttc_penalty_below_s != 4.0:

@@ -51,6 +51,7 @@ CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
 # select_seeds is set): 2 = the validation leaves the trainer's RNGs as they were (rl/train.py);
 # 3 = a checkpoint safe on every validation seed with WAR ≥ 0.8 outranks one safe only on the mean
 SELECTION_FORMAT = 3
+SAFE_APPROACH_MODES = ("none", "deployed", "always")  # where a ring leader's actions are bounded
 FORMAT = {"leader": 1, "follower": 1, "local": 1, "dispersed": 1, "global": 1}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
 LEADER_PENETRATION = 0.05  # SPEC §1.1: one RV; the leader policy of every platoon
@@ -127,9 +128,10 @@ class TrainSpec:
     # ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (envs/rewards.py; not in SPEC §5)
     ttc_penalty: bool = False
     ttc_penalty_below_s: float = 4.0
-    # ring leader: its actions go through the safe-approach bound (drivers/base.py; not in SPEC §5),
-    # in training and wherever the policy drives
-    safe_approach: bool = False
+    # ring leader: its actions go through the safe-approach bound (drivers/base.py; not in SPEC §5):
+    # "deployed" wherever the trained policy drives (evaluation, checkpoint validation, a platoon's
+    # frozen leader), "always" in its training episodes too; "none": never
+    safe_approach: str = "none"
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -183,9 +185,9 @@ class TrainSpec:
         object.__setattr__(self, "ttc_penalty_below_s", check_ttc_penalty_below(self.ttc_penalty_below_s))
         if self.ttc_penalty_below_s != 4.0 and not self.ttc_penalty:
             raise ValueError("ttc_penalty_below_s: sets the TTC penalty's threshold; turn on ttc_penalty with it")
-        if not isinstance(self.safe_approach, bool):
-            raise ValueError(f"safe_approach: must be true or false, got {self.safe_approach!r}")
-        if self.safe_approach and self.role not in ("leader", "follower"):
+        if self.safe_approach not in SAFE_APPROACH_MODES:
+            raise ValueError(f"safe_approach: must be one of {', '.join(SAFE_APPROACH_MODES)}, got {self.safe_approach!r}")
+        if self.safe_approach != "none" and self.role not in ("leader", "follower"):
             raise ValueError("safe_approach: only the ring leader (also a platoon's leader) drives with the bound")
         seeds = self.select_seeds
         if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (list, tuple)):
@@ -252,7 +254,7 @@ class TrainSpec:
         for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded"),
                            ("forming_penalty", "always"), ("select_seeds", ()),
                            ("ttc_penalty", False), ("ttc_penalty_below_s", 4.0),
-                           ("safe_approach", False)):  # keys from before these options
+                           ("safe_approach", "none")):  # keys from before these options
             if data[k] == default:
                 data.pop(k)
         digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
@@ -278,7 +280,7 @@ class TrainSpec:
             cfg["reward_accel"] = self.reward_accel
         if self.forming_penalty != "always" and self.role == "leader":
             cfg["forming_penalty"] = self.forming_penalty
-        if self.safe_approach and self.role == "leader":
+        if self.safe_approach == "always" and self.role == "leader":
             cfg["safe_approach"] = True
         if self.ttc_penalty and self.role == "leader":
             cfg["ttc_penalty"] = True

@@ -353,7 +353,7 @@ def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Pa
         "leader": "leader" if leader_dir is not None else None, "key": spec.key(),
         "spec": spec.fields(), "ppo": PPO_HYPERPARAMETERS, **summary,
         # the leader's actions go through the safe-approach bound wherever it drives (rl/controller.py)
-        **({"safe_approach": True} if spec.safe_approach and spec.role == "leader" else {}),
+        **({"safe_approach": True} if spec.safe_approach != "none" and spec.role == "leader" else {}),
     }
     (policy_dir / POLICY_FILE).write_text(json.dumps(meta, indent=1, default=str))
     return meta
