@@ -31,8 +31,9 @@ def main(tmp):
                         safe_approach="always", **tiny)
     out["calm"] = calm.metrics
     from endurl.rl.controller import LearnedRVController
-    out["safe_approach"] = [LearnedRVController("endurl_safety", {"leader": tmp / d / "policy"}, 260.0).leader_safe_approach
-                            for d in ("calm", "leader")]
+    out["safe_approach"] = [LearnedRVController("endurl_safety", {"leader": tmp / d / "policy"}, 260.0,
+                                                safe_approach=force).leader_safe_approach
+                            for d, force in (("calm", None), ("leader", None), ("calm", False), ("leader", True))]
     scores = {1: 0.9, 2: 0.5}  # checkpoint selection: the first checkpoint scores best
     seen = []
     def fake_validator(d):
@@ -140,7 +141,8 @@ def test_a_leader_trained_with_the_safe_approach_bound_drives_with_it(trained):
     tmp, out = trained
     assert json.loads((tmp / "calm" / "policy" / "policy.json").read_text())["safe_approach"] is True
     assert "safe_approach" not in json.loads((tmp / "leader" / "policy" / "policy.json").read_text())
-    assert out["safe_approach"] == [True, False]  # the evaluation's controller reads it from the policy
+    # the evaluation's controller reads it from the policy; the safe_approach option overrides it
+    assert out["safe_approach"] == [True, False, False, True]
 
 
 @pytest.mark.integration

@@ -20,7 +20,9 @@ run id of a training run (its ``policy`` artifacts, from ``tracking_uri`` or MLf
 or ``train:<controller>`` — the policies the sweep's ``train`` stage produced, looked up among
 the trial directories in ``trials_dir``: the 5 % leader and, for platoons, the follower policy of
 the lowest penetration above 5 %; in the bottleneck the policy trained at the penetration nearest
-the evaluated one. ``csc`` overrides the CSC the policy was trained with.
+the evaluated one. ``csc`` overrides the CSC the policy was trained with; ``safe_approach``
+(true / false) whether the leader drives with the safe-approach bound, which by default is what
+its ``policy.json`` says (:func:`endurl.drivers.base.safe_approach`).
 """
 from __future__ import annotations
 
@@ -41,7 +43,7 @@ from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE, LoadedPolicy, load_pol
 
 LEARNED = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
 BOTTLENECK_ROLES = ("dispersed", "global")
-OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri")
+OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri", "safe_approach")
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
 
 
@@ -114,7 +116,7 @@ class LearnedRVController:
     """A trained policy (or the leader + follower pair of a platoon) driving the RVs."""
 
     def __init__(self, name: str, policies: dict[str, Path], ring_length_m: float | None, csc=None,
-                 env_name: str = "ring") -> None:
+                 env_name: str = "ring", safe_approach: bool | None = None) -> None:
         if name not in LEARNED:
             raise ValueError(f"controller: {name!r} is not a learned controller ({', '.join(LEARNED)})")
         self.name = name
@@ -126,8 +128,12 @@ class LearnedRVController:
         # the ring's 5 % leader, or the bottleneck's shared policy of the dispersed RVs
         self.leader: LoadedPolicy | None = loaded.get("leader") or loaded.get("dispersed")
         self.follower: LoadedPolicy | None = loaded.get("follower")
-        # a leader trained with the safe-approach bound drives with it (drivers/base.py)
-        self.leader_safe_approach = bool(self.leader is not None and self.leader.info.meta.get("safe_approach"))
+        # a leader whose policy.json asks for the safe-approach bound drives with it (drivers/base.py);
+        # ``safe_approach`` True / False overrides that (e.g. to see what the bound changes)
+        if safe_approach is not None and not isinstance(safe_approach, bool):
+            raise ValueError(f"safe_approach: must be true, false or absent (the policy's own), got {safe_approach!r}")
+        self.leader_safe_approach = bool(self.leader is not None and (
+            safe_approach if safe_approach is not None else self.leader.info.meta.get("safe_approach")))
         if name == "rl_local" and self.local is None:
             raise ValueError("policy: rl_local needs its one-RV (local) policy")
         if name != "rl_local" and self.leader is None:
@@ -224,4 +230,4 @@ def make_learned_controller(name: str, env_name: str, network, **options) -> Lea
             raise ValueError(f"policy: rl_global needs its global policy (got {sorted(policies)})")
         return GlobalSpeedController(policies["global"], network)
     return LearnedRVController(name, policies, getattr(network, "length_m", None), csc=options.get("csc"),
-                               env_name=env_name)
+                               env_name=env_name, safe_approach=options.get("safe_approach"))

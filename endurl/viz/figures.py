@@ -61,3 +61,36 @@ def wave_attenuation_figure(traj: pd.DataFrame, path: Path, lead_id: str, rv_ids
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def approach_figure(runs: dict[str, pd.DataFrame], path: Path, title: str, idm_worst_ttc_s: float | None = None,
+                    before_s: float = 20.0, after_s: float = 10.0) -> Path:
+    """Gap, speed and TTC of the RV around the worst moment (lowest TTC) of the first run in
+    ``runs`` (label → the RV's rows of a trajectory, with a ``ttc_s`` column), every run on the
+    same clock; the IDM's worst TTC and SPEC §6's critical 4 s as lines."""
+    import numpy as np
+
+    first = next(iter(runs.values()))
+    t0 = float(first["time_s"].to_numpy()[int(np.argmin(first["ttc_s"].to_numpy()))])
+    fig, axes = plt.subplots(3, 1, figsize=(6.5, 6.4), sharex=True)
+    for k, (label, rows) in enumerate(runs.items()):
+        near = rows[(rows["time_s"] >= t0 - before_s) & (rows["time_s"] <= t0 + after_s)]
+        x = near["time_s"] - t0
+        worst = float(rows["ttc_s"].min())
+        axes[0].plot(x, near["gap_m"], color=f"C{k}", label=f"{label} (worst TTC {worst:.2f} s)")
+        axes[1].plot(x, near["speed_mps"], color=f"C{k}")
+        axes[2].plot(x, np.minimum(near["ttc_s"], 20.0), color=f"C{k}")
+        if k == 0:
+            axes[1].plot(x, near["leader_speed_mps"], color="0.5", ls=":", label=f"RV's leader ({label})")
+    if idm_worst_ttc_s is not None:
+        axes[2].axhline(idm_worst_ttc_s, color="0.3", ls="--", lw=1, label=f"IDM's worst TTC ({idm_worst_ttc_s:.2f} s)")
+    axes[2].axhline(4.0, color="0.6", ls=":", lw=1, label="critical 4 s (SPEC §6)")
+    for ax, name in zip(axes, ("gap (m)", "speed (m/s)", "TTC (s, capped at 20)")):
+        ax.set_ylabel(name)
+        ax.legend(fontsize=7)
+    axes[2].set_xlabel(f"time from the worst moment of '{next(iter(runs))}' (s)")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
