@@ -67,6 +67,13 @@ def parse(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+# command-line argument → TrainSpec field, passed on only when given
+OPTIONAL = {"lr": "lr", "entropy_coeff": "entropy_coeff", "initial_action_std": "initial_action_std",
+            "perturb": "perturb", "reward_accel": "reward_accel", "forming_penalty": "forming_penalty",
+            "ttc_penalty": "ttc_penalty", "ttc_penalty_below": "ttc_penalty_below_s",
+            "safe_approach": "safe_approach", "select_seeds": "select_seeds"}
+
+
 def main(argv=None) -> int:
     args = parse(argv)
     from endurl.rl.config import TrainSpec
@@ -75,26 +82,10 @@ def main(argv=None) -> int:
     options = {"num_envs_per_env_runner": args.num_envs_per_env_runner, "train_batch_size": args.train_batch_size,
                    "minibatch_size": args.minibatch_size, "csc": args.csc, "warmup_steps": args.warmup_steps,
                    "horizon_steps": args.horizon_steps}
-    if args.lr is not None:
-        options["lr"] = args.lr
-    if args.entropy_coeff is not None:
-        options["entropy_coeff"] = tuple(args.entropy_coeff)
-    if args.initial_action_std is not None:
-        options["initial_action_std"] = args.initial_action_std
-    if args.perturb:
-        options["perturb"] = True
-    if args.reward_accel is not None:
-        options["reward_accel"] = args.reward_accel
-    if args.forming_penalty is not None:
-        options["forming_penalty"] = args.forming_penalty
-    if args.ttc_penalty:
-        options["ttc_penalty"] = True
-    if args.ttc_penalty_below is not None:
-        options["ttc_penalty_below_s"] = args.ttc_penalty_below
-    if args.safe_approach is not None:
-        options["safe_approach"] = args.safe_approach
-    if args.select_seeds:
-        options["select_seeds"] = tuple(args.select_seeds)
+    for arg, option in OPTIONAL.items():  # only what was given: the TrainSpec defaults otherwise
+        value = getattr(args, arg)
+        if value is not None and value is not False and value != []:
+            options[option] = tuple(value) if isinstance(value, list) else value
     try:
         spec = TrainSpec(args.policy, env=args.env, penetration=args.penetration, iterations=args.iterations,
                          seed=args.seed, num_env_runners=args.num_env_runners, **options)
