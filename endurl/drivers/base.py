@@ -11,6 +11,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from endurl.drivers.idm import MIN_GAP_FLOOR_M
+
 RV_ACCEL_BOUND_MPS2 = 3.0  # SPEC §3: all RV accelerations are bounded to [−3, 3] m/s²
 # controllers that run in one environment only (SPEC §3): the others run in both
 CONTROLLER_ENVS = {"rl_local": ("ring",), "rl_global": ("bottleneck",)}
@@ -51,6 +53,16 @@ class RVController(Protocol):
         """Acceleration of each RV in m/s² (bounded by the caller to ±3)."""
 
 
+def closing_speed_and_gap(gap_m, speed_mps, leader_speed_mps) -> tuple[np.ndarray, np.ndarray]:
+    """``(closing speed v_f − v_l, gap)`` as arrays, for TTC / DRAC (SPEC §6) and the safe-approach
+    bound: the closing speed is 0 without a leader (gap or leader speed not finite); the gap is
+    ∞ then, and floored at 1 mm like the IDM's."""
+    gap = np.asarray(gap_m, dtype=float)
+    dv = np.asarray(speed_mps, dtype=float) - np.asarray(leader_speed_mps, dtype=float)
+    dv = np.where(np.isfinite(gap) & np.isfinite(dv), dv, 0.0)
+    return dv, np.maximum(np.where(np.isfinite(gap), gap, np.inf), MIN_GAP_FLOOR_M)
+
+
 def bound_rv_accel(accel: np.ndarray) -> np.ndarray:
     return np.clip(accel, -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2)
 
@@ -69,10 +81,8 @@ def safe_approach(accel, speed, gap, leader_speed, margin_m: float = SAFE_APPROA
     bottoms out at a TTC of ``√(2·margin/onset)`` (3.7 s with the defaults) where the IDM, which
     brakes late and harder, gets ~2 s. Without a leader (gap ∞, leader speed nan) or when not
     closing in, ``accel`` is returned unchanged."""
+    dv, gap = closing_speed_and_gap(gap, speed, leader_speed)
+    closing = np.maximum(dv, 0.0)
+    need = closing * closing / (2.0 * np.maximum(gap - margin_m, MIN_GAP_FLOOR_M))
     a = np.asarray(accel, dtype=float)
-    gap = np.asarray(gap, dtype=float)
-    closing = np.asarray(speed, dtype=float) - np.asarray(leader_speed, dtype=float)
-    closing = np.where(np.isfinite(gap) & np.isfinite(closing) & (closing > 0), closing, 0.0)
-    room = np.maximum(np.where(np.isfinite(gap), gap, np.inf) - margin_m, 1e-3)
-    need = closing * closing / (2.0 * room)
     return np.where(need >= onset_mps2, np.minimum(a, -need), a)

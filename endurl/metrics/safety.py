@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from endurl.drivers.idm import MIN_GAP_FLOOR_M
+from endurl.drivers.base import closing_speed_and_gap
 
 
 def controlled_rows(traj: pd.DataFrame) -> pd.DataFrame:
@@ -22,15 +22,6 @@ def controlled_rows(traj: pd.DataFrame) -> pd.DataFrame:
 CRITICAL_TTC_S = 4.0  # SPEC §6: TTC at or below this is critical
 
 
-def _closing(gap_m, speed_mps, leader_speed_mps) -> tuple[np.ndarray, np.ndarray]:
-    """``(closing speed v_f − v_l, gap)`` as arrays: the closing speed is 0 without a leader (gap
-    or leader speed not finite); the gap is floored at 1 mm like the IDM's."""
-    gap = np.asarray(gap_m, dtype=float)
-    dv = np.asarray(speed_mps, dtype=float) - np.asarray(leader_speed_mps, dtype=float)
-    dv = np.where(np.isfinite(gap) & np.isfinite(dv), dv, 0.0)
-    return dv, np.maximum(np.where(np.isfinite(gap), gap, np.inf), MIN_GAP_FLOOR_M)
-
-
 def _columns(traj: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The table's ``(gap, speed, leader speed)`` columns."""
     return tuple(traj[c].to_numpy(dtype=float) for c in ("gap_m", "speed_mps", "leader_speed_mps"))
@@ -39,7 +30,7 @@ def _columns(traj: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def ttc_s(gap_m, speed_mps, leader_speed_mps) -> np.ndarray:
     """TTC ``gap/(v_f − v_l)`` when closing in (v_f > v_l), else ∞ (SPEC §6), elementwise.
     ``gap_m`` is bumper-to-bumper (``s − l`` in the SPEC's front-to-front notation)."""
-    dv, gap = _closing(gap_m, speed_mps, leader_speed_mps)
+    dv, gap = closing_speed_and_gap(gap_m, speed_mps, leader_speed_mps)
     closing = dv > 0
     return np.where(closing, gap / np.where(closing, dv, 1.0), np.inf)
 
@@ -51,7 +42,7 @@ def time_to_collision(traj: pd.DataFrame) -> np.ndarray:
 
 def drac(traj: pd.DataFrame) -> np.ndarray:
     """DRAC per row: ``(v_f − v_l)²/gap`` when closing in, else 0 (SPEC §6), in m/s²."""
-    dv, gap = _closing(*_columns(traj))
+    dv, gap = closing_speed_and_gap(*_columns(traj))
     return np.where(dv > 0, dv**2 / gap, 0.0)
 
 
