@@ -1,16 +1,17 @@
 #!/usr/bin/env python
-"""Fit a perturbation profile from I-24 MOTION trajectories (SPEC §2.3) and compare accelerations.
+"""Fit a perturbation profile from I-24 MOTION trajectories (docs/method.md §2.3) and compare accelerations.
 
     python jobs/fit_profile.py TRAJECTORIES.json [MORE.json ...] --out profile.yaml --figure accel.png \\
         [--idm-trajectory trajectory.parquet] [--network ring|bottleneck]
 
 Streams the files (JSON array or one document per line, .gz accepted), keeps the car-following
-samples, segments acceleration events and writes the fitted profile (YAML, loadable with
+samples, segments acceleration events (speeds and accelerations smoothed over ``--smoothing``
+seconds; see docs/perturbations.md) and writes the fitted profile (YAML, loadable with
 ``jobs/simulate.py --perturb --profile``). The figure overlays the histogram of the real
 car-following accelerations with that of the HVs of an IDM simulation: a trajectory table from
 ``jobs/simulate.py`` (``--idm-trajectory``; the last ``--idm-window-steps`` steps), or, without
 one, a ring run at 260 m simulated here in a subprocess. The share inside ±0.5 m/s² is printed
-for both.
+for both. Nothing is written unless everything succeeded; an error is one line on stderr.
 """
 from __future__ import annotations
 
@@ -26,8 +27,10 @@ sys.path.insert(0, str(ROOT))
 import pandas as pd  # noqa: E402
 from pydantic import ValidationError  # noqa: E402
 
+from endurl.drivers.perturbation import PerturbationProfile  # noqa: E402
 from endurl.realworld import (  # noqa: E402
     AccelHistogram,
+    CarFollowingData,
     FilterConfig,
     acceleration_histogram_figure,
     car_following_data,
@@ -46,6 +49,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--network", default="ring", help="network the profile is for: ring or bottleneck")
     p.add_argument("--speed-limit", type=float, default=31.0, help="speed limit of the data, m/s")
     p.add_argument("--threshold", type=float, default=0.5, help="event threshold, m/s²")
+    p.add_argument("--smoothing", type=float, default=1.0, help="Savitzky–Golay window (speeds, accelerations), s")
     p.add_argument("--lane-width-ft", type=float, default=12.0, help="lane width for lanes from y, feet")
     p.add_argument("--tail", type=float, default=0.005, help="quantile that sets the range ends")
     p.add_argument("--seed", type=int, default=0, help="seed of the IDM ring run (without --idm-trajectory)")
@@ -55,7 +59,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 def _config(args: argparse.Namespace) -> FilterConfig:
     try:
         return FilterConfig(speed_limit_mps=args.speed_limit, event_threshold_mps2=args.threshold,
-                            lane_width_m=args.lane_width_ft * FEET_M)
+                            smoothing_s=args.smoothing, lane_width_m=args.lane_width_ft * FEET_M)
     except ValidationError as e:
         err = e.errors()[0]
         raise ValueError(f"{'.'.join(map(str, err['loc'])) or 'config'}: {err['msg']}") from None
@@ -90,7 +94,7 @@ def idm_accelerations(traj: pd.DataFrame, window_steps: int, where: str) -> pd.S
 
 
 def simulate_idm_ring(seed: int, workdir: Path) -> Path:
-    """A 260-m IDM ring run (SPEC §1.1, 6100 steps) in its own process (libsumo: one per process)."""
+    """A 260-m IDM ring run (docs/method.md §1.1, 6100 steps) in its own process (libsumo: one per process)."""
     out = workdir / "idm_ring"
     cmd = [sys.executable, str(ROOT / "jobs" / "simulate.py"), "--env", "ring", "--controller", "idm",
            "--length", "260", "--seed", str(seed), "--steps", "6100", "--out", str(out)]
@@ -102,39 +106,48 @@ def simulate_idm_ring(seed: int, workdir: Path) -> Path:
     return out / "trajectory.parquet"
 
 
+def _fit(args: argparse.Namespace) -> tuple[CarFollowingData, PerturbationProfile, AccelHistogram, str]:
+    """Everything but the outputs: the car-following data, the profile, the IDM accelerations."""
+    cfg = _validate(args)
+    idm = None
+    if args.idm_trajectory is not None:  # read before the long pass: a bad table fails fast
+        idm = idm_accelerations(pd.read_parquet(args.idm_trajectory), args.idm_window_steps, str(args.idm_trajectory))
+        idm_label = f"IDM in simulation ({args.idm_trajectory.name}, HVs, last {args.idm_window_steps} steps)"
+    data = car_following_data(args.trajectories, cfg)
+    print(data.describe())
+    profile = fit_profile(data, network=args.network, tail=args.tail)
+    print("fitted profile:\n  " + "\n  ".join(f"{k}: {v}" for k, v in profile.model_dump().items()), flush=True)
+    if idm is None:
+        with tempfile.TemporaryDirectory(prefix="endurl-fit-") as tmp:
+            traj = simulate_idm_ring(args.seed, Path(tmp))
+            idm = idm_accelerations(pd.read_parquet(traj), args.idm_window_steps, "the ring run")
+        idm_label = f"IDM in simulation (ring 260 m, seed {args.seed}, HVs, last {args.idm_window_steps} steps)"
+    return data, profile, AccelHistogram.of(idm.to_numpy()), idm_label
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Fit, then write the profile and the figure; on any error one line on stderr and no output file."""
     args = parse(argv)
     try:
-        cfg = _validate(args)
-        idm = None
-        if args.idm_trajectory is not None:  # read before the long pass: a bad table fails fast
-            idm = idm_accelerations(pd.read_parquet(args.idm_trajectory), args.idm_window_steps,
-                                    str(args.idm_trajectory))
-            idm_label = f"IDM in simulation ({args.idm_trajectory.name}, HVs, last {args.idm_window_steps} steps)"
-        data = car_following_data(args.trajectories, cfg)
-        print(data.describe())
-        profile = fit_profile(data, network=args.network, tail=args.tail)
-    except ValueError as e:  # TrajectoryFormatError is a ValueError
+        data, profile, sim, idm_label = _fit(args)
+    except (RuntimeError, ValueError) as e:  # TrajectoryFormatError is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
     names = ", ".join(p.name for p in args.trajectories)
-    profile.to_yaml(args.out, comment=(
-        f"perturbation profile fitted from {names} (jobs/fit_profile.py, SPEC §2.3)\n{data.describe()}"))
-    print(f"profile → {args.out}")
-    print("  " + "\n  ".join(f"{k}: {v}" for k, v in profile.model_dump().items()))
-    try:
-        if idm is None:
-            with tempfile.TemporaryDirectory(prefix="endurl-fit-") as tmp:
-                traj = simulate_idm_ring(args.seed, Path(tmp))
-                idm = idm_accelerations(pd.read_parquet(traj), args.idm_window_steps, "the ring run")
-            idm_label = f"IDM in simulation (ring 260 m, seed {args.seed}, HVs, last {args.idm_window_steps} steps)"
-    except (RuntimeError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     real = data.accel
-    sim = AccelHistogram.of(idm.to_numpy())
-    acceleration_histogram_figure({f"real car-following ({names})": real, idm_label: sim}, args.figure,
-                                  "Accelerations: real car-following vs IDM")
+    target = args.figure
+    try:
+        acceleration_histogram_figure({f"real car-following ({names})": real, idm_label: sim}, args.figure,
+                                      "Accelerations: real car-following vs IDM")
+        target = args.out
+        profile.to_yaml(args.out, comment=(
+            f"perturbation profile fitted from {names} (jobs/fit_profile.py, docs/method.md §2.3)\n{data.describe()}"))
+    except OSError as e:
+        if target is args.out:  # the figure was written: take it back
+            args.figure.unlink(missing_ok=True)
+        print(f"error: cannot write {target}: {e.strerror}", file=sys.stderr)
+        return 2
+    print(f"profile → {args.out}")
     print(f"figure → {args.figure}")
     print(f"share inside ±0.5 m/s²: real {real.share_within:.1%} (n = {real.n:,}), "
           f"IDM {sim.share_within:.1%} (n = {sim.n:,})")

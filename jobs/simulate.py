@@ -31,8 +31,10 @@ from endurl.envs.rollout import rollout
 from endurl.envs.scenario import BOTTLENECK_WARMUP_STEPS, RING_WARMUP_STEPS, Scenario, validate_penetration
 from endurl.experiments.controllers import check_controller, controller_names, make_controller
 from endurl.experiments.protocol import PROTOCOLS, check_inputs, evaluate, window_flags, window_metrics
+from endurl.metrics.safety import paper_basis
 from endurl.metrics.traffic import window
 from endurl.sim.networks import BottleneckNetwork, RingNetwork
+from endurl.sim.ssm import SSM_FILE, cross_check, read_ssm, ssm_sumo_args
 
 ENVS = ("ring", "bottleneck")
 CONTROLLERS = controller_names()
@@ -62,6 +64,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--warmup-steps", type=int, default=None, help="protocol warm-up (ring 2500, bottleneck 100)")
     p.add_argument("--horizon-s", type=float, default=None, help="protocol stabilisation horizon (s, default 1200)")
     p.add_argument("--window-s", type=float, default=None, help="protocol measured window (s, default 360)")
+    p.add_argument("--ssm", action="store_true",
+                   help=f"cross-check TTC/DRAC with SUMO's SSM device (its output: {SSM_FILE} in --out)")
     return p.parse_args(argv)
 
 
@@ -106,13 +110,35 @@ def protocol_call(args: argparse.Namespace) -> dict:
     return call
 
 
+def ssm_args(args: argparse.Namespace) -> tuple[str, ...]:
+    """SUMO options of ``--ssm`` (none without it): SSM's output goes to --out (docs/method.md §6)."""
+    if not args.ssm:
+        return ()
+    args.out.mkdir(parents=True, exist_ok=True)
+    return ssm_sumo_args((args.out / SSM_FILE).resolve())
+
+
+def ssm_check(args: argparse.Namespace, window_rows, dt: float) -> dict:
+    """SSM's worst TTC/DRAC over the platform's scored rows of the window, beside the platform's
+    (docs/method.md §6); empty without ``--ssm``."""
+    if not args.ssm:
+        return {}
+    rows = paper_basis(window_rows, every_vehicle=args.controller == "idm")
+    return cross_check(read_ssm(args.out / SSM_FILE), rows, dt)
+
+
 def run_protocol(args: argparse.Namespace) -> int:
     try:
         call = protocol_call(args)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    result = evaluate(**call, out_dir=args.out)
+    result = evaluate(**call, out_dir=args.out, sumo_args=ssm_args(args))
+    if args.ssm:
+        traj, ph = result.trajectory, result.phases
+        rows = traj[(traj["step"] >= ph["window_start_step"]) & (traj["step"] < ph["window_end_step"])]
+        dt = (RingNetwork if args.env == "ring" else BottleneckNetwork).step_length_s
+        result.metrics.update(ssm_check(args, rows, dt))
     result.trajectory.to_parquet(args.out / "trajectory.parquet", index=False)
     result.write_summary(args.out / "summary.json")
     if result.perturbations:
@@ -149,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         perturber = Perturber(profile, start, steps - start, network.step_length_s, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    with Scenario(network, args.penetration, seed=args.seed) as scenario:
+    with Scenario(network, args.penetration, seed=args.seed, sumo_args=ssm_args(args)) as scenario:
+        vehicle_types = scenario.session.vehicle_types()
         def progress(k: int) -> None:
             if (k + 1) % max(1, steps // 10) == 0:
                 print(f"  step {k + 1}/{steps}  t={scenario.session.time_s:.1f}s  vehicles={scenario.state.n}", flush=True)
@@ -159,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     traj = result.trajectory
     last = window(traj, SUMMARY_WINDOW_STEPS[args.env])
-    metrics = window_metrics(last, network)
+    metrics = window_metrics(last, network, args.controller, args.seed)
     summary = {
         "env": args.env, "controller": args.controller, "penetration": args.penetration, "seed": args.seed,
         "ring_length_m": getattr(network, "length_m", None) if args.env == "ring" else None,
@@ -169,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         "perturbed": perturber is not None,
         "perturbation_events": len(perturber.applied) if perturber is not None else 0,
         "steps": steps, "wall_s": wall, "flags": window_flags(metrics),
+        "window_start_step": int(last["step"].min()), "window_end_step": int(last["step"].max()) + 1,
+        "vehicle_types": vehicle_types,
+        **ssm_check(args, last, network.step_length_s),
     }
     summary = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in summary.items()}
     traj.to_parquet(args.out / "trajectory.parquet", index=False)

@@ -16,7 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from endurl.experiments.protocol import evaluate
-from endurl.metrics.safety import controlled_rows, time_to_collision
+from endurl.metrics.safety import paper_basis, time_to_collision
 from endurl.viz.figures import approach_figure
 
 
@@ -36,7 +36,7 @@ def main(argv=None) -> int:
         r = evaluate("ring", args.controller, 0.05, args.seed, protocol="perturbed", ring_length_m=args.length,
                      policy=args.policy, safe_approach=bound)
         t = r.trajectory
-        rows = controlled_rows(t[(t["step"] >= r.phases["window_start_step"]) & (t["step"] < r.phases["window_end_step"])])
+        rows = paper_basis(t[(t["step"] >= r.phases["window_start_step"]) & (t["step"] < r.phases["window_end_step"])])
         runs[label] = rows.assign(ttc_s=time_to_collision(rows))
         print(f"{label}: worst TTC {r.metrics['ttc_worst_s']:.2f} s, WAR {r.metrics['war']}")
     idm = evaluate("ring", "idm", 0.05, args.seed, protocol="perturbed", ring_length_m=args.length).metrics["ttc_worst_s"]

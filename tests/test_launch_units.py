@@ -109,6 +109,32 @@ def test_main_table_layout_and_row_merges():
     assert (table["Penetration"] == "5 %").all()
 
 
+def test_cells_from_runs_with_collisions_are_marked_and_counted():
+    df = _frame([
+        {"env": "ring", "density": 84.615, "controller": "bcm", "penetration": 0.05, "seed": 0, "collisions": 0},
+        {"env": "ring", "density": 84.615, "controller": "bcm", "penetration": 0.05, "seed": 1, "collisions": 3},
+        {"env": "ring", "density": 84.615, "controller": "fs", "penetration": 0.05, "seed": 0, "collisions": 0},
+    ])
+    table = main_table(df)[0].set_index("Controller")
+    assert table.loc["BCM", "Ring 84.6 veh/km: TTC (s)"] == "5.00 ± 0.00 (2) ⚠ collisions in 1 of 2"
+    assert table.loc["BCM", "Ring 84.6 veh/km: Collisions"] == "3"
+    assert table.loc["FS", "Ring 84.6 veh/km: TTC (s)"] == "5.00 (1)"
+    assert table.loc["FS", "Ring 84.6 veh/km: Collisions"] == "0"
+
+
+def test_companion_table_keeps_every_controller_alone():
+    from endurl.experiments.reports import COMPANION_METRICS
+
+    df = _frame([
+        {"env": "ring", "density": 84.615, "controller": c, "penetration": 0.05, "seed": 0,
+         "ttc_worst_all_s": t, "fuel_mpg_fleet": fe} for c, t, fe in
+        [("endurl_safety", 3.0, 7.0), ("endurl_efficiency", 1.5, 9.0), ("rl_local", 2.0, 8.0)]])
+    table = main_table(df, COMPANION_METRICS, merge_rows=False)[0].set_index("Controller")
+    assert list(table.index) == ["RL+L", "EnduRL safety+stability", "EnduRL efficiency"]
+    assert table.loc["EnduRL efficiency", "Ring 84.6 veh/km: TTC all (s)"] == "1.50 (1)"
+    assert table.loc["EnduRL safety+stability", "Ring 84.6 veh/km: FE fleet (mpg)"] == "7.00 (1)"
+
+
 def test_stabilization_table_minimum_rvs():
     df = pd.DataFrame([
         {"controller": "idm", "seed": 0, "min_rvs": None, "rvs_from": 1, "rvs_to": 13},

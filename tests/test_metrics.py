@@ -1,4 +1,4 @@
-"""Metrics of SPEC §6 on small hand-made trajectory tables with worked answers.
+"""Metrics of docs/method.md §6 on small hand-made trajectory tables with worked answers.
 
 The one SUMO test (in its own process) reads the emission class SUMO reports for every vType.
 """
@@ -10,9 +10,22 @@ import pandas as pd
 import pytest
 from conftest import run_job
 
-from endurl.metrics.fuel import fuel_economy_mpg, fuel_economy_per_vehicle, mg_to_gallons
-from endurl.metrics.safety import drac, time_to_collision, worst_drac, worst_ttc
+from endurl.metrics.fuel import fleet_fuel_economy_mpg, fuel_economy_mpg, fuel_economy_per_vehicle, mg_to_gallons
+from endurl.metrics.safety import (
+    all_vehicles,
+    collision_counts,
+    collision_episodes,
+    drac,
+    min_gap_m,
+    paper_basis,
+    rv_behind_rv,
+    time_exposed_s_per_veh_h,
+    time_to_collision,
+    worst_drac,
+    worst_ttc,
+)
 from endurl.metrics.stability import (
+    cav_vehicle,
     controller_acceleration_variation,
     first_stable_index,
     stabilization,
@@ -37,20 +50,63 @@ def table(rows):
 
 
 # -- TTC / DRAC ------------------------------------------------------------------------------------
-def test_ttc_and_drac_worked_over_the_rvs():
+def test_ttc_and_drac_worked_over_the_rvs_behind_hvs():
     t = table([
-        # RV closing in: gap 10, 8 vs 6 m/s → TTC 10/2 = 5 s, DRAC 2²/10 = 0.4
-        {"step": 0, "vehicle_id": "rv_a", "kind": "rv", "speed_mps": 8.0, "leader_speed_mps": 6.0, "gap_m": 10.0},
-        # RV closing in harder: gap 4, 7 vs 5 → TTC 2 s, DRAC 4/4 = 1
-        {"step": 1, "vehicle_id": "rv_a", "kind": "rv", "speed_mps": 7.0, "leader_speed_mps": 5.0, "gap_m": 4.0},
-        # RV opening the gap: TTC ∞, DRAC 0
-        {"step": 0, "vehicle_id": "rv_b", "kind": "rv", "speed_mps": 5.0, "leader_speed_mps": 6.0, "gap_m": 3.0},
-        # an HV about to crash does not count: the metrics are about the RVs
-        {"step": 0, "vehicle_id": "hv_c", "kind": "hv", "speed_mps": 10.0, "leader_speed_mps": 0.0, "gap_m": 1.0},
+        # RV closing in on its HV leader: gap 10, 8 vs 6 m/s → TTC 10/2 = 5 s, DRAC 2²/10 = 0.4
+        {"step": 0, "vehicle_id": "rv_a", "kind": "rv", "speed_mps": 8.0, "leader_speed_mps": 6.0, "gap_m": 10.0,
+         "leader_id": "hv_c"},
+        # closing in harder: gap 4, 7 vs 5 → TTC 2 s, DRAC 4/4 = 1
+        {"step": 1, "vehicle_id": "rv_a", "kind": "rv", "speed_mps": 7.0, "leader_speed_mps": 5.0, "gap_m": 4.0,
+         "leader_id": "hv_c"},
+        # a platoon follower behind an RV: not the paper's basis, but the platoon-internal one
+        {"step": 0, "vehicle_id": "rv_b", "kind": "rv", "speed_mps": 6.0, "leader_speed_mps": 5.0, "gap_m": 0.5,
+         "leader_id": "rv_a"},
+        # an HV about to crash does not count for a controller: the metrics are about its RVs
+        {"step": 0, "vehicle_id": "hv_c", "kind": "hv", "speed_mps": 10.0, "leader_speed_mps": 0.0, "gap_m": 1.0,
+         "leader_id": "hv_d"},
+        {"step": 0, "vehicle_id": "hv_d", "kind": "hv", "speed_mps": 0.0},
     ])
-    assert time_to_collision(t).tolist() == [5.0, 2.0, INF, 0.1]
-    assert drac(t) == pytest.approx([0.4, 1.0, 0.0, 100.0])
-    assert worst_ttc(t) == 2.0 and worst_drac(t) == 1.0
+    assert time_to_collision(t).tolist() == [5.0, 2.0, 0.5, 0.1, INF]
+    assert drac(t) == pytest.approx([0.4, 1.0, 2.0, 100.0, 0.0])
+    scored = paper_basis(t)
+    assert sorted(scored.index) == [0, 1]
+    assert worst_ttc(scored) == 2.0 and worst_drac(scored) == 1.0
+    platoon = rv_behind_rv(t)
+    assert worst_ttc(platoon) == 0.5 and min_gap_m(platoon) == 0.5
+    # the IDM baseline and the network-wide basis: every vehicle with a leader
+    assert worst_ttc(paper_basis(t, every_vehicle=True)) == pytest.approx(0.1)
+    assert worst_drac(all_vehicles(t)) == pytest.approx(100.0)
+
+
+def test_an_overlap_is_a_collision_never_a_ttc_or_drac_value():
+    t = table([
+        {"step": 0, "vehicle_id": "rv", "kind": "rv", "speed_mps": 3.0, "leader_speed_mps": 2.0, "gap_m": 6.0,
+         "leader_id": "hv"},
+        # overlapping its leader by 0.3 m: with the 1 mm floor this row would score DRAC 1²/0.001 = 1000
+        {"step": 1, "vehicle_id": "rv", "kind": "rv", "speed_mps": 3.0, "leader_speed_mps": 2.0, "gap_m": -0.3,
+         "leader_id": "hv"},
+        {"step": 0, "vehicle_id": "hv", "kind": "hv", "speed_mps": 2.0},
+        {"step": 1, "vehicle_id": "hv", "kind": "hv", "speed_mps": 2.0},
+    ])
+    scored = paper_basis(t)
+    assert worst_ttc(scored) == 6.0 and worst_drac(scored) == pytest.approx(1 / 6)
+    assert worst_drac(all_vehicles(t)) == pytest.approx(1 / 6)
+    assert collision_counts(t) == {"collisions": 1, "collision_vehicles": 2}
+
+
+def test_collisions_are_counted_as_episodes_of_a_pair():
+    rows = []
+    # rv_1 overlaps hv_0 at steps 1–2, separates at 3, overlaps again at 5: two episodes
+    for k, gap in enumerate([1.0, -0.1, -0.4, 0.2, 0.5, -0.2, 1.0]):
+        rows.append({"step": k, "vehicle_id": "rv_1", "kind": "rv", "gap_m": gap, "leader_id": "hv_0"})
+    # hv_2 touches rv_1 (gap exactly 0) at step 4: a third episode, one more vehicle
+    rows.append({"step": 4, "vehicle_id": "hv_2", "kind": "hv", "gap_m": 0.0, "leader_id": "rv_1"})
+    ep = collision_episodes(table(rows))
+    assert ep[["vehicle_id", "start_step", "end_step"]].values.tolist() == [
+        ["hv_2", 4, 4], ["rv_1", 1, 2], ["rv_1", 5, 5]]
+    assert ep["max_overlap_m"].tolist() == pytest.approx([0.0, 0.4, 0.2])
+    assert collision_counts(table(rows)) == {"collisions": 3, "collision_vehicles": 3}
+    assert collision_counts(table(rows[:1])) == {"collisions": 0, "collision_vehicles": 0}
 
 
 def test_no_closing_approach_gives_infinite_ttc_and_zero_drac():
@@ -60,11 +116,15 @@ def test_no_closing_approach_gives_infinite_ttc_and_zero_drac():
         {"step": 2, "vehicle_id": "rv", "kind": "rv", "speed_mps": 9.0},  # no leader: gap ∞, leader speed nan
     ])
     assert worst_ttc(t) == INF and worst_drac(t) == 0.0
+    assert math.isnan(worst_ttc(t.iloc[:0]))  # no row to score
 
 
-def test_without_rvs_every_vehicle_is_measured():
-    t = table([{"step": 0, "vehicle_id": "hv_0", "kind": "hv", "speed_mps": 6.0, "leader_speed_mps": 4.0, "gap_m": 8.0}])
-    assert worst_ttc(t) == 4.0 and worst_drac(t) == pytest.approx(0.5)
+def test_time_exposed_to_a_critical_ttc_per_vehicle_hour():
+    # 4 rows; TTCs 10/2 = 5 s, 6/2 = 3 s, 2/1 = 2 s, ∞: half the rows below 4 s → 1800 s per vehicle-hour
+    t = table([{"step": k, "vehicle_id": "rv", "kind": "rv", "speed_mps": v, "leader_speed_mps": vl, "gap_m": g}
+               for k, (v, vl, g) in enumerate([(4, 2, 10), (4, 2, 6), (3, 2, 2), (2, 3, 2)])])
+    assert time_exposed_s_per_veh_h(t) == pytest.approx(1800.0)
+    assert time_exposed_s_per_veh_h(t, threshold_s=2.5) == pytest.approx(900.0)
 
 
 # -- fuel economy -----------------------------------------------------------------------------------
@@ -85,6 +145,8 @@ def test_fuel_economy_worked_and_a_vehicle_leaving_and_reentering():
     assert mg_to_gallons(1000) == pytest.approx(gallons(1000))
     assert np.isnan(per.loc["C", "mpg"])
     assert fuel_economy_mpg(table(rows), dt) == pytest.approx((mpg_a + mpg_b) / 2)
+    # the fleet's figure weighs each vehicle by its distance: (20 + 16 + 1.5) m over 1400 mg
+    assert fleet_fuel_economy_mpg(table(rows), dt) == pytest.approx((37.5 / 1609.344) / gallons(1400))
     # by hand: 20 m = 0.0124274 mi; 1 g = 1/737 L = 3.5846e-4 gal → 34.67 mpg
     assert mpg_a == pytest.approx(34.67, abs=0.01)
 
@@ -139,6 +201,23 @@ def test_cav_is_the_worst_rv_acceleration_spread():
     rows += [{"step": k, "vehicle_id": "hv", "kind": "hv", "accel_mps2": a} for k, a in enumerate([3, -3, 3, -3])]
     # rv_a: mean 0, Σ(a−0)² = 4, ddof 1 → √(4/3) = 1.1547; rv_b: 0; the HV does not count
     assert controller_acceleration_variation(table(rows)) == pytest.approx(math.sqrt(4 / 3))
+    # the IDM baseline's CAV is one vehicle's: √(4·3²/3) = 3.4641 for the HV
+    assert controller_acceleration_variation(table(rows), "hv") == pytest.approx(math.sqrt(12))
+
+
+def test_the_idm_baselines_cav_vehicle_is_drawn_by_the_seed_among_long_stayers():
+    rows = [{"step": k, "vehicle_id": f"v{i}", "kind": "hv"} for i in range(6) for k in range(10)]
+    rows += [{"step": 9, "vehicle_id": "brief", "kind": "hv"}]  # seen for 1 of 10 steps: never drawn
+    t = table(rows)
+    drawn = [cav_vehicle(t, seed) for seed in range(40)]
+    assert drawn[:5] == [cav_vehicle(t, seed) for seed in range(5)]  # the same seed, the same vehicle
+    assert set(drawn) == {f"v{i}" for i in range(6)}
+
+
+def test_without_rvs_every_vehicle_is_scored():
+    t = table([{"step": 0, "vehicle_id": "hv_0", "kind": "hv", "speed_mps": 6.0, "leader_speed_mps": 4.0,
+                "gap_m": 8.0, "leader_id": "hv_1"}, {"step": 0, "vehicle_id": "hv_1", "kind": "hv"}])
+    assert worst_ttc(paper_basis(t)) == 4.0 and worst_drac(paper_basis(t)) == pytest.approx(0.5)
 
 
 def test_war_worked_and_its_edge_cases():

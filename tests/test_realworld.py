@@ -1,8 +1,10 @@
-"""I-24 MOTION pipeline (SPEC §2.3): reader, lanes, leaders, the filter rules, events, the fit.
+"""I-24 MOTION pipeline (docs/method.md §2.3): reader, lanes, leaders, the filter rules, events, the fit.
 
 Fixtures are generated from known events (endurl.realworld.synthetic), so the fit can be checked
-against what was put in (must show 3); malformed input must fail naming file, trajectory and
-field (must show 4). No SUMO here except the one integration test at the end.
+against what was put in; malformed input must fail naming file, trajectory and field. The fixture
+here has noise-free positions, read with a short smoothing window (``NOISE_FREE``) that resolves
+every event exactly; the default 1-s window, meant for noisy positions, is tested on a noisy
+fixture in tests/test_realworld_noise.py. No SUMO here except the one integration test at the end.
 """
 import gzip
 import json
@@ -39,6 +41,9 @@ from endurl.realworld.kinematics import lane_index, smoothed_speed_accel
 from endurl.realworld.synthetic import events_table, synthetic_i24, write_i24_json
 
 TRUTH = PerturbationProfile(a_lo=-2.6, a_hi=2.2, exclusion_band=0.5, T_min=0.3, T_max=2.0)
+# exact positions: a 0.2-s window resolves TRUTH's 0.3-s events (whose width at half the peak can be
+# 7 samples, 0.28 s, hence the shorter minimum duration)
+NOISE_FREE = FilterConfig(smoothing_s=0.2, min_event_s=0.1)
 
 
 def _doc(i=0, n=200, **over):
@@ -58,7 +63,7 @@ def fixture_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def fixture_data(fixture_file):
-    return car_following_data(fixture_file[0])
+    return car_following_data(fixture_file[0], NOISE_FREE)
 
 
 # -- reader ------------------------------------------------------------------------------------------
@@ -311,7 +316,7 @@ def test_fit_recovers_another_profile_from_a_file_per_line(tmp_path):
 
 
 def test_blocks_and_spills_do_not_change_the_result(fixture_file, fixture_data):
-    small = car_following_data(fixture_file[0], FilterConfig(block_s=20.0), flush_rows=30_000)
+    small = car_following_data(fixture_file[0], NOISE_FREE.model_copy(update={"block_s": 20.0}), flush_rows=30_000)
     assert small.n_kept == fixture_data.n_kept
     assert small.dropped_by_rule == fixture_data.dropped_by_rule
     assert np.array_equal(small.accel.counts, fixture_data.accel.counts)
@@ -348,7 +353,7 @@ def test_fit_profile_job(tmp_path, fixture_file, idm_table):
     path, df = idm_table
     out, fig = tmp_path / "p" / "profile.yaml", tmp_path / "p" / "accel.png"
     res = run_job("jobs/fit_profile.py", str(fixture_file[0]), "--out", str(out), "--figure", str(fig),
-                  "--idm-trajectory", str(path), "--idm-window-steps", "200")
+                  "--idm-trajectory", str(path), "--idm-window-steps", "200", "--smoothing", "0.2")
     assert res.returncode == 0, res.stderr
     profile = PerturbationProfile.from_yaml(out)
     assert abs(profile.T_min - TRUTH.T_min) <= 0.2 and abs(profile.a_hi - TRUTH.a_hi) <= 0.3
@@ -380,8 +385,9 @@ def test_fit_profile_job_bad_input_is_one_line(tmp_path, idm_table, make, field)
 @pytest.mark.integration
 def test_fit_profile_job_simulates_the_idm_ring_without_a_table(tmp_path, fixture_file):
     out, fig = tmp_path / "profile.yaml", tmp_path / "accel.png"
-    res = run_job("jobs/fit_profile.py", str(fixture_file[0]), "--out", str(out), "--figure", str(fig))
+    res = run_job("jobs/fit_profile.py", str(fixture_file[0]), "--out", str(out), "--figure", str(fig),
+                  "--smoothing", "0.2")
     assert res.returncode == 0, res.stderr
     m = re.search(r"IDM ([\d.]+)% \(n = 79,200\)", res.stdout)  # 22 HVs × 3600 steps
     assert m, res.stdout
-    assert 30 < float(m.group(1)) < 70  # stop-and-go waves: much lower than smooth car-following (SPEC §2.2)
+    assert 30 < float(m.group(1)) < 70  # stop-and-go waves: much lower than smooth car-following (docs/method.md §2.2)

@@ -40,7 +40,7 @@ class Scenario:
     """Ring or bottleneck with ``penetration`` RVs, seeded; one per process (libsumo)."""
 
     def __init__(self, network: Network, penetration: float = 0.0, seed: int = 0,
-                 idm: IDMParams = IDMParams(), backend: str = "libsumo") -> None:
+                 idm: IDMParams = IDMParams(), backend: str = "libsumo", sumo_args: tuple[str, ...] = ()) -> None:
         self.network = network
         self.penetration = validate_penetration(penetration)
         self.seed = seed
@@ -54,14 +54,14 @@ class Scenario:
             offsets = {e: i * network.edge_length_m for i, e in enumerate(network.edges)}
             self.session = SumoSession(files, self.dt, seed, offsets, leader_lookahead_m=network.length_m,
                                        ring_length_m=network.length_m,
-                                       min_gap_m={HV: network.hv_min_gap_m, RV: network.hv_min_gap_m},
-                                       backend=backend)
+                                       min_gap_m={HV: network.hv_min_gap_m, RV: network.rv_min_gap_m},
+                                       backend=backend, sumo_args=sumo_args)
             self.speed_limit = network.speed_limit_mps
         else:
             self.session = SumoSession(files, self.dt, seed, network.edge_offsets_m,
                                        leader_lookahead_m=BOTTLENECK_LEADER_LOOKAHEAD_M,
                                        min_gap_m={HV: network.hv_min_gap_m, RV: network.rv_min_gap_m},
-                                       backend=backend)
+                                       backend=backend, sumo_args=sumo_args)
             self.speed_limit = network.speed_limit_mps
         self.rng = np.random.default_rng(seed)
         self.step_index = 0

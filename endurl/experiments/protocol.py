@@ -55,11 +55,12 @@ from endurl.envs.scenario import (
     validate_penetration,
 )
 from endurl.experiments.controllers import check_controller, make_controller
-from endurl.metrics.fuel import fuel_economy_mpg
-from endurl.metrics.safety import worst_drac, worst_ttc
+from endurl.metrics import safety
+from endurl.metrics.fuel import fleet_fuel_economy_mpg, fuel_economy_mpg
 from endurl.metrics.stability import (
     STABLE_RUN_STEPS,
     STABLE_SPEED_STD_MPS,
+    cav_vehicle,
     controller_acceleration_variation,
     first_stable_index,
     stabilization,
@@ -107,6 +108,7 @@ class EvalResult:
     phases: dict[str, int | None] = field(default_factory=dict)
     perturbations: list[dict] = field(default_factory=list)
     wave: dict[str, Any] = field(default_factory=dict)
+    vehicle_types: dict[str, dict] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         """A JSON-safe record: non-finite numbers become null (the reason is in ``flags``)."""
@@ -117,7 +119,8 @@ class EvalResult:
                 return clean(v.item())
             return v
         return {**{k: clean(v) for k, v in self.config.items()}, **{k: clean(v) for k, v in self.metrics.items()},
-                "flags": dict(self.flags), "phases": dict(self.phases),
+                "flags": dict(self.flags), "phases": dict(self.phases), **self.phases,
+                "vehicle_types": self.vehicle_types,
                 "figures": {k: str(p) for k, p in self.figures.items()}}
 
     def write_summary(self, path: Path) -> Path:
@@ -382,17 +385,37 @@ class _Phases:
 
 
 # -- metrics of a measured window ---------------------------------------------------------------
-def window_metrics(traj: pd.DataFrame, network: RingNetwork | BottleneckNetwork) -> dict[str, float]:
-    """Safety, efficiency and CAV over the rows of ``traj`` (SPEC §6)."""
+def window_metrics(traj: pd.DataFrame, network: RingNetwork | BottleneckNetwork, controller: str,
+                   seed: int) -> dict[str, float]:
+    """Safety, efficiency and CAV over the rows of ``traj`` (docs/method.md §6).
+
+    The paper's cells: TTC and DRAC over the RVs whose leader is an HV (the IDM baseline: every
+    vehicle), CAV of the worst RV (the IDM baseline: one vehicle drawn by ``seed``), the mean of
+    per-vehicle mpg. Beside them: network-wide TTC/DRAC, the platoon-internal worst TTC and
+    smallest gap, TET, the fleet's mpg, the share of RV steps SUMO's safe-speed check
+    overrode, and the collision episodes (gap ≤ 0) of the window.
+    """
     dt = network.step_length_s
     if isinstance(network, RingNetwork):
         throughput = ring_throughput_veh_per_h(traj, network.length_m, dt)
     else:
         throughput = exit_throughput_veh_per_h(traj, dt)
+    idm = controller == "idm"
+    scored, everyone, platoon = safety.paper_basis(traj, every_vehicle=idm), safety.all_vehicles(traj), \
+        safety.rv_behind_rv(traj)
+    rv = traj["kind"] == "rv"
+    window_collisions = safety.collision_counts(traj)
     return {
-        "ttc_worst_s": worst_ttc(traj), "drac_worst": worst_drac(traj), "fuel_mpg": fuel_economy_mpg(traj, dt),
-        "throughput_veh_per_h": throughput, "cav": controller_acceleration_variation(traj),
+        "ttc_worst_s": safety.worst_ttc(scored), "drac_worst": safety.worst_drac(scored),
+        "fuel_mpg": fuel_economy_mpg(traj, dt), "throughput_veh_per_h": throughput,
+        "cav": controller_acceleration_variation(traj, cav_vehicle(traj, seed) if idm else None),
         "mean_speed": mean_speed(traj), "speed_std_across_vehicles": speed_std_across_vehicles(traj),
+        "ttc_worst_all_s": safety.worst_ttc(everyone), "drac_worst_all": safety.worst_drac(everyone),
+        "ttc_worst_rv_behind_rv_s": safety.worst_ttc(platoon), "min_gap_rv_behind_rv_m": safety.min_gap_m(platoon),
+        "tet_s_per_veh_h": safety.time_exposed_s_per_veh_h(scored),
+        "fuel_mpg_fleet": fleet_fuel_economy_mpg(traj, dt),
+        "override_share_rv": float(traj.loc[rv, "overridden"].mean()) if rv.any() else float("nan"),
+        "collisions_window": window_collisions["collisions"],
     }
 
 
@@ -400,11 +423,14 @@ def window_flags(metrics: dict) -> dict[str, str]:
     """Why a window metric is not a finite number."""
     flags = {}
     if metrics["ttc_worst_s"] == math.inf:
-        flags["ttc_worst_s"] = "inf: no RV closed in on its leader in the window"
+        flags["ttc_worst_s"] = "inf: no scored vehicle closed in on its leader in the window"
     for name in ("ttc_worst_s", "drac_worst", "fuel_mpg", "cav", "mean_speed"):
         v = metrics[name]
         if v is None or (isinstance(v, float) and math.isnan(v)):
             flags[name] = "nan: no rows to measure in the window"
+    for name in ("ttc_worst_rv_behind_rv_s", "min_gap_rv_behind_rv_m"):
+        if isinstance(metrics.get(name), float) and math.isnan(metrics[name]):
+            flags[name] = "nan: no RV followed another RV in the window"
     return flags
 
 
@@ -418,7 +444,7 @@ def check_inputs(env: str, controller: str, penetration: float, seed: int, densi
 
 def evaluate(env: str, controller: str, penetration: float, seed: int, density: float | None = None,
              inflow: float | None = None, protocol: str = "perturbed", out_dir: Path | None = None,
-             **options) -> EvalResult:
+             sumo_args: tuple[str, ...] = (), **options) -> EvalResult:
     """Run one cell of the paper's tables under the SPEC §7 protocol and measure SPEC §6.
 
     Options of the protocol: ``n_rv`` (ring: the RV count, overriding ``round(22·p)``),
@@ -436,7 +462,8 @@ def evaluate(env: str, controller: str, penetration: float, seed: int, density: 
     phases = _Phases(plan, dt)
     record_from = plan.warmup_steps if plan.record_from_step is None else plan.record_from_step
     t0 = time.perf_counter()
-    with Scenario(network, plan.scenario_penetration, seed=seed) as scenario:
+    with Scenario(network, plan.scenario_penetration, seed=seed, sumo_args=sumo_args) as scenario:
+        vehicle_types = scenario.session.vehicle_types()
         run = rollout(scenario, phases.max_steps, rv_controller, takeover_step=plan.warmup_steps,
                       record_from=record_from, override=phases.override, stop=phases.stop)
     wall = time.perf_counter() - t0
@@ -444,7 +471,7 @@ def evaluate(env: str, controller: str, penetration: float, seed: int, density: 
 
     window_start = plan.warmup_steps if (plan.protocol == "stability" and env == "ring") else phases.window_start
     window = traj[(traj["step"] >= window_start) & (traj["step"] < phases.end_step)]
-    metrics: dict[str, float | bool | None] = dict(window_metrics(window, network))
+    metrics: dict[str, float | bool | None] = dict(window_metrics(window, network, controller, seed))
     flags = window_flags(metrics)
 
     # stabilisation (ring) and WAR
@@ -470,7 +497,9 @@ def evaluate(env: str, controller: str, penetration: float, seed: int, density: 
                             else "the perturbed HV's speed did not drop")
     metrics["war"] = war
     applied = list(phases.perturber.applied) if phases.perturber is not None else []
-    metrics.update(collisions=run.collisions, overrides=run.overrides, perturbation_events=len(applied),
+    collisions = safety.collision_counts(traj)  # from the take-over (the recorded rows) on
+    metrics.update(**collisions, sumo_collisions=run.collisions, overrides=run.overrides,
+                   perturbation_events=len(applied),
                    n_rv=plan.n_rv if env == "ring" else None, steps=run.steps, wall_s=wall)
     config = {"env": env, "controller": controller, "penetration": plan.penetration, "seed": seed,
               "protocol": protocol,
@@ -483,7 +512,7 @@ def evaluate(env: str, controller: str, penetration: float, seed: int, density: 
                    "response_end_step": (phases.pert_start + plan.response_steps) if phases.wave_ids else None,
                    "window_start_step": window_start, "window_end_step": phases.end_step}
     result = EvalResult(config=config, metrics=metrics, flags=flags, trajectory=traj, phases=phase_steps,
-                        perturbations=applied, wave=dict(phases.wave_ids))
+                        perturbations=applied, wave=dict(phases.wave_ids), vehicle_types=vehicle_types)
     if out_dir is not None:
         result.figures = write_figures(result, Path(out_dir))
     return result

@@ -37,10 +37,21 @@ ROW_OF = {"idm": ("idm", None), "fs": ("fs", None), "piws": ("piws", None), "bcm
           "lacc": ("lacc", None), "rl_local": ("rl", None), "rl_global": ("rl", None),
           "endurl_safety": ("endurl", ("ttc_worst_s", "drac_worst", "cav", "war")),
           "endurl_efficiency": ("endurl", ("fuel_mpg", "throughput_veh_per_h"))}
+# the companion table's rows: every controller alone
+CONTROLLER_NAMES = {"idm": "IDM", "fs": "FS", "piws": "PIwS", "bcm": "BCM", "lacc": "LACC", "rl_local": "RL+L",
+                    "rl_global": "RL+G", "endurl_safety": "EnduRL safety+stability",
+                    "endurl_efficiency": "EnduRL efficiency"}
 # metric → (column name, decimals)
 TABLE_METRICS = {"ttc_worst_s": ("TTC (s)", 2), "drac_worst": ("DRAC (m/s²)", 3), "fuel_mpg": ("FE (mpg)", 2),
                  "throughput_veh_per_h": ("Throughput (veh/h)", 0), "cav": ("CAV (m/s²)", 3),
                  "war": ("WAR", 3)}
+# beside the paper's cells (docs/method.md §6): network-wide safety (the basis of the paper's
+# classic bottleneck cells), platoon-internal safety, exposure, fleet fuel economy, overrides
+COMPANION_METRICS = {"ttc_worst_all_s": ("TTC all (s)", 2), "drac_worst_all": ("DRAC all (m/s²)", 3),
+                     "ttc_worst_rv_behind_rv_s": ("TTC RV→RV (s)", 2),
+                     "min_gap_rv_behind_rv_m": ("min gap RV→RV (m)", 2),
+                     "tet_s_per_veh_h": ("TET (s/veh·h)", 0), "fuel_mpg_fleet": ("FE fleet (mpg)", 2),
+                     "override_share_rv": ("RV overrides (share)", 3)}
 
 
 def env_label(env: str, density=None, inflow=None) -> str:
@@ -104,18 +115,34 @@ def format_cell(s: dict, metric: str, decimals: int) -> str:
     return f"{body} ({n})"
 
 
-def main_table(df: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """The paper-layout table (strings) and the long-form numbers behind it."""
+def _with_collisions(text: str, s: dict) -> str:
+    """Mark a cell whose runs had collisions (docs/method.md §6.1: overlaps are collisions)."""
+    k = s.get("runs_with_collisions") or 0
+    return f"{text} ⚠ collisions in {k} of {s['n']}" if text and k else text
+
+
+def main_table(df: pd.DataFrame, metrics: dict = TABLE_METRICS, merge_rows: bool = True) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The paper-layout table (strings) and the long-form numbers behind it.
+
+    ``merge_rows``: RL+L / RL+G share a row and EnduRL takes its cells from its two RVs, as
+    in the paper; otherwise every controller is its own row with every metric of ``metrics``.
+    Each environment also gets a ``Collisions`` column (episodes summed over the seeds), and
+    every cell from runs with collisions is marked.
+    """
     if df.empty:
         return pd.DataFrame(), pd.DataFrame()
     df = df.copy()
     df["env_label"] = [env_label(e, d, q) for e, d, q in
                        zip(df["env"], df.get("density", [None] * len(df)), df.get("inflow", [None] * len(df)))]
+    if "collisions" not in df:
+        df["collisions"] = 0
     envs = list(dict.fromkeys(sorted(df["env_label"], key=lambda s: (not s.startswith("Ring"), s))))
     long_rows = []
     for (label, controller, p), g in df.groupby(["env_label", "controller", "penetration"], sort=False):
-        row, only = ROW_OF[controller]
-        for metric in TABLE_METRICS:
+        row, only = ROW_OF[controller] if merge_rows else (controller, None)
+        collisions = np.nan_to_num(_to_float(g["collisions"]))
+        hit = {"collisions": int(collisions.sum()), "runs_with_collisions": int((collisions > 0).sum())}
+        for metric in metrics:
             if only is not None and metric not in only:
                 continue
             if metric not in g:
@@ -124,22 +151,27 @@ def main_table(df: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
                 if metric == "war" and "stable" in g else None
             s = summarize(g[metric].tolist(), metric, stable)
             long_rows.append({"env": label, "row": row, "controller": controller, "penetration": p,
-                              "metric": metric, **s})
+                              "metric": metric, **s, **hit})
     long = pd.DataFrame(long_rows)
     table_rows = []
     pens = sorted(df["penetration"].unique())
-    rows_present = [r for r in CONTROLLER_ORDER if r in set(long["row"])] if len(long) else []
+    order = CONTROLLER_ORDER if merge_rows else tuple(ROW_OF)
+    names = ROW_NAMES if merge_rows else CONTROLLER_NAMES
+    rows_present = [r for r in order if r in set(long["row"])] if len(long) else []
     for p in pens:
         for row in rows_present:
-            cells = {"Penetration": f"{p * 100:g} %", "Controller": ROW_NAMES[row]}
+            cells = {"Penetration": f"{p * 100:g} %", "Controller": names[row]}
             any_cell = False
             for label in envs:
-                for metric, (col, dec) in TABLE_METRICS.items():
-                    sel = long[(long["env"] == label) & (long["row"] == row) & (long["penetration"] == p)
-                               & (long["metric"] == metric)]
-                    text = format_cell(sel.iloc[0].to_dict(), metric, dec) if len(sel) else ""
+                here = long[(long["env"] == label) & (long["row"] == row) & (long["penetration"] == p)]
+                for metric, (col, dec) in metrics.items():
+                    sel = here[here["metric"] == metric]
+                    text = _with_collisions(format_cell(sel.iloc[0].to_dict(), metric, dec), sel.iloc[0].to_dict()) \
+                        if len(sel) else ""
                     any_cell |= bool(text)
                     cells[f"{label}: {col}"] = text
+                per_controller = here.drop_duplicates("controller")
+                cells[f"{label}: Collisions"] = str(int(per_controller["collisions"].sum())) if len(here) else ""
             if any_cell:
                 table_rows.append(cells)
     return pd.DataFrame(table_rows), long
@@ -289,11 +321,25 @@ def write_report(sweep_name: str, records: list[dict], results_dir: Path, trials
 
     table, long = main_table(frame(ev, "evaluate"))
     head = (f"# {sweep_name}: main table\n\nmean ± std (number of seeds) over the perturbation window "
-            f"(SPEC §6–7). TTC/DRAC/CAV/WAR: safety+stability RV; FE/throughput: efficiency RV.\n\n")
+            f"(docs/method.md §6–7). TTC/DRAC/CAV/WAR: safety+stability RV; FE/throughput: efficiency RV. "
+            f"TTC/DRAC over the RVs whose leader is an HV (IDM: all vehicles); Collisions: overlap episodes "
+            f"summed over the seeds, and a cell from runs with collisions says so. "
+            f"Network-wide and other measures: table_companion.md.\n\n")
     atomic_write_text(results_dir / "table.md", head + markdown(table) + failures_md(ev))
     atomic_write_text(results_dir / "table.csv", table.to_csv(index=False))
     atomic_write_text(results_dir / "table_values.csv", long.to_csv(index=False))
     files += [results_dir / "table.md", results_dir / "table.csv", results_dir / "table_values.csv"]
+    companion, companion_long = main_table(frame(ev, "evaluate"), COMPANION_METRICS, merge_rows=False)
+    head = (f"# {sweep_name}: beside the main table\n\nEvery controller alone, mean ± std (seeds) over the "
+            f"perturbation window (docs/method.md §6): TTC/DRAC over all vehicles (network-wide, the basis of "
+            f"the paper's classic bottleneck cells), the worst TTC and smallest gap of RVs behind RVs, time with "
+            f"TTC < 4 s per vehicle-hour (TET, over the main table's vehicles), the fleet's fuel economy "
+            f"(total miles / total gallons) and the share of RV steps SUMO's safe-speed check overrode.\n\n")
+    atomic_write_text(results_dir / "table_companion.md", head + markdown(companion))
+    atomic_write_text(results_dir / "table_companion.csv", companion.to_csv(index=False))
+    atomic_write_text(results_dir / "table_companion_values.csv", companion_long.to_csv(index=False))
+    files += [results_dir / f"table_companion.{ext}" for ext in ("md", "csv")] + \
+        [results_dir / "table_companion_values.csv"]
 
     sdf = frame(st, "stability")
     stab = stabilization_table(sdf)

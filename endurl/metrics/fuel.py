@@ -34,6 +34,14 @@ def fuel_economy_per_vehicle(traj: pd.DataFrame, dt: float) -> pd.DataFrame:
 
 
 def fuel_economy_mpg(traj: pd.DataFrame, dt: float) -> float:
-    """Miles per gallon averaged over the vehicles of the table (SPEC §6)."""
+    """Miles per gallon averaged over the vehicles of the table (the paper's, docs/method.md §6.2)."""
     mpg = fuel_economy_per_vehicle(traj, dt)["mpg"].dropna()
     return float(mpg.mean()) if len(mpg) else float("nan")
+
+
+def fleet_fuel_economy_mpg(traj: pd.DataFrame, dt: float) -> float:
+    """Total miles over total gallons of the table's vehicles (docs/method.md §6.2): unlike the
+    mean of per-vehicle figures, a vehicle seen only briefly weighs by what it drove."""
+    per = fuel_economy_per_vehicle(traj, dt)
+    gallons = per["gallons"].sum()
+    return float(per["miles"].sum() / gallons) if gallons > 0 else float("nan")

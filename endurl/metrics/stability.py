@@ -11,8 +11,6 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from endurl.metrics.safety import controlled_rows
-
 STABLE_SPEED_STD_MPS = 0.2  # SPEC §6: the IDM noise level
 STABLE_RUN_STEPS = 100  # SPEC §6: consecutive steps at or below the threshold
 
@@ -70,12 +68,24 @@ def stabilization(traj: pd.DataFrame, takeover_step: int, dt: float, horizon_ste
     return Stabilization(True, stable_step, round((stable_step - takeover_step) * dt, 9), mean_speed)
 
 
-def controller_acceleration_variation(traj: pd.DataFrame) -> float:
+def controller_acceleration_variation(traj: pd.DataFrame, vehicle_id: str | None = None) -> float:
     """CAV: standard deviation over time of each RV's acceleration (ddof = 1); the worst
-    (largest) RV is reported (SPEC §6), in m/s². Rows without an acceleration are skipped."""
-    rows = controlled_rows(traj)
+    (largest) RV is reported (docs/method.md §6.3), in m/s². With ``vehicle_id``, that one
+    vehicle's (the IDM baseline's, :func:`cav_vehicle`). Rows without an acceleration are skipped."""
+    rows = traj[traj["vehicle_id"] == vehicle_id] if vehicle_id is not None else traj[traj["kind"] == "rv"]
     per_vehicle = rows.groupby("vehicle_id")["accel_mps2"].std(ddof=1).dropna()
     return float(per_vehicle.max()) if len(per_vehicle) else float("nan")
+
+
+def cav_vehicle(traj: pd.DataFrame, seed: int) -> str | None:
+    """The IDM baseline's CAV vehicle, "a single randomly selected vehicle" (the paper), drawn
+    by ``seed`` among the vehicles seen for at least half of the table's steps (the whole
+    window on the ring; in the bottleneck vehicles come and go)."""
+    steps = traj.groupby("vehicle_id")["step"].nunique()
+    if steps.empty:
+        return None
+    candidates = sorted(steps.index[steps >= 0.5 * traj["step"].nunique()]) or sorted(steps.index)
+    return str(candidates[np.random.default_rng(seed).integers(len(candidates))])
 
 
 def speed_drop(traj: pd.DataFrame, vehicle_id: str, start_step: int, end_step: int) -> float | None:

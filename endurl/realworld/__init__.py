@@ -1,4 +1,4 @@
-"""Real trajectories → perturbation profile (SPEC §2.3): I-24 MOTION reader, car-following
+"""Real trajectories → perturbation profile (docs/method.md §2.3): I-24 MOTION reader, car-following
 filter, acceleration events, profile fit, real-vs-IDM acceleration histogram."""
 from endurl.realworld.carfollowing import CarFollowingData, FilterConfig, car_following_data
 from endurl.realworld.fit import fit_profile

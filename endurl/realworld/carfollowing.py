@@ -1,4 +1,4 @@
-"""Car-following samples of I-24 MOTION trajectories (SPEC §2.3): leaders, the filter, events.
+"""Car-following samples of I-24 MOTION trajectories (docs/method.md §2.3): leaders, the filter, events.
 
 Pipeline, in bounded memory for files of many GB:
 
@@ -11,11 +11,11 @@ Pipeline, in bounded memory for files of many GB:
    events (``events.segment_events``); accumulate the acceleration histogram, the events and the
    car-following time per 6-minute window of the data.
 
-Choices where SPEC §2.3 is silent: "leader and ego in the same lane for ≥ 5 s" means the ego
+Choices where docs/method.md §2.3 is silent: "leader and ego in the same lane for ≥ 5 s" means the ego
 has had *this* leader in *this* lane without interruption for the last 5 s (a cut-in restarts
 the clock); lanes are bands of ``lane_width_m`` (12 ft) in y; space headway is the difference of
 the two positions along the road (front-to-front); the speed limit is 31 m/s (≈ 70 mph, so that
-the 4-second rule gives the SPEC's 124 m).
+the 4-second rule gives its 124 m).
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ RULES = ("has_leader", "same_lane_long_enough", "not_slow", "headway_short")
 
 
 class FilterConfig(BaseModel):
-    """Parameters of the car-following filter and the signal processing (SPEC §2.3 defaults)."""
+    """Parameters of the car-following filter and the signal processing (docs/method.md §2.3 defaults)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -50,8 +50,10 @@ class FilterConfig(BaseModel):
     lane_width_m: float = Field(12 * FEET_M, gt=0)
     lane_origin_m: float = 0.0
     sample_hz: float = Field(25.0, gt=0, description="common time grid (I-24 MOTION samples at 25 Hz)")
-    smoothing_s: float = Field(0.2, gt=0, description="Savitzky–Golay window")
-    event_threshold_mps2: float = Field(0.5, gt=0, description="events: same-sign runs beyond ±this")
+    smoothing_s: float = Field(1.0, gt=0, description="Savitzky–Golay window (s), for speeds and for accelerations")
+    event_threshold_mps2: float = Field(0.5, gt=0, description="events: same-sign runs that go beyond ±this")
+    event_exit_share: float = Field(0.7, gt=0, le=1, description="… and last while beyond ±this share of it")
+    min_event_s: float = Field(0.3, ge=0, description="events: shortest duration (width at half the peak)")
     block_s: float = Field(60.0, gt=0, description="time block processed at once (bounded memory)")
 
     @model_validator(mode="after")
@@ -67,6 +69,10 @@ class FilterConfig(BaseModel):
     @property
     def min_speed_mps(self) -> float:
         return self.min_speed_share * self.speed_limit_mps
+
+    @property
+    def event_exit_mps2(self) -> float:
+        return self.event_exit_share * self.event_threshold_mps2
 
 
 # -- leaders -----------------------------------------------------------------------------------------
@@ -107,7 +113,7 @@ def time_with_leader_s(vehicle: np.ndarray, k: np.ndarray, leader: np.ndarray, l
     return (k - k[run_start]) / sample_hz
 
 
-# -- the four rules of the filter (SPEC §2.3), each a separate function -----------------------------------
+# -- the four rules of the filter (docs/method.md §2.3), each a separate function -------------------------
 def has_leader(leader: np.ndarray) -> np.ndarray:
     """The ego has a leader: the nearest vehicle ahead in the same lane."""
     return np.asarray(leader) >= 0
@@ -214,7 +220,7 @@ class _BlockStore:
 
 def car_following_data(paths: str | Path | Iterable[str | Path], config: FilterConfig | None = None,
                        flush_rows: int = 2_000_000, workdir: str | Path | None = None) -> CarFollowingData:
-    """Run the SPEC §2.3 pipeline over I-24 MOTION files; raises ``TrajectoryFormatError`` on bad input
+    """Run the docs/method.md §2.3 pipeline over I-24 MOTION files; raises ``TrajectoryFormatError`` on bad input
     and when no sample passes the car-following filter."""
     paths = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
     if not paths:
@@ -291,5 +297,5 @@ def _process_block(b: int, frames: list[pd.DataFrame | None], block_steps: int, 
     for w, count in zip(*np.unique(win, return_counts=True)):
         out.car_following_s_by_window[int(w)] = out.car_following_s_by_window.get(int(w), 0.0) + count / cfg.sample_hz
     ev = segment_events(kept["vehicle"].to_numpy(), kept["k"].to_numpy(), kept["accel"].to_numpy(),
-                        cfg.event_threshold_mps2, cfg.sample_hz)
+                        cfg.event_threshold_mps2, cfg.sample_hz, cfg.event_exit_mps2, cfg.min_event_s)
     return ev[(ev["start_k"].to_numpy() // block_steps) == b]

@@ -1,12 +1,15 @@
-"""Perturbation events in car-following accelerations (SPEC §2.3).
+"""Perturbation events in car-following accelerations (docs/method.md §2.3).
 
-An event is a contiguous run of samples of one vehicle whose acceleration keeps the same sign
-beyond ``±threshold``. Its duration is the run's length in samples / sample rate; its intensity
-the run's peak (the signed largest |a|): the sampler of §2.2 applies A flat over the whole
-duration, and the peak is the flat level of such an event once smoothing has rounded its edges
-(the run's mean, which the ramps pull towards the threshold, is kept as ``mean_mps2``). Runs that
-touch the start or end of a contiguous stretch of samples are cut by the stretch, not by the
-driver, and are left out.
+An event is a contiguous run of samples of one vehicle whose acceleration keeps one sign, with
+hysteresis: it has to go beyond ``±threshold`` once (enter) and lasts while it stays beyond
+``±exit`` (``exit < threshold``), so an acceleration hovering about the threshold is one event,
+not many. Its intensity is the run's peak (the signed largest |a|): the sampler of §2.2 applies A
+flat over the whole duration, and the peak is the flat level of such an event once smoothing has
+rounded its edges (the run's mean is kept as ``mean_mps2``). Its duration is the run's width at
+half that peak: a flat event smoothed by a symmetric kernel crosses half its level exactly at its
+own start and end, whereas the width at a fixed threshold grows with the smoothing window and
+with A. Events shorter than ``min_duration_s`` are dropped. Runs that touch the start or end of a
+contiguous stretch of samples are cut by the stretch, not by the driver, and are left out.
 """
 from __future__ import annotations
 
@@ -17,13 +20,18 @@ EVENT_COLUMNS = ["vehicle", "start_k", "samples", "duration_s", "intensity_mps2"
 
 
 def segment_events(vehicle: np.ndarray, k: np.ndarray, accel: np.ndarray, threshold_mps2: float,
-                   sample_hz: float) -> pd.DataFrame:
-    """Events of samples sorted by (vehicle, k); a gap in ``k`` ends a stretch.
+                   sample_hz: float, exit_mps2: float | None = None, min_duration_s: float = 0.0) -> pd.DataFrame:
+    """Events (docs/method.md §2.3) of samples sorted by (vehicle, k); a gap in ``k`` ends a stretch.
 
-    Returns one row per event: ``vehicle``, ``start_k`` (grid index of its first sample),
-    ``samples``, ``duration_s``, ``intensity_mps2`` (peak: largest |a|, signed) and ``mean_mps2``.
+    Enter beyond ``±threshold_mps2``, leave within ``±exit_mps2`` (default: the threshold, no
+    hysteresis) or on a change of sign. Returns one row per event: ``vehicle``, ``start_k`` (grid
+    index of the run's first sample), ``samples`` (the run's length), ``duration_s`` (width at
+    half the peak), ``intensity_mps2`` (peak: largest |a|, signed) and ``mean_mps2`` (over the run).
     """
     vehicle, k, accel = np.asarray(vehicle), np.asarray(k), np.asarray(accel, dtype=float)
+    exit_mps2 = threshold_mps2 if exit_mps2 is None else exit_mps2
+    if not 0 < exit_mps2 <= threshold_mps2:
+        raise ValueError(f"exit_mps2: must be in (0, threshold] = (0, {threshold_mps2}], got {exit_mps2}")
     n = len(k)
     if n == 0:
         return pd.DataFrame({c: [] for c in EVENT_COLUMNS})
@@ -31,20 +39,22 @@ def segment_events(vehicle: np.ndarray, k: np.ndarray, accel: np.ndarray, thresh
     new_stretch[1:] = (vehicle[1:] != vehicle[:-1]) | (np.diff(k) != 1)
     end_stretch = np.ones(n, dtype=bool)
     end_stretch[:-1] = new_stretch[1:]
-    sign = np.where(accel > threshold_mps2, 1, np.where(accel < -threshold_mps2, -1, 0))
+    sign = np.where(accel > exit_mps2, 1, np.where(accel < -exit_mps2, -1, 0))
     new_run = new_stretch.copy()
     new_run[1:] |= sign[1:] != sign[:-1]
     run = np.cumsum(new_run) - 1
     first = np.flatnonzero(new_run)
     last = np.append(first[1:] - 1, n - 1)
-    keep = (sign[first] != 0) & ~new_stretch[first] & ~end_stretch[last]
-    # runs touching a stretch's start/end are censored
-    first, last = first[keep], last[keep]
-    samples = last - first + 1
+    peak_abs = np.maximum.reduceat(np.abs(accel), first)
+    half = np.abs(accel) >= 0.5 * peak_abs[run]
+    fwhm_s = np.bincount(run, weights=half, minlength=len(first)) / sample_hz
+    # runs touching a stretch's start/end are censored; a run must have entered beyond the threshold
+    keep = ((sign[first] != 0) & (peak_abs > threshold_mps2) & ~new_stretch[first] & ~end_stretch[last]
+            & (fwhm_s >= min_duration_s - 1e-9))
+    samples = (last - first + 1)[keep]
     sums = np.bincount(run, weights=accel)[keep]
-    peak_idx = [f + int(np.argmax(np.abs(accel[f:l + 1]))) for f, l in zip(first, last)]
     return pd.DataFrame({
-        "vehicle": vehicle[first], "start_k": k[first], "samples": samples,
-        "duration_s": samples / sample_hz, "intensity_mps2": accel[peak_idx] if peak_idx else np.zeros(0),
+        "vehicle": vehicle[first[keep]], "start_k": k[first[keep]], "samples": samples,
+        "duration_s": fwhm_s[keep], "intensity_mps2": sign[first[keep]] * peak_abs[keep],
         "mean_mps2": sums / samples,
     })

@@ -1,4 +1,4 @@
-"""A perturbation profile fitted from car-following data (SPEC §2.3 → the profile of §2.2).
+"""A perturbation profile fitted from car-following data (docs/method.md §2.3 → the profile of §2.2).
 
 - intensity range ``[a_lo, a_hi]``: the ``tail``- and ``1 − tail``-quantiles of the event
   intensities (``tail`` = 0.5 % by default, so a few tracking glitches do not set the range);
@@ -33,7 +33,7 @@ def window_rates(data: CarFollowingData, min_car_following_s: float = MIN_WINDOW
 
 
 def fit_profile(data: CarFollowingData, network: str = "ring", tail: float = DEFAULT_TAIL) -> PerturbationProfile:
-    """The profile of SPEC §2.2 that the events of ``data`` describe (see the module docstring)."""
+    """The profile of docs/method.md §2.2 that the events of ``data`` describe (see the module docstring)."""
     if network not in NETWORK_SCALE:
         raise ValueError(f"network: unknown network {network!r} (ring or bottleneck)")
     if not 0 <= tail < 0.5:

@@ -1,4 +1,4 @@
-"""Acceleration histograms, real against simulated (SPEC §2.2–2.3; the paper's Fig. of 68 % vs 92 %).
+"""Acceleration histograms, real against simulated (docs/method.md §2.2–2.3; the paper's Fig. of 68 % vs 92 %).
 
 :class:`AccelHistogram` accumulates counts in fixed bins as samples stream by (a data set of
 many GB never has to sit in memory) and counts the share inside ``±band`` exactly.

@@ -1,4 +1,4 @@
-"""Streaming reader of I-24 MOTION trajectory files (SPEC §2.3).
+"""Streaming reader of I-24 MOTION trajectory files (docs/method.md §2.3).
 
 A file holds JSON documents, one per trajectory, either as one JSON array or one after the
 other (one per line, as ``mongoexport`` writes them); ``.gz`` files are read through gzip.
@@ -193,7 +193,7 @@ def _numbers(doc: dict, field: str, fail) -> np.ndarray:
 
 
 def parse_trajectory(doc: object, index: int, path: str | Path) -> Trajectory:
-    """Validate one I-24 MOTION document (SPEC §2.3) and convert it to SI units.
+    """Validate one I-24 MOTION document (docs/method.md §2.3) and convert it to SI units.
 
     Required: ``timestamp``, ``x_position``, ``y_position`` (arrays of the same length, feet
     and seconds, timestamps strictly increasing) and ``direction`` (±1). Optional: ``_id``

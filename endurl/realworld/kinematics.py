@@ -1,10 +1,12 @@
-"""Per-trajectory kinematics (SPEC §2.3): a common time grid, lanes, smoothed speeds, accelerations.
+"""Per-trajectory kinematics (docs/method.md §2.3): a common time grid, lanes, smoothed speeds, accelerations.
 
 Every trajectory is put on one time grid (``k / sample_hz`` s, linear interpolation between
 its own samples) so that vehicles can be matched to leaders at the same instant. Speeds are the
 Savitzky–Golay derivative of the position along the direction of travel; accelerations the
 Savitzky–Golay derivative of those smoothed speeds (scipy.signal.savgol_filter, polynomial
-order 2, window ``smoothing_s``).
+order 2, window ``smoothing_s``, 1 s by default). Never a plain second difference: white position
+noise of σ becomes σ·√6·hz² of acceleration noise (1.5 cm at 25 Hz: 23 m/s²); the two 1-s fits
+leave 0.02 m/s² of it, at the price of resolving events only down to ≈ 0.9 s (docs/perturbations.md).
 """
 from __future__ import annotations
 
@@ -31,7 +33,8 @@ def savgol_window(smoothing_s: float, sample_hz: float) -> int:
 
 
 def smoothed_speed_accel(s_m: np.ndarray, sample_hz: float, smoothing_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Speed (m/s) from the smoothed derivative of position; acceleration (m/s²) from smoothed speed."""
+    """Speed (m/s) from the smoothed derivative of position; acceleration (m/s²) from smoothed speed
+    (docs/method.md §2.3)."""
     w = savgol_window(smoothing_s, sample_hz)
     dt = 1.0 / sample_hz
     speed = savgol_filter(s_m, w, POLYORDER, deriv=1, delta=dt)

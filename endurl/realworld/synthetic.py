@@ -1,6 +1,6 @@
 """Synthetic I-24 MOTION files generated from a known set of perturbation events (test fixtures).
 
-The real data set is not shipped (SPEC §2.3), so the pipeline is tested on files in the same
+The real data set is not shipped (docs/method.md §2.3), so the pipeline is tested on files in the same
 format whose ground truth is known: platoons of cars cruise in their lanes at ``speed_mps``; every
 follower gets events drawn from a :class:`PerturbationProfile` (intensity uniform on the profile's
 set, duration from the triangle of §2.2) separated by pauses of zero acceleration. The sign of each
@@ -111,9 +111,12 @@ def _follower_events(vid: str, a: np.ndarray, profile: PerturbationProfile, rng:
 def synthetic_i24(profile: PerturbationProfile, *, n_lanes: int = 2, vehicles_per_lane: int = 6,
                   duration_s: float = 300.0, speed_mps: float = 20.0, spacing_m: float = 45.0,
                   pause_s: tuple[float, float] = (1.5, 4.0), hz: float = 25.0, t0: float = 1_669_000_000.0,
-                  direction: int = 1, distractors: bool = True, seed: int = 0
+                  direction: int = 1, distractors: bool = True, position_noise_m: float = 0.0, seed: int = 0
                   ) -> tuple[list[dict], list[SyntheticEvent]]:
-    """Documents in the I-24 MOTION format (feet, seconds) and the events that were put in."""
+    """Documents in the I-24 MOTION format (feet, seconds) and the events that were put in.
+
+    ``position_noise_m``: std of white noise added to every x and y sample (camera-based
+    trajectories carry 1–2 cm at 25 Hz; docs/method.md §2.3)."""
     rng = np.random.default_rng(seed)
     n_fine = int(round(duration_s * FINE_HZ)) + 1
     t_fine = np.arange(n_fine) / FINE_HZ
@@ -125,9 +128,12 @@ def synthetic_i24(profile: PerturbationProfile, *, n_lanes: int = 2, vehicles_pe
         ts = np.arange(len(jitter)) / hz + jitter
         ts = ts[(ts >= 0) & (ts <= duration_s)]
         x_ft = direction * np.interp(ts, t_fine, s_m) / FEET_M
+        y = np.interp(ts, t_fine, y_ft)
+        if position_noise_m > 0:
+            x_ft, y = (v + rng.normal(0.0, position_noise_m / FEET_M, len(ts)) for v in (x_ft, y))
         docs.append({
             "_id": {"$oid": vid}, "timestamp": (t0 + ts).tolist(), "x_position": x_ft.round(4).tolist(),
-            "y_position": np.interp(ts, t_fine, y_ft).round(3).tolist(), "length": 15.0, "width": 6.0,
+            "y_position": y.round(3).tolist(), "length": 15.0, "width": 6.0,
             "height": 5.0, "direction": direction, "coarse_vehicle_class": klass,
         })
 

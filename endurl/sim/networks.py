@@ -17,6 +17,7 @@ from pathlib import Path
 VEHICLE_LENGTH_M = 5.0
 JAM_DENSITY_VEH_PER_KM = 1000.0 / VEHICLE_LENGTH_M  # 200 veh/km for 5 m cars (SPEC §1.1)
 EMISSION_CLASS = "HBEFA3/PC_G_EU4"  # SPEC §6: the paper's class, set on every vType
+CAR_FOLLOW_MODEL = "IDM"  # SUMO's model behind its safe-speed check (see _vtype)
 
 
 def cache_dir() -> Path:
@@ -43,7 +44,7 @@ def _vtype(type_id: str, min_gap: float, color: str) -> str:
     return (
         f'  <vType id="{type_id}" length="{VEHICLE_LENGTH_M}" minGap="{min_gap}" accel="3" '
         f'decel="7.5" emergencyDecel="9" tau="1" sigma="0" maxSpeed="30" speedFactor="1" '
-        f'speedDev="0" color="{color}" emissionClass="{EMISSION_CLASS}" carFollowModel="IDM"/>\n'
+        f'speedDev="0" color="{color}" emissionClass="{EMISSION_CLASS}" carFollowModel="{CAR_FOLLOW_MODEL}"/>\n'
     )
 
 
@@ -93,7 +94,10 @@ class RingNetwork:
     n_vehicles: int = 22
     speed_limit_mps: float = 30.0
     step_length_s: float = 0.1
-    hv_min_gap_m: float = 0.0
+    hv_min_gap_m: float = 0.0  # the IDM gap is then the bumper-to-bumper distance
+    # docs/method.md §1.1: at minGap 0 SUMO's standstill check lets a BCM RV creep into its
+    # stopped leader; 0.2 m is the reference code's value for its classic RVs
+    rv_min_gap_m: float = 0.2
 
     name = "ring"
     edges = ("bottom", "right", "top", "left")
@@ -157,7 +161,7 @@ class RingNetwork:
             (d / "ring.edg.xml").write_text(f"<edges>\n{edg}</edges>\n")
             return ["--node-files", str(d / "ring.nod.xml"), "--edge-files", str(d / "ring.edg.xml")]
 
-        routes = "<routes>\n" + _vtype("hv", self.hv_min_gap_m, "white") + _vtype("rv", self.hv_min_gap_m, "red")
+        routes = "<routes>\n" + _vtype("hv", self.hv_min_gap_m, "white") + _vtype("rv", self.rv_min_gap_m, "red")
         for i, name in enumerate(self.edges):
             loop = " ".join(self.edges[(i + k) % 4] for k in range(4))
             # 10,000 laps outlast any run (≥ 1 Mm); SUMO's start-up time grows with the route
@@ -185,7 +189,10 @@ class BottleneckNetwork:
     step_length_s: float = 0.5
     depart_speed_mps: float = 6.0
     hv_min_gap_m: float = 2.5
-    rv_min_gap_m: float = 0.1
+    # docs/method.md §1.2: every RV controller keeps the HVs' 2.5 m (at the reference RL
+    # config's 0.1 m, BCM, LACC and tailgating policies overlap their leaders in stopped queues
+    # and at the zipper merges)
+    rv_min_gap_m: float = 2.5
     horizon_s: float = 100000.0
 
     name = "bottleneck"

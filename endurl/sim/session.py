@@ -99,7 +99,9 @@ class VehicleState:
 
     ``leader``/``follower`` are indices into these arrays (-1: none); ``gap_m`` is the
     bumper-to-bumper gap to the leader (inf without one); ``x_m`` is the position along the
-    road, continuous through merges (ring: modulo its length).
+    road, continuous through merges (ring: modulo its length). ``overridden`` marks the
+    vehicles whose commanded speed SUMO's safe-speed check reduced in this step (None when
+    nothing was commanded).
     """
 
     time_s: float
@@ -115,6 +117,7 @@ class VehicleState:
     follower_gap_m: np.ndarray
     fuel_mg_per_s: np.ndarray
     index: dict[str, int] = field(repr=False)
+    overridden: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def n(self) -> int:
@@ -156,6 +159,7 @@ class SumoSession:
         backend: str = "libsumo",
         controlled: bool = True,
         vehicle_length_m: float = 5.0,
+        sumo_args: tuple[str, ...] = (),
     ) -> None:
         self.files = files
         self.step_length_s = step_length_s
@@ -167,6 +171,7 @@ class SumoSession:
         self.backend_name = backend
         self.controlled = controlled
         self.vehicle_length_m = vehicle_length_m
+        self.sumo_args = tuple(sumo_args)  # extra SUMO options (e.g. an SSM device and its output)
         # fuel is read only while someone records it (metrics); control does not need it
         self.read_fuel = False
         self.sumo = _backend(backend)
@@ -183,10 +188,12 @@ class SumoSession:
             binary, "-n", str(self.files.net), "-r", str(self.files.routes),
             "--step-length", str(self.step_length_s), "--seed", str(seed),
             "--no-step-log", "true", "--no-warnings", "true", "--time-to-teleport", "-1",
-            # SUMO's default lane-level collision check; its optional junction check flags the
-            # overlap of the two converging lane shapes inside a zipper merge as collisions
+            # SUMO's lane-level collision check, physical overlaps only (its default also flags
+            # gaps below the minGap); its optional junction check flags the overlap of the two
+            # converging lane shapes inside a zipper merge as collisions
             "--collision.action", "warn", "--collision.check-junctions", "false",
-            "--device.emissions.probability", "0",
+            "--collision.mingap-factor", "0",
+            "--device.emissions.probability", "0", *self.sumo_args,
         ]
 
     def start(self) -> "SumoSession":
@@ -221,6 +228,16 @@ class SumoSession:
                 if _open_session is self:
                     _open_session = None
 
+    def vehicle_types(self) -> dict[str, dict]:
+        """The HV and RV vTypes as SUMO runs them: minGap read back from SUMO, the car-following
+        model behind its safe-speed check from the routes file it loaded."""
+        import xml.etree.ElementTree as ET
+
+        models = {t.get("id"): t.get("carFollowModel", "Krauss")
+                  for t in ET.parse(self.files.routes).getroot().iter("vType")}
+        return {name: {"min_gap_m": float(self.sumo.vehicletype.getMinGap(name)), "car_follow_model": models[name]}
+                for name in KIND_NAMES}
+
     def __enter__(self) -> "SumoSession":
         return self.start()
 
@@ -229,7 +246,8 @@ class SumoSession:
 
     def _reset_counters(self) -> None:
         self.time_s = 0.0
-        self.collisions = 0
+        self.collisions = 0  # SUMO's collision episodes: contiguous spells of a colliding pair
+        self.collision_vehicles: set[str] = set()
         self.overrides = 0
         self.arrived = 0
         self._kind: dict[str, int] = {}
@@ -264,7 +282,8 @@ class SumoSession:
         self._commanded = (state.ids, speeds_mps)
 
     def step(self) -> VehicleState:
-        """Advance one step and return the new state; counts collisions and overrides."""
+        """Advance one step and return the new state; counts collision episodes (SUMO's own
+        check: physical overlaps on a lane) and safe-speed overrides."""
         sim = self.sumo.simulation
         self.sumo.simulationStep()
         self.time_s = sim.getTime()
@@ -275,12 +294,12 @@ class SumoSession:
                 self._register(vid)
             self._membership_changed(arrived)
         self.arrived += len(arrived)
+        colliding: set[tuple[str, str]] = set()
         if sim.getCollidingVehiclesNumber():
-            for col in sim.getCollisions():
-                pair = (col.collider, col.victim)
-                if pair not in self._collided:
-                    self._collided.add(pair)
-                    self.collisions += 1
+            colliding = {(col.collider, col.victim) for col in sim.getCollisions()}
+            self.collisions += len(colliding - self._collided)  # a new episode per pair
+            self.collision_vehicles.update(v for pair in colliding for v in pair)
+        self._collided = colliding
         self.state = self._read()
         return self.state
 
@@ -353,21 +372,21 @@ class SumoSession:
         else:
             accel = speed - self.state.speed_mps
             accel /= self.step_length_s
+        overridden = None
         if self._commanded is not None:
             cmd_ids, cmd = self._commanded
-            if not self._changed and cmd_ids is ids:
-                self.overrides += int(np.count_nonzero(speed < cmd - OVERRIDE_TOLERANCE_MPS))
-            else:
+            if self._changed or cmd_ids is not ids:
                 cmd_by_id = dict(zip(cmd_ids, cmd.tolist()))
-                self.overrides += sum(1 for vid, s in zip(ids, speed.tolist())
-                                      if vid in cmd_by_id and s < cmd_by_id[vid] - OVERRIDE_TOLERANCE_MPS)
+                cmd = np.fromiter((cmd_by_id.get(vid, np.inf) for vid in ids), float, n)
+            overridden = speed < cmd - OVERRIDE_TOLERANCE_MPS
+            self.overrides += int(np.count_nonzero(overridden))
             self._commanded = None
         fuel = np.fromiter(map(get.fuel, ids), float, n) if self.read_fuel else self._no_fuel
         self._changed = False
         return VehicleState(
             time_s=self.time_s, ids=ids, kind=self._kind_arr, x_m=x, lane=lane, speed_mps=speed,
             accel_mps2=accel, leader=leader, gap_m=gap, follower=follower, follower_gap_m=follower_gap,
-            fuel_mg_per_s=fuel, index=self._index,
+            fuel_mg_per_s=fuel, index=self._index, overridden=overridden,
         )
 
 

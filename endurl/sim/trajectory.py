@@ -1,4 +1,6 @@
-"""Per-step vehicle states collected into the trajectory table every metric reads (SPEC §6)."""
+"""Per-step vehicle states collected into the trajectory table every metric reads
+(docs/method.md §6): one row per vehicle and step. ``overridden`` is True where SUMO's
+safe-speed check reduced the commanded speed in that step."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,7 +9,7 @@ import pandas as pd
 from endurl.sim.session import KIND_NAMES, VehicleState
 
 COLUMNS = ["step", "time_s", "vehicle_id", "kind", "x_m", "lane", "speed_mps", "accel_mps2",
-           "leader_id", "gap_m", "leader_speed_mps", "fuel_mg"]
+           "leader_id", "gap_m", "leader_speed_mps", "fuel_mg", "overridden"]
 
 
 class TrajectoryRecorder:
@@ -32,7 +34,8 @@ class TrajectoryRecorder:
         leader_code = np.where(state.leader >= 0, code[state.leader] if state.n else state.leader, -1)
         self._chunks.append((step, state.time_s, code, state.kind.copy(), state.x_m, state.lane,
                              state.speed_mps, state.accel_mps2, leader_code, state.gap_m,
-                             state.leader_speed_mps, state.fuel_mg_per_s * self.dt))
+                             state.leader_speed_mps, state.fuel_mg_per_s * self.dt,
+                             state.overridden if state.overridden is not None else np.zeros(state.n, bool)))
 
     def frame(self) -> pd.DataFrame:
         if not self._chunks:
@@ -55,6 +58,7 @@ class TrajectoryRecorder:
             "gap_m": np.concatenate([c[9] for c in self._chunks]),
             "leader_speed_mps": np.concatenate([c[10] for c in self._chunks]),
             "fuel_mg": np.concatenate([c[11] for c in self._chunks]),
+            "overridden": np.concatenate([c[12] for c in self._chunks]).astype(bool),
         })
         df["leader_id"] = df["leader_id"].replace("", None)
         return df
