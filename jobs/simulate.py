@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+import pandas as pd
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from endurl.drivers.perturbation import PerturbationProfile, Perturber
@@ -118,7 +120,7 @@ def ssm_args(args: argparse.Namespace) -> tuple[str, ...]:
     return ssm_sumo_args((args.out / SSM_FILE).resolve())
 
 
-def ssm_check(args: argparse.Namespace, window_rows, dt: float) -> dict:
+def ssm_check(args: argparse.Namespace, window_rows: pd.DataFrame, dt: float) -> dict:
     """SSM's worst TTC/DRAC over the platform's scored rows of the window, beside the platform's
     (docs/method.md §6); empty without ``--ssm``."""
     if not args.ssm:

@@ -48,9 +48,6 @@ def parse(argv=None) -> argparse.Namespace:
                    help="ring leader: add -max(0, T - TTC) to the reward, T = --ttc-penalty-below (not in SPEC §5)")
     p.add_argument("--ttc-penalty-below", type=float, default=None, metavar="S",
                    help="the TTC penalty's threshold T in seconds (default 4, SPEC §6's critical TTC)")
-    p.add_argument("--safe-approach", choices=("none", "deployed", "always"), default=None,
-                   help="ring leader: the safe-approach bound (endurl/drivers/base.py) where the trained policy "
-                        "drives (deployed) or in training too (always)")
     p.add_argument("--select-seeds", type=int, nargs="+", default=None, metavar="SEED",
                    help="ring leader: keep the checkpoint that scores best under the perturbed protocol on these "
                         "validation seeds (endurl/experiments/selection.py)")
@@ -71,7 +68,7 @@ def parse(argv=None) -> argparse.Namespace:
 OPTIONAL = {"lr": "lr", "entropy_coeff": "entropy_coeff", "initial_action_std": "initial_action_std",
             "perturb": "perturb", "reward_accel": "reward_accel", "forming_penalty": "forming_penalty",
             "ttc_penalty": "ttc_penalty", "ttc_penalty_below": "ttc_penalty_below_s",
-            "safe_approach": "safe_approach", "select_seeds": "select_seeds"}
+            "select_seeds": "select_seeds"}
 
 
 def main(argv=None) -> int:

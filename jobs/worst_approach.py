@@ -23,7 +23,6 @@ from endurl.viz.figures import approach_figure
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", required=True, help="policy directory of an endurl_safety ring leader")
-    p.add_argument("--controller", default="endurl_safety", choices=("endurl_safety", "endurl_efficiency"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--length", type=float, default=260.0, help="ring length (m)")
     p.add_argument("--out", type=Path, default=Path("worst_approach.png"))
@@ -32,16 +31,16 @@ def main(argv=None) -> int:
         print(f"error: --policy: {args.policy} does not exist", file=sys.stderr)
         return 2
     runs = {}
-    for label, bound in (("policy alone", False), ("policy + safe-approach bound", True)):
-        r = evaluate("ring", args.controller, 0.05, args.seed, protocol="perturbed", ring_length_m=args.length,
-                     policy=args.policy, safe_approach=bound)
+    for label, controller in (("policy alone", "endurl_safety"), ("policy + safe-approach bound", "endurl_safety_shielded")):
+        r = evaluate("ring", controller, 0.05, args.seed, protocol="perturbed", ring_length_m=args.length,
+                     policy=args.policy)
         t = r.trajectory
         rows = paper_basis(t[(t["step"] >= r.phases["window_start_step"]) & (t["step"] < r.phases["window_end_step"])])
         runs[label] = rows.assign(ttc_s=time_to_collision(rows))
         print(f"{label}: worst TTC {r.metrics['ttc_worst_s']:.2f} s, WAR {r.metrics['war']}")
     idm = evaluate("ring", "idm", 0.05, args.seed, protocol="perturbed", ring_length_m=args.length).metrics["ttc_worst_s"]
     print(f"IDM: worst TTC {idm:.2f} s")
-    approach_figure(runs, args.out, f"{args.controller}, ring {args.length:g} m, seed {args.seed}: the RV's worst "
+    approach_figure(runs, args.out, f"endurl_safety, ring {args.length:g} m, seed {args.seed}: the RV's worst "
                     "approach with and without the bound", idm_worst_ttc_s=idm)
     print(f"figure: {args.out}")
     return 0

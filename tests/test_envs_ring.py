@@ -151,21 +151,8 @@ def test_bad_configuration_is_a_clear_error_before_sumo_starts():
         RingLeaderEnv(forming_penalty="never")
     with pytest.raises(ValueError, match="ttc_penalty"):
         RingLeaderEnv(ttc_penalty="yes")
-    with pytest.raises(ValueError, match="safe_approach"):
-        RingLeaderEnv(safe_approach=1)
     with pytest.raises(ValueError, match="density"):
         RingLeaderEnv(ring_length_m=100.0)  # 220 veh/km: at or above the jam density
-
-
-def test_the_bounded_leader_command_is_the_safe_approach_within_the_rv_bound():
-    from types import SimpleNamespace
-
-    from endurl.envs.ring import safe_leader_command
-
-    state = SimpleNamespace(speed_mps=np.array([4.0, 4.0]), gap_m=np.array([15.0, 2.5]),
-                            leader_speed_mps=np.array([0.0, 0.0]))
-    assert safe_leader_command(1.0, state, 0) == pytest.approx(-16 / 26)  # (4 − 0)²/(2·(15 − 2))
-    assert safe_leader_command(1.0, state, 1) == -3.0  # 32 m/s² needed: the RV's ±3 m/s² bound
 
 
 def test_platoon_env_needs_a_leader_and_followers():

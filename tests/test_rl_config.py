@@ -54,23 +54,21 @@ def test_key_changes_with_what_changes_the_policy_only():
     ttc3 = TrainSpec("endurl_safety", iterations=10, ttc_penalty=True, ttc_penalty_below_s=3)
     assert ttc3.key() not in (a.key(), ttc.key()) and ttc3.env_config()["ttc_penalty_below_s"] == 3.0
     assert "ttc_penalty_below_s" not in ttc.env_config()  # the default 4 s: the env's own default
-    safe = TrainSpec("endurl_safety", iterations=10, safe_approach="always")
-    assert safe.key() != a.key() and safe.env_config()["safe_approach"] is True and "safe_approach" not in a.env_config()
-    deployed = TrainSpec("endurl_safety", iterations=10, safe_approach="deployed")  # not in the training episodes
-    assert deployed.key() not in (a.key(), safe.key()) and "safe_approach" not in deployed.env_config()
-    # a follower trains behind the bounded leader (its key carries it) but is not bounded itself
-    f_safe = TrainSpec("endurl_safety", penetration=0.2, safe_approach="always")
-    assert f_safe.leader_spec().key() == TrainSpec("endurl_safety", safe_approach="always").key()
-    assert "safe_approach" not in f_safe.env_config(leader_policy_dir="x")
+    # the critic's reward scale: the role's by default, in the key and the env config
+    assert a.effective_reward_scale == 0.02 and a.env_config()["reward_scale"] == 0.02
+    assert TrainSpec("endurl_safety", penetration=0.2).env_config(leader_policy_dir="x")["reward_scale"] == 0.002
+    scaled = TrainSpec("endurl_safety", iterations=10, reward_scale=0.05)
+    assert scaled.key() != a.key() and scaled.env_config()["reward_scale"] == 0.05
     f2 = TrainSpec("endurl_safety", penetration=0.2, select_seeds=[1000])
     assert f2.leader_spec().key() == TrainSpec("endurl_safety", select_seeds=[1000]).key()
 
 
 def test_options_added_later_keep_the_keys_of_policies_trained_before():
-    # keys of the code before initial_action_std / perturb existed (cached policies stay valid)
-    assert TrainSpec("endurl_safety").key() == "ring-endurl_safety-leader-p5-64561a0158"
-    assert TrainSpec("endurl_safety", penetration=0.2, csc="x").key() == "ring-endurl_safety-follower-p20-0dbd472768"
-    assert TrainSpec("rl_global", env="bottleneck").key() == "bottleneck-rl_global-global-p5-f93d100e4c"
+    # keys of the policy format 2 (no value clip, scaled rewards): options added since at their
+    # defaults leave them alone, so cached policies stay valid
+    assert TrainSpec("endurl_safety").key() == "ring-endurl_safety-leader-p5-c01c146082"
+    assert TrainSpec("endurl_safety", penetration=0.2, csc="x").key() == "ring-endurl_safety-follower-p20-35016863e1"
+    assert TrainSpec("rl_global", env="bottleneck").key() == "bottleneck-rl_global-global-p5-002ccb9b6b"
 
 
 def test_perturbed_training_reaches_the_env_config():
@@ -104,8 +102,9 @@ def test_perturbed_training_reaches_the_env_config():
     ({"controller": "rl_local", "ttc_penalty": True}, "ttc_penalty"),
     ({"controller": "endurl_safety", "ttc_penalty": True, "ttc_penalty_below_s": -1}, "ttc_penalty_below_s"),
     ({"controller": "endurl_safety", "ttc_penalty_below_s": 3}, "ttc_penalty_below_s"),  # without the penalty
-    ({"controller": "endurl_safety", "safe_approach": True}, "safe_approach"),
-    ({"controller": "rl_local", "safe_approach": "deployed"}, "safe_approach"),
+    ({"controller": "endurl_safety", "reward_scale": 0}, "reward_scale"),
+    ({"controller": "endurl_safety", "reward_scale": True}, "reward_scale"),
+    ({"controller": "endurl_safety_shielded"}, "policy"),  # not trainable: it drives endurl_safety's policy
 ])
 def test_bad_requests_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
@@ -115,7 +114,8 @@ def test_bad_requests_name_the_field(kwargs, field):
 def test_ppo_config_has_the_spec_hyperparameters():
     cfg = ppo_config(TrainSpec("endurl_safety", iterations=10, train_batch_size=9000))
     assert cfg.lr == 5e-5 and cfg.gamma == 0.999 and cfg.lambda_ == 0.97
-    assert cfg.kl_target == 0.02 and cfg.vf_clip_param == 20.0 and cfg.num_epochs == 2
+    # no value clip (RLlib 2.x clamps the squared error): the critic fits scaled rewards instead
+    assert cfg.kl_target == 0.02 and cfg.vf_clip_param == float("inf") and cfg.num_epochs == 2
     assert cfg.entropy_coeff == [[0, 0.1], [90000, 0.01]]
     assert cfg.model_config["fcnet_hiddens"] == [64, 32, 16]
     assert cfg.model_config["fcnet_activation"] == "tanh"

@@ -28,12 +28,11 @@ def main(tmp):
     loc = train_policy("rl_local", iterations=1, out_dir=tmp / "local", **tiny)
     out["local"] = loc.metrics
     calm = train_policy("endurl_safety", iterations=1, out_dir=tmp / "calm", initial_action_std=0.3, perturb=True,
-                        safe_approach="always", **tiny)
+                        **tiny)
     out["calm"] = calm.metrics
     from endurl.rl.controller import LearnedRVController
-    out["safe_approach"] = [LearnedRVController("endurl_safety", {"leader": tmp / d / "policy"}, 260.0,
-                                                safe_approach=force).leader_safe_approach
-                            for d, force in (("calm", None), ("leader", None), ("calm", False), ("leader", True))]
+    out["safe_approach"] = [LearnedRVController(name, {"leader": tmp / "leader" / "policy"}, 260.0).leader_safe_approach
+                            for name in ("endurl_safety", "endurl_safety_shielded")]
     scores = {1: 0.9, 2: 0.5}  # checkpoint selection: the first checkpoint scores best
     seen = []
     def fake_validator(d):
@@ -123,7 +122,18 @@ def test_tiny_training_checkpoints_and_logs_progress(trained):
     assert (pdir / "checkpoint" / "learner_group" / "learner" / "rl_module" / "default_policy").is_dir()
     meta = json.loads((pdir / "policy.json").read_text())
     assert meta["obs_size"] == 9 and meta["hidden"] == [64, 32, 16] and meta["reward"] == "safety"
-    assert (tmp / "leader" / "training_curve.png").stat().st_size > 0
+    assert (pdir / "training_curve.png").stat().st_size > 0
+    # training.csv: one row per iteration with the critic's fit and the policy's noise
+    import pandas as pd
+
+    log = pd.read_csv(pdir / "training.csv")
+    assert list(log["iteration"]) == [1, 2] and log["env_steps"].is_monotonic_increasing
+    for col in ("return_mean", "vf_explained_var", "vf_loss", "entropy", "action_std_mps2"):
+        assert log[col].notna().all(), col
+    assert (log["vf_explained_var"] <= 1).all() and (log["action_std_mps2"] > 0).all()
+    # return_mean is of the scaled reward the critic fits; return_mean_unscaled of the paper's
+    assert log["return_mean_unscaled"].to_numpy() == pytest.approx(log["return_mean"].to_numpy() / 0.02)
+    assert meta["ppo"]["vf_clip_param"] == float("inf") and meta["spec"]["reward_scale"] is None
 
 
 @pytest.mark.integration
@@ -137,12 +147,9 @@ def test_initial_action_std_sets_the_exploration_noise_training_starts_from(trai
 
 
 @pytest.mark.integration
-def test_a_leader_trained_with_the_safe_approach_bound_drives_with_it(trained):
-    tmp, out = trained
-    assert json.loads((tmp / "calm" / "policy" / "policy.json").read_text())["safe_approach"] is True
-    assert "safe_approach" not in json.loads((tmp / "leader" / "policy" / "policy.json").read_text())
-    # the evaluation's controller reads it from the policy; the safe_approach option overrides it
-    assert out["safe_approach"] == [True, False, False, True]
+def test_the_safety_policy_drives_alone_and_the_shielded_controller_adds_the_bound(trained):
+    _, out = trained
+    assert out["safe_approach"] == [False, True]
 
 
 @pytest.mark.integration

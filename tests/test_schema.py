@@ -252,10 +252,6 @@ def test_validation_seeds_must_not_be_the_evaluation_seeds():
     data["stages"]["train"].update(ttc_penalty=True, ttc_penalty_below_s=3)
     train = {sp.name: sp for sp in build_plan(parse_sweep(data), check_available=False)}["train"].trials
     assert all(t.params["ttc_penalty"] is True and t.params["ttc_penalty_below_s"] == 3.0 for t in train)
-    assert all("safe_approach" not in t.params for t in train)  # off: the trial keys of before
-    data["stages"]["train"]["safe_approach"] = "deployed"
-    train = {sp.name: sp for sp in build_plan(parse_sweep(data), check_available=False)}["train"].trials
-    assert all(t.params["safe_approach"] == "deployed" for t in train)
-    assert "safe_approach" in error_of(with_("stages.train", {"policies": ["endurl_safety"], "safe_approach": True}))
+    assert "safe_approach" in error_of(with_("stages.train", {"policies": ["endurl_safety"], "safe_approach": "deployed"}))
     msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "ttc_penalty_below_s": 3}))
     assert "stages.train.ttc_penalty_below_s" in msg and "turn on ttc_penalty" in msg

@@ -25,7 +25,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from endurl.drivers.base import RV_ACCEL_BOUND_MPS2, safe_approach
+from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
 from endurl.drivers.perturbation import PerturbationProfile, Perturber
 from endurl.envs.observations import (
     leader_observation_space,
@@ -58,13 +58,6 @@ def _check_steps(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name}: must be an integer ≥ {minimum}, got {value!r}")
     return int(value)
-
-
-def safe_leader_command(accel: float, state, rv: int) -> float:
-    """The leader RV ``rv``'s command under the safe-approach bound (:func:`endurl.drivers.base.safe_approach`)
-    in the step ``state`` it acts upon, within ±3 m/s²."""
-    a = safe_approach(accel, state.speed_mps[rv], state.gap_m[rv], state.leader_speed_mps[rv])
-    return float(np.clip(a, -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2))
 
 
 def action_space() -> gym.spaces.Box:
@@ -148,8 +141,7 @@ class RingLeaderEnv(gym.Env):
     def __init__(self, reward: str = "safety", csc=None, ring_length_m: float = RING_LENGTH_M,
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
                  perturb: bool = False, reward_accel: str = "commanded", forming_penalty: str = "always",
-                 ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S,
-                 safe_approach: bool = False) -> None:
+                 ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S) -> None:
         self.reward_kind = check_reward_kind(reward)
         self.reward_accel = check_reward_accel(reward_accel)
         self.forming_penalty = check_forming_penalty(forming_penalty)
@@ -157,9 +149,6 @@ class RingLeaderEnv(gym.Env):
             raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")
         self.ttc_penalty = ttc_penalty
         self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
-        if not isinstance(safe_approach, bool):
-            raise ValueError(f"safe_approach: must be true or false, got {safe_approach!r}")
-        self.safe_approach = safe_approach
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
         self.stage_source = make_stage_source(csc, "ring")
         self.csc_source = self.stage_source.name
@@ -182,8 +171,6 @@ class RingLeaderEnv(gym.Env):
         a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -RV_ACCEL_BOUND_MPS2,
                           RV_ACCEL_BOUND_MPS2))
         stage = self._stage  # the stage the action was chosen upon (rewards.py)
-        if self.safe_approach:  # the RV's command, bounded (drivers/base.py)
-            a = safe_leader_command(a, self.run.state, self.run.rv_indices[0])
         state = self.run.step(np.array([a]))
         a = float(charged_accel(self.reward_accel, a, state.accel_mps2[self.run.rv_indices[0]]))
         reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0], self.forming_penalty))

@@ -36,7 +36,6 @@ from endurl.envs.ring import (
     SEED_BOUND,
     RingRun,
     action_space,
-    safe_leader_command,
 )
 from endurl.envs.scenario import ring_rv_count, validate_penetration
 
@@ -52,8 +51,7 @@ class RingPlatoonEnv(MultiAgentEnv):
 
     def __init__(self, leader_policy: LeaderPolicy | None = None, penetration: float = 0.2, csc=None,
                  ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
-                 horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
-                 leader_safe_approach: bool = False) -> None:
+                 horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False) -> None:
         super().__init__()
         if leader_policy is None or not callable(leader_policy):
             raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
@@ -65,7 +63,6 @@ class RingPlatoonEnv(MultiAgentEnv):
             raise ValueError(f"penetration: {penetration:g} gives {n_rv} RV; a platoon with followers needs "
                              f"at least 2 (p ≥ 0.07, e.g. 0.2)")
         self.leader_policy = leader_policy
-        self.leader_safe_approach = bool(leader_safe_approach)  # the leader drives with the bound
         self.penetration = penetration
         self.run = RingRun(ring_length_m, n_rv, warmup_steps, horizon_steps, perturb)
         self.stage_source = make_stage_source(csc, "ring")
@@ -102,7 +99,7 @@ class RingPlatoonEnv(MultiAgentEnv):
         lead = self.members[:1]
         stage = self.stage_source.stages(state, lead, self.run.ring_length_m)
         a = float(np.asarray(self.leader_policy(leader_observations(state, lead, stage))).reshape(-1)[0])
-        return safe_leader_command(a, state, int(lead[0])) if self.leader_safe_approach else a
+        return a
 
     def step(self, action_dict: dict):
         state = self.run.state

@@ -1,8 +1,9 @@
 """Controller registry: a name → a factory ``(env_name, network, **options) -> RVController | None``.
 
 ``None`` means no RV controller: the RV slots drive by IDM all run long ("idm", SPEC §3).
-Classic controllers take no options; learned ones (added by later issues: "endurl_safety",
-"endurl_efficiency", "rl_local", "rl_global") receive theirs, e.g. a policy checkpoint path,
+Classic controllers take no options; learned ones ("endurl_safety", "endurl_efficiency",
+"rl_local", "rl_global", and "endurl_safety_shielded": the safety policy under the safe-approach
+bound) receive theirs, e.g. a policy checkpoint path,
 through :func:`make_controller`'s ``**options`` (and so through
 ``endurl.experiments.protocol.evaluate(..., **options)``). A factory must reject options it
 does not know with a ``ValueError`` naming the option, before any simulation starts.
@@ -97,8 +98,8 @@ for _name, _factory in (("idm", _idm), ("fs", _fs), ("piws", _piws), ("bcm", _bc
     register(_name, _factory)
 
 
-# Learned controllers (issues 7, 8): options policy (a policy dir, an MLflow run id, or
-# "train:<name>" with trials_dir), csc, tracking_uri; see endurl.rl.controller.
+# Learned controllers: options policy (a policy dir, an MLflow run id, or "train:<name>" with
+# trials_dir), csc, tracking_uri; see endurl.rl.controller.
 def _learned(name: str) -> ControllerFactory:
     def factory(env_name: str, network: Network, **options):
         from endurl.rl.controller import make_learned_controller
@@ -108,5 +109,5 @@ def _learned(name: str) -> ControllerFactory:
     return factory
 
 
-for _name in ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global"):
+for _name in ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded"):
     register(_name, _learned(_name))

@@ -29,18 +29,21 @@ import pandas as pd
 
 from endurl.experiments.tracking import atomic_write_text
 
-CONTROLLER_ORDER = ("idm", "fs", "piws", "bcm", "lacc", "rl", "endurl")
+CONTROLLER_ORDER = ("idm", "fs", "piws", "bcm", "lacc", "rl", "endurl", "endurl_shielded")
 ROW_NAMES = {"idm": "IDM", "fs": "FS", "piws": "PIwS", "bcm": "BCM", "lacc": "LACC", "rl": "RL+L / RL+G",
-             "endurl": "EnduRL"}
+             "endurl": "EnduRL", "endurl_shielded": "EnduRL + safe-approach bound"}
 # controller → (table row, which metrics of that row it supplies; None = all)
 ROW_OF = {"idm": ("idm", None), "fs": ("fs", None), "piws": ("piws", None), "bcm": ("bcm", None),
           "lacc": ("lacc", None), "rl_local": ("rl", None), "rl_global": ("rl", None),
           "endurl_safety": ("endurl", ("ttc_worst_s", "drac_worst", "cav", "war")),
-          "endurl_efficiency": ("endurl", ("fuel_mpg", "throughput_veh_per_h"))}
+          "endurl_efficiency": ("endurl", ("fuel_mpg", "throughput_veh_per_h")),
+          # the safety policy under a hand-written filter: its own row, never EnduRL's
+          "endurl_safety_shielded": ("endurl_shielded", ("ttc_worst_s", "drac_worst", "cav", "war"))}
 # the companion table's rows: every controller alone
 CONTROLLER_NAMES = {"idm": "IDM", "fs": "FS", "piws": "PIwS", "bcm": "BCM", "lacc": "LACC", "rl_local": "RL+L",
                     "rl_global": "RL+G", "endurl_safety": "EnduRL safety+stability",
-                    "endurl_efficiency": "EnduRL efficiency"}
+                    "endurl_efficiency": "EnduRL efficiency",
+                    "endurl_safety_shielded": "EnduRL safety + safe-approach bound"}
 # metric → (column name, decimals)
 TABLE_METRICS = {"ttc_worst_s": ("TTC (s)", 2), "drac_worst": ("DRAC (m/s²)", 3), "fuel_mpg": ("FE (mpg)", 2),
                  "throughput_veh_per_h": ("Throughput (veh/h)", 0), "cav": ("CAV (m/s²)", 3),
@@ -193,7 +196,8 @@ def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
     stabilise and the average speed once stable at that count (mean ± std over stable seeds)."""
     if df.empty:
         return pd.DataFrame()
-    order = {c: i for i, c in enumerate(("idm", "fs", "piws", "bcm", "lacc", "endurl_safety", "endurl_efficiency"))}
+    order = {c: i for i, c in enumerate(("idm", "fs", "piws", "bcm", "lacc", "endurl_safety", "endurl_safety_shielded",
+                                         "endurl_efficiency", "rl_local"))}
     rows = []
     for controller, g in sorted(df.groupby("controller"), key=lambda kv: order.get(kv[0], 99)):
         n = len(g)

@@ -21,20 +21,23 @@ from typing import Annotated, Literal
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from endurl.drivers.base import CONTROLLER_ENVS
+from endurl.drivers.base import CONTROLLER_ENVS, POLICY_OF
 from endurl.sim.networks import JAM_DENSITY_VEH_PER_KM
 
 ENVS = ("ring", "bottleneck")
 CLASSIC_CONTROLLERS = ("idm", "fs", "piws", "bcm", "lacc")
-LEARNED_CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
+LEARNED_CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded")
 CONTROLLERS = CLASSIC_CONTROLLERS + LEARNED_CONTROLLERS
 # RL+L is the ring baseline and RL+G the bottleneck one (SPEC §3); the others run on both.
 RING_VEHICLES = 22  # SPEC §1.1
 
 EnvName = Literal["ring", "bottleneck"]
 ControllerName = Literal["idm", "fs", "piws", "bcm", "lacc",
-                         "endurl_safety", "endurl_efficiency", "rl_local", "rl_global"]
-LearnedControllerName = Literal["endurl_safety", "endurl_efficiency", "rl_local", "rl_global"]
+                         "endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded"]
+# what the train stage trains; the shielded controller drives endurl_safety's policy
+TrainableName = Literal["endurl_safety", "endurl_efficiency", "rl_local", "rl_global"]
+LearnedControllerName = Literal["endurl_safety", "endurl_efficiency", "rl_local", "rl_global",
+                                "endurl_safety_shielded"]
 
 
 class SweepError(ValueError):
@@ -166,12 +169,14 @@ class PPOOptions(Strict):
     num_envs_per_env_runner: Annotated[int, Field(ge=1)] | None = None
     # the Gaussian policy's action std (m/s²) at the start; absent: RLlib's (3 m/s² on ±3 m/s²)
     initial_action_std: Annotated[float, Field(gt=0, le=3)] | None = None
+    # rewards × this for the critic (absent: the role's, endurl/rl/config.py REWARD_SCALE)
+    reward_scale: Annotated[float, Field(gt=0)] | None = None
 
 
 class TrainStage(Stage):
     """PPO policies (SPEC §5) for the learned controllers, per environment and penetration."""
 
-    policies: Annotated[list[LearnedControllerName], Field(min_length=1), AfterValidator(_unique)]
+    policies: Annotated[list[TrainableName], Field(min_length=1), AfterValidator(_unique)]
     envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = ["ring", "bottleneck"]
     penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] = [0.05]
     # the bottleneck's policies train at these (default: penetrations); evaluation takes the nearest
@@ -197,10 +202,6 @@ class TrainStage(Stage):
     # endurl/envs/rewards.py); the threshold defaults to SPEC §6's critical 4 s
     ttc_penalty: bool = False
     ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60)] = 4.0
-    # ring leader: its actions go through the safe-approach bound (not in SPEC §5;
-    # endurl/drivers/base.py): "deployed" wherever the trained policy drives (evaluation,
-    # checkpoint validation, a platoon's frozen leader), "always" in training episodes too
-    safe_approach: Literal["none", "deployed", "always"] = "none"
 
     @model_validator(mode="after")
     def _ttc_threshold_needs_the_penalty(self) -> TrainStage:
@@ -302,10 +303,12 @@ class Sweep(Strict):
                     raise _FieldError(("stages", stage_name, "policies", name),
                                       f"{name} is not one of this stage's controllers")
             for i, c in enumerate(stage.controllers):
-                if c in LEARNED_CONTROLLERS and c not in trained and c not in stage.policies:
+                base = POLICY_OF.get(c, c)  # a shielded controller drives its policy's
+                if c in LEARNED_CONTROLLERS and base not in trained and c not in stage.policies:
                     raise _FieldError(("stages", stage_name, "controllers", i),
-                                      f"{c} needs a trained policy: enable stages.train with {c} in its "
-                                      f"policies, or give stages.{stage_name}.policies.{c}")
+                                      f"{c} needs a trained policy{'' if base == c else f' ({base})'}: enable "
+                                      f"stages.train with {base} in its policies, or give "
+                                      f"stages.{stage_name}.policies.{c}")
             if train is not None and train.enabled and train.select_seeds:
                 for i, seed in enumerate(train.select_seeds):
                     if seed in stage.seeds:

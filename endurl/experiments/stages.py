@@ -27,7 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from endurl.experiments.schema import CONTROLLER_ENVS, ENVS, RING_VEHICLES, STAGE_ORDER, Sweep, SweepError
+from endurl.experiments.schema import CONTROLLER_ENVS, ENVS, POLICY_OF, RING_VEHICLES, STAGE_ORDER, Sweep, SweepError
 from endurl.sim.networks import BottleneckNetwork
 
 # Core metrics that a successful evaluation must give as finite numbers; NaN there means the
@@ -107,10 +107,13 @@ def penetration_code(p: float) -> str:
 
 # -- evaluate ----------------------------------------------------------------------------------
 def _policy_param(sweep: Sweep, stage_cfg, controller: str) -> str | None:
+    """The policy a learned controller drives: given in the stage, or this sweep's trained one
+    (a shielded controller drives the policy of its base controller, POLICY_OF)."""
     if controller in stage_cfg.policies:
         return stage_cfg.policies[controller]
-    if sweep.stages.train is not None and sweep.stages.train.enabled and controller in sweep.stages.train.policies:
-        return f"train:{controller}"
+    base = POLICY_OF.get(controller, controller)
+    if sweep.stages.train is not None and sweep.stages.train.enabled and base in sweep.stages.train.policies:
+        return f"train:{base}"
     return None
 
 
@@ -133,7 +136,7 @@ def _learned_params(sweep: Sweep, stage_cfg, controller: str, train_digests: dic
     policy = _policy_param(sweep, stage_cfg, controller)
     out = {"policy": policy}
     if policy is not None and policy.startswith("train:"):
-        out["trained_by"] = train_digests.get(controller, "")
+        out["trained_by"] = train_digests.get(POLICY_OF.get(controller, controller), "")
     return out
 
 
@@ -266,8 +269,6 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                     params["reward_accel"] = cfg.reward_accel
                 if cfg.forming_penalty != "always" and env == "ring" and policy == "endurl_safety":
                     params["forming_penalty"] = cfg.forming_penalty
-                if cfg.safe_approach != "none" and env == "ring" and policy != "rl_local":
-                    params["safe_approach"] = cfg.safe_approach
                 if cfg.ttc_penalty and env == "ring" and policy != "rl_local":
                     params["ttc_penalty"] = True
                     if cfg.ttc_penalty_below_s != 4.0:

@@ -4,7 +4,7 @@
 validated on construction (``ValueError`` naming the field). :func:`ppo_config` turns it into
 RLlib's ``PPOConfig`` (new API stack) with SPEC §5's hyperparameters: lr 5e-5, γ 0.999, GAE λ
 0.97, KL target 0.02, entropy coefficient 0.1 → 0.01 (linear over the budget), value-function
-clip 20, 2 SGD epochs per batch, tanh MLPs (ring leader and follower [64, 32, 16], RL+L
+2 SGD epochs per batch, tanh MLPs (ring leader and follower [64, 32, 16], RL+L
 [32, 32, 32]), separate policy and value networks (``model_config`` as a plain dict:
 ``DefaultModelConfig`` would turn on ``vf_share_layers``).
 
@@ -51,22 +51,32 @@ CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
 # select_seeds is set): 2 = the validation leaves the trainer's RNGs as they were (rl/train.py);
 # 3 = a checkpoint safe on every validation seed with WAR ≥ 0.8 outranks one safe only on the mean
 SELECTION_FORMAT = 3
-SAFE_APPROACH_MODES = ("none", "deployed", "always")  # where a ring leader's actions are bounded
-FORMAT = {"leader": 1, "follower": 1, "local": 1, "dispersed": 1, "global": 1}
+# 2: no value clip, scaled rewards
+FORMAT = {"leader": 2, "follower": 2, "local": 2, "dispersed": 2, "global": 2}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
 LEADER_PENETRATION = 0.05  # SPEC §1.1: one RV; the leader policy of every platoon
 ENVS = ("ring", "bottleneck")
 MULTI_AGENT_ROLES = ("follower", "dispersed")
 
-# SPEC §5
+# docs/method.md §5. No value clip: RLlib 2.x's vf_clip_param clamps the *squared* value error
+# (RLlib 0.8, the paper's, clipped the change of the value prediction), and with returns in the
+# hundreds the paper's 20 zeroes the critic's gradient (docs/method.md §8). The critic learns
+# scaled rewards instead (REWARD_SCALE).
 PPO_HYPERPARAMETERS = {
     "lr": 5e-5,
     "gamma": 0.999,
     "lambda_": 0.97,
     "kl_target": 0.02,
-    "vf_clip_param": 20.0,
+    "vf_clip_param": math.inf,
     "num_epochs": 2,
 }
+# Rewards × this in training (per role) so that discounted returns (γ 0.999: ~1000-step horizon)
+# are O(10) and the critic can fit them: PPO standardises its advantages, so the scale changes
+# what the critic fits, not what the policy prefers. Measured on the ring safety leader:
+# explained variance 0.02 unscaled without the clip, 0.93 after 30 iterations at 0.02 (docs/rl.md).
+# Per step the leader, RL+L and the bottleneck RVs earn ~0.5-2, a platoon follower up to 10 and
+# RL+G's outflow reward a few vehicles.
+REWARD_SCALE = {"leader": 0.02, "local": 0.02, "follower": 0.002, "dispersed": 0.01, "global": 0.01}
 ENTROPY_START, ENTROPY_END = 0.1, 0.01
 HIDDEN = {"leader": (64, 32, 16), "follower": (64, 32, 16), "local": (32, 32, 32), "dispersed": (32, 16, 8),
           "global": (256, 256)}
@@ -128,10 +138,8 @@ class TrainSpec:
     # ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (envs/rewards.py; not in SPEC §5)
     ttc_penalty: bool = False
     ttc_penalty_below_s: float = 4.0
-    # ring leader: its actions go through the safe-approach bound (drivers/base.py; not in SPEC §5):
-    # "deployed" wherever the trained policy drives (evaluation, checkpoint validation, a platoon's
-    # frozen leader), "always" in its training episodes too; "none": never
-    safe_approach: str = "none"
+    # rewards × this in training (None: the role's REWARD_SCALE); the critic's targets scale with it
+    reward_scale: float | None = None
     extra: dict = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -185,10 +193,9 @@ class TrainSpec:
         object.__setattr__(self, "ttc_penalty_below_s", check_ttc_penalty_below(self.ttc_penalty_below_s))
         if self.ttc_penalty_below_s != 4.0 and not self.ttc_penalty:
             raise ValueError("ttc_penalty_below_s: sets the TTC penalty's threshold; turn on ttc_penalty with it")
-        if self.safe_approach not in SAFE_APPROACH_MODES:
-            raise ValueError(f"safe_approach: must be one of {', '.join(SAFE_APPROACH_MODES)}, got {self.safe_approach!r}")
-        if self.safe_approach != "none" and self.role not in ("leader", "follower"):
-            raise ValueError("safe_approach: only the ring leader (also a platoon's leader) drives with the bound")
+        rs = self.reward_scale
+        if rs is not None and (isinstance(rs, bool) or not isinstance(rs, (int, float)) or not (0 < rs < math.inf)):
+            raise ValueError(f"reward_scale: must be a positive number, got {rs!r}")
         seeds = self.select_seeds
         if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (list, tuple)):
             raise ValueError(f"select_seeds: must be a list of seeds, got {seeds!r}")
@@ -218,6 +225,11 @@ class TrainSpec:
         if self.env == "bottleneck":
             return "dispersed"
         return "leader" if self.n_rv == 1 else "follower"
+
+    @property
+    def effective_reward_scale(self) -> float:
+        """The rewards' scale in training: the field, else the role's (REWARD_SCALE)."""
+        return float(self.reward_scale if self.reward_scale is not None else REWARD_SCALE[self.role])
 
     @property
     def multi_agent(self) -> bool:
@@ -254,7 +266,7 @@ class TrainSpec:
         for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded"),
                            ("forming_penalty", "always"), ("select_seeds", ()),
                            ("ttc_penalty", False), ("ttc_penalty_below_s", 4.0),
-                           ("safe_approach", "none")):  # keys from before these options
+                           ("reward_scale", None)):  # keys from before these options
             if data[k] == default:
                 data.pop(k)
         digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
@@ -264,7 +276,8 @@ class TrainSpec:
     def env_config(self, leader_policy_dir: str | None = None, csc_path: str | None = None) -> dict:
         """The env's keyword arguments; ``csc_path`` is a local copy of ``csc`` (an MLflow URI
         cannot be resolved inside the sub-env processes)."""
-        cfg = {"kind": ENV_KIND[self.role], "warmup_steps": self.warmup_steps, "horizon_steps": self.horizon_steps}
+        cfg = {"kind": ENV_KIND[self.role], "warmup_steps": self.warmup_steps, "horizon_steps": self.horizon_steps,
+               "reward_scale": self.effective_reward_scale}
         if self.env == "ring":
             cfg["ring_length_m"] = float(self.ring_length_m)
         else:
@@ -280,8 +293,6 @@ class TrainSpec:
             cfg["reward_accel"] = self.reward_accel
         if self.forming_penalty != "always" and self.role == "leader":
             cfg["forming_penalty"] = self.forming_penalty
-        if self.safe_approach == "always" and self.role == "leader":
-            cfg["safe_approach"] = True
         if self.ttc_penalty and self.role == "leader":
             cfg["ttc_penalty"] = True
             if self.ttc_penalty_below_s != 4.0:

@@ -17,12 +17,15 @@
 The ``policy`` option names the trained policy: a policy directory (``policy.json`` inside,
 :mod:`endurl.rl.policy`), a sweep trial directory holding one (``<trial>/policy``), an MLflow
 run id of a training run (its ``policy`` artifacts, from ``tracking_uri`` or MLflow's default),
-or ``train:<controller>`` — the policies the sweep's ``train`` stage produced, looked up among
+a registered model version ``models:/NAME@ALIAS`` or ``models:/NAME/VERSION`` (:func:`registered_model_dir`,
+docs/sweeps.md "Model registry"), or ``train:<controller>`` — the policies the sweep's ``train`` stage produced, looked up among
 the trial directories in ``trials_dir``: the 5 % leader and, for platoons, the follower policy of
 the lowest penetration above 5 %; in the bottleneck the policy trained at the penetration nearest
-the evaluated one. ``csc`` overrides the CSC the policy was trained with; ``safe_approach``
-(true / false) whether the leader drives with the safe-approach bound, which by default is what
-its ``policy.json`` says (:func:`endurl.drivers.base.safe_approach`).
+the evaluated one. ``csc`` overrides the CSC the policy was trained with.
+
+``endurl_safety_shielded`` drives the ``endurl_safety`` policy with its leader's actions under
+the hand-written safe-approach bound (:func:`endurl.drivers.base.safe_approach`): a row of its
+own in the tables, never the policy's.
 """
 from __future__ import annotations
 
@@ -31,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endurl.drivers.base import CONTROLLER_ENVS, RVInputs, safe_approach
+from endurl.drivers.base import CONTROLLER_ENVS, POLICY_OF, RVInputs, safe_approach
 from endurl.envs.observations import (
     follower_observations,
     leader_observations,
@@ -41,10 +44,74 @@ from endurl.envs.observations import (
 )
 from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
 
-LEARNED = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
+LEARNED = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded")
 BOTTLENECK_ROLES = ("dispersed", "global")
-OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri", "safe_approach")
+OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri")
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
+MODEL_REFERENCE = re.compile(r"^models:/(?P<name>[A-Za-z0-9][\w.\-]*)(?:@(?P<alias>[\w\-]+)|/(?P<version>[0-9]+))$")
+
+
+def registered_version(reference: str, tracking_uri: str | None = None):
+    """The :class:`mlflow.entities.model_registry.ModelVersion` that ``models:/NAME@ALIAS`` or
+    ``models:/NAME/VERSION`` names; ``ValueError`` with one line naming what does not exist."""
+    m = MODEL_REFERENCE.match(str(reference))
+    if m is None:
+        raise ValueError(f"{reference}: not a registered-model reference (models:/NAME@ALIAS or models:/NAME/VERSION)")
+    from mlflow import MlflowClient
+    from mlflow.exceptions import MlflowException
+
+    client = MlflowClient(tracking_uri=tracking_uri, registry_uri=tracking_uri)
+    name, alias, version = m["name"], m["alias"], m["version"]
+    try:
+        model = client.get_registered_model(name)
+    except MlflowException:
+        raise ValueError(f"{reference}: no registered model {name!r} in {client.tracking_uri}") from None
+    if alias is not None:
+        if alias not in model.aliases:
+            known = ", ".join(sorted(model.aliases)) or "none"
+            raise ValueError(f"{reference}: registered model {name!r} has no alias {alias!r} (its aliases: {known})")
+        version = str(model.aliases[alias])
+    try:
+        return client.get_model_version(name, version)
+    except MlflowException:
+        raise ValueError(f"{reference}: registered model {name!r} has no version {version}") from None
+
+
+def registered_model_dir(reference: str, tracking_uri: str | None = None) -> Path:
+    """A local directory with the files of the version ``reference`` names: its artifact directory
+    when the store is local, else a download cached under ``$ENDURL_CACHE/models`` (a version's
+    files never change)."""
+    import hashlib
+    import os
+    import shutil
+    import tempfile
+    from urllib.parse import unquote, urlparse
+
+    from mlflow import MlflowClient
+
+    mv = registered_version(reference, tracking_uri)
+    location = MlflowClient(tracking_uri=tracking_uri, registry_uri=tracking_uri).get_model_version_download_uri(
+        mv.name, mv.version)
+    parsed = urlparse(location)
+    if parsed.scheme in ("", "file") and Path(unquote(parsed.path)).is_dir():
+        return Path(unquote(parsed.path))
+    cache = Path(os.environ.get("ENDURL_CACHE", Path.home() / ".cache" / "endurl")) / "models"
+    target = cache / f"{mv.name}-v{mv.version}-{hashlib.sha1(location.encode()).hexdigest()[:10]}"
+    if not target.is_dir():
+        import mlflow.artifacts
+
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=cache))
+        try:
+            local = mlflow.artifacts.download_artifacts(artifact_uri=location, dst_path=str(tmp / "files"),
+                                                        tracking_uri=tracking_uri)
+            os.replace(local, target)
+        except OSError:  # another process published it first
+            if not target.is_dir():
+                raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target
 
 
 def _policy_dir(path: Path) -> Path | None:
@@ -96,7 +163,9 @@ def resolve_policies(controller: str, env_name: str, policy, trials_dir=None, tr
             raise ValueError(f"policy: no finished train trial of {controller} on the {env_name} in {trials_dir}")
         return out
     path = Path(text)
-    if not path.exists() and _RUN_ID.match(text):
+    if text.startswith("models:/"):
+        path = registered_model_dir(text, tracking_uri)
+    elif not path.exists() and _RUN_ID.match(text):
         import mlflow
 
         path = Path(mlflow.artifacts.download_artifacts(run_id=text, artifact_path="policy", tracking_uri=tracking_uri))
@@ -116,7 +185,7 @@ class LearnedRVController:
     """A trained policy (or the leader + follower pair of a platoon) driving the RVs."""
 
     def __init__(self, name: str, policies: dict[str, Path], ring_length_m: float | None, csc=None,
-                 env_name: str = "ring", safe_approach: bool | None = None) -> None:
+                 env_name: str = "ring") -> None:
         if name not in LEARNED:
             raise ValueError(f"controller: {name!r} is not a learned controller ({', '.join(LEARNED)})")
         self.name = name
@@ -128,12 +197,8 @@ class LearnedRVController:
         # the ring's 5 % leader, or the bottleneck's shared policy of the dispersed RVs
         self.leader: LoadedPolicy | None = loaded.get("leader") or loaded.get("dispersed")
         self.follower: LoadedPolicy | None = loaded.get("follower")
-        # a leader whose policy.json asks for the safe-approach bound drives with it (drivers/base.py);
-        # ``safe_approach`` True / False overrides that (e.g. to see what the bound changes)
-        if safe_approach is not None and not isinstance(safe_approach, bool):
-            raise ValueError(f"safe_approach: must be true, false or absent (the policy's own), got {safe_approach!r}")
-        self.leader_safe_approach = bool(self.leader is not None and (
-            safe_approach if safe_approach is not None else self.leader.info.meta.get("safe_approach")))
+        # the shielded controller: the leader's actions under the safe-approach bound (drivers/base.py)
+        self.leader_safe_approach = name in POLICY_OF and self.leader is not None
         if name == "rl_local" and self.local is None:
             raise ValueError("policy: rl_local needs its one-RV (local) policy")
         if name != "rl_local" and self.leader is None:
@@ -223,11 +288,13 @@ def make_learned_controller(name: str, env_name: str, network, **options) -> Lea
     allowed = CONTROLLER_ENVS.get(name, ("ring", "bottleneck"))
     if env_name not in allowed:
         raise ValueError(f"env: {name} runs in the {' / '.join(allowed)} only (SPEC §3), got {env_name!r}")
-    policies = resolve_policies(name, env_name, options.get("policy"), options.get("trials_dir"),
+    policies = resolve_policies(POLICY_OF.get(name, name), env_name, options.get("policy"), options.get("trials_dir"),
                                 options.get("tracking_uri"), getattr(network, "penetration", None))
     if name == "rl_global":
         if "global" not in policies:
             raise ValueError(f"policy: rl_global needs its global policy (got {sorted(policies)})")
         return GlobalSpeedController(policies["global"], network)
-    return LearnedRVController(name, policies, getattr(network, "length_m", None), csc=options.get("csc"),
-                               env_name=env_name, safe_approach=options.get("safe_approach"))
+    csc = options.get("csc")
+    if isinstance(csc, str) and csc.startswith("models:/"):  # a registered CSC: its files, from this store
+        csc = registered_model_dir(csc, options.get("tracking_uri"))
+    return LearnedRVController(name, policies, getattr(network, "length_m", None), csc=csc, env_name=env_name)

@@ -29,8 +29,30 @@ MULTI_AGENT_KINDS = ("ring_platoon", "bottleneck_rv")  # built directly: RLlib d
 RLLIB_ENV_NAME = "endurl"  # tune registry name; the kind is in env_config
 
 
+def scale_rewards(env, scale: float):
+    """``env`` whose ``step`` returns its rewards × ``scale`` (one number, or one per agent): the
+    critic's targets in training (rl/config.py: REWARD_SCALE); the env itself is unchanged."""
+    if scale == 1.0:
+        return env
+    step = env.step
+
+    def scaled_step(action):
+        obs, reward, terminated, truncated, info = step(action)
+        reward = {k: r * scale for k, r in reward.items()} if isinstance(reward, dict) else reward * scale
+        return obs, reward, terminated, truncated, info
+
+    env.step = scaled_step
+    return env
+
+
 def make_single_env(kind: str, kwargs: dict):
-    """One env of ``kind`` (in this process)."""
+    """One env of ``kind`` (in this process), its rewards × ``kwargs["reward_scale"]`` (default 1)."""
+    kwargs = dict(kwargs)
+    scale = float(kwargs.pop("reward_scale", 1.0))
+    return scale_rewards(_make_env(kind, kwargs), scale)
+
+
+def _make_env(kind: str, kwargs: dict):
     if kind == "ring_leader":
         from endurl.envs.ring import RingLeaderEnv
 
@@ -48,8 +70,7 @@ def make_single_env(kind: str, kwargs: dict):
         if leader_dir is None:
             raise ValueError("leader_policy_dir: the platoon env needs the leader policy trained at 5 %")
         leader = load_policy(leader_dir)
-        return RingPlatoonEnv(leader_policy=leader, leader_safe_approach=bool(leader.info.meta.get("safe_approach")),
-                              **kwargs)
+        return RingPlatoonEnv(leader_policy=leader, **kwargs)
     if kind == "bottleneck_rv":
         from endurl.envs.bottleneck_agents import BottleneckRVEnv
 

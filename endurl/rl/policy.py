@@ -5,7 +5,7 @@ A **policy directory** is what :func:`endurl.rl.train.train_policy` writes::
     <policy_dir>/policy.json     what it is: controller, role, env, penetration, obs size, network,
                                  CSC source, leader policy (followers), budget, config key
     <policy_dir>/checkpoint/     RLlib's ``algo.save_to_path()``
-    <policy_dir>/progress.csv    one row per PPO iteration; training_curve.png
+    <policy_dir>/training.csv    one row per PPO iteration (return, critic fit, action std); training_curve.png
 
 :func:`load_policy` loads only the RLModule
 (``<checkpoint>/learner_group/learner/rl_module/<module_id>``) with

@@ -15,8 +15,9 @@ What it does, in order:
 4. trains ``iterations`` PPO iterations (or until ``time_budget_s``), checkpointing every
    ``checkpoint_every`` iterations; rerun on the same ``out_dir`` it **resumes** from the last
    checkpoint (``Algorithm.restore_from_path``);
-5. writes the policy directory (:mod:`endurl.rl.policy`), ``progress.csv`` and the training
-   curve figure, and (``mlflow_tracking_uri`` given) logs them to MLflow with tags
+5. writes the policy directory (:mod:`endurl.rl.policy`), ``training.csv`` (one row per
+   iteration: env steps, return, the critic's explained variance and loss, entropy, action std,
+   ...) and the training curve figure, and (``mlflow_tracking_uri`` given) logs them to MLflow with tags
    ``stage=train``, ``env``, ``policy`` (under a sweep the driver logs the trial instead).
 
 Ray: joins the running Ray (a Tune trial) or starts a local one. Torch runs one thread in the
@@ -36,18 +37,19 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
 from endurl.rl.config import HIDDEN, LEADER_PENETRATION, MODULE_ID, OBS_SIZE, PPO_HYPERPARAMETERS, REWARD_OF, TrainSpec
 from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
 
 SPEC_OPTIONS = ("num_envs_per_env_runner", "train_batch_size", "minibatch_size", "csc", "ring_length_m",
                 "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff", "inflow_veh_per_h",
                 "initial_action_std", "perturb", "reward_accel", "forming_penalty", "select_seeds", "ttc_penalty",
-                "ttc_penalty_below_s", "safe_approach")
+                "ttc_penalty_below_s", "reward_scale")
 STATE_FILE = "train_state.json"
 SELECTION_FILE = "selection.csv"  # one row per validated checkpoint
 SELECTED_DIR = "selected_checkpoint"  # the validated checkpoint the policy keeps
 SNAPSHOT_DIR = ".snapshot"  # a checkpoint as a policy directory, for the validator
-PROGRESS_FILE = "progress.csv"
+PROGRESS_FILE = "training.csv"
 CURVE_FILE = "training_curve.png"
 SELECTION_FIGURE = "selection.png"
 
@@ -123,7 +125,24 @@ def find_csc(tracking_uri: str | None, experiment: str | None, env: str = "ring"
 
 
 # -- training ------------------------------------------------------------------------------------
-def _row(result: dict, iteration: int, elapsed: float, iter_s: float) -> dict:
+# the columns of training.csv, in order (one row per PPO iteration)
+TRAINING_COLUMNS = ("iteration", "env_steps", "return_mean", "return_mean_unscaled", "vf_explained_var", "vf_loss",
+                    "vf_loss_unclipped", "policy_loss", "entropy", "action_std_mps2", "mean_kl", "entropy_coeff",
+                    "episode_len_mean", "time_s", "iter_s", "steps_per_s", "sample_s", "learn_s")
+# per-iteration values logged to MLflow (step = env steps)
+MLFLOW_CURVES = ("return_mean", "return_mean_unscaled", "vf_explained_var", "vf_loss", "entropy", "action_std_mps2",
+                 "mean_kl", "steps_per_s")
+
+
+def action_std_mps2(entropy: float) -> float:
+    """The Gaussian policy's action std (m/s²) from its entropy per action dimension
+    ``½·ln(2πe·σ²)`` in RLlib's normalised [−1, 1] action space (× 3 m/s²)."""
+    return RV_ACCEL_BOUND_MPS2 * math.exp(entropy - 0.5 * (1.0 + math.log(2 * math.pi))) if math.isfinite(entropy) \
+        else float("nan")
+
+
+def _row(result: dict, iteration: int, elapsed: float, iter_s: float, reward_scale: float) -> dict:
+    """One row of training.csv from RLlib's result of one iteration."""
     er = result.get("env_runners", {}) or {}
     learners = result.get("learners", {}) or {}
     mod = next((v for k, v in learners.items() if k != "__all_modules__" and isinstance(v, dict)), {})
@@ -137,15 +156,18 @@ def _row(result: dict, iteration: int, elapsed: float, iter_s: float) -> dict:
             return float("nan")
         return v
 
-    return {
+    ret, entropy = num(er.get("episode_return_mean")), num(mod.get("entropy"))
+    row = {
         "iteration": iteration, "env_steps": num(er.get("num_env_steps_sampled_lifetime")),
-        "episode_return_mean": num(er.get("episode_return_mean")), "episode_len_mean": num(er.get("episode_len_mean")),
+        "return_mean": ret, "return_mean_unscaled": ret / reward_scale,
+        "vf_explained_var": num(mod.get("vf_explained_var")), "vf_loss": num(mod.get("vf_loss")),
+        "vf_loss_unclipped": num(mod.get("vf_loss_unclipped")), "policy_loss": num(mod.get("policy_loss")),
+        "entropy": entropy, "action_std_mps2": action_std_mps2(entropy), "mean_kl": num(mod.get("mean_kl_loss")),
+        "entropy_coeff": num(mod.get("curr_entropy_coeff")), "episode_len_mean": num(er.get("episode_len_mean")),
         "time_s": elapsed, "iter_s": iter_s, "steps_per_s": num(sampled) / iter_s if iter_s > 0 else float("nan"),
         "sample_s": num(timers.get("env_runner_sampling_timer")), "learn_s": num(timers.get("learner_update_timer")),
-        "policy_loss": num(mod.get("policy_loss")), "vf_loss": num(mod.get("vf_loss")),
-        "entropy": num(mod.get("entropy")), "mean_kl": num(mod.get("mean_kl_loss")),
-        "entropy_coeff": num(mod.get("curr_entropy_coeff")),
     }
+    return {c: row[c] for c in TRAINING_COLUMNS}
 
 
 def _ensure_ray(num_cpus: int | None = None) -> bool:
@@ -302,7 +324,7 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
             t_it = time.perf_counter()
             result = algo.train()
             now = time.perf_counter()
-            rows.append(_row(result, it + 1, elapsed_before + now - t0, now - t_it))
+            rows.append(_row(result, it + 1, elapsed_before + now - t0, now - t_it, spec.effective_reward_scale))
             done = it + 1
             out_of_time = time_budget_s is not None and elapsed_before + now - t0 >= time_budget_s
             last = done == spec.iterations or out_of_time
@@ -319,8 +341,9 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
                 state_path.write_text(json.dumps({"key": spec.key(), "iterations_done": done,
                                                   "train_time_s": elapsed_before + time.perf_counter() - t0}))
             r = rows[-1]
-            echo(f"  iter {done}/{spec.iterations}: steps {r['env_steps']:.0f}, return {r['episode_return_mean']:.1f}, "
-                 f"entropy {r['entropy']:.3f}, kl {r['mean_kl']:.4f}, {r['steps_per_s']:.0f} steps/s")
+            echo(f"  iter {done}/{spec.iterations}: steps {r['env_steps']:.0f}, return {r['return_mean_unscaled']:.1f}, "
+                 f"vf explained var {r['vf_explained_var']:.2f}, action std {r['action_std_mps2']:.2f} m/s², "
+                 f"kl {r['mean_kl']:.4f}, {r['steps_per_s']:.0f} steps/s")
             if out_of_time and done != spec.iterations:
                 stopped_early = True
                 break
@@ -335,9 +358,16 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
     return {"iterations_done": done, "env_steps": steps, "train_time_s": train_time,
             "steps_per_s": steps / train_time if train_time > 0 else float("nan"),
             # the last iteration that completed episodes (16 sub-envs finish theirs together)
-            "final_episode_return_mean": next((r["episode_return_mean"] for r in reversed(rows)
-                                               if math.isfinite(r["episode_return_mean"])), float("nan")),
+            "final_episode_return_mean": next((r["return_mean_unscaled"] for r in reversed(rows)
+                                               if math.isfinite(r["return_mean_unscaled"])), float("nan")),
+            # the critic's fit over the last 10 iterations (explained variance of the value targets)
+            "vf_explained_var_last10": _mean_finite(r["vf_explained_var"] for r in rows[-10:]),
             "stopped_by_time_budget": stopped_early, **(selection.summary() if selection else {})}
+
+
+def _mean_finite(values) -> float:
+    xs = [float(v) for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
+    return sum(xs) / len(xs) if xs else float("nan")
 
 
 def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Path | None) -> dict:
@@ -352,8 +382,6 @@ def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Pa
         "csc_source": None if spec.role in ("local", "global") else CSC_SOURCES[0] if spec.csc else CSC_SOURCES[1],
         "leader": "leader" if leader_dir is not None else None, "key": spec.key(),
         "spec": spec.fields(), "ppo": PPO_HYPERPARAMETERS, **summary,
-        # the leader's actions go through the safe-approach bound wherever it drives (rl/controller.py)
-        **({"safe_approach": True} if spec.safe_approach != "none" and spec.role == "leader" else {}),
     }
     (policy_dir / POLICY_FILE).write_text(json.dumps(meta, indent=1, default=str))
     return meta
@@ -387,24 +415,28 @@ def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = 
         return meta, False
 
 
-def training_curve_figure(progress_csv: Path, path: Path, title: str) -> Path:
-    """Episode return and training throughput against environment steps."""
+def training_curve_figure(training_csv: Path, path: Path, title: str) -> Path:
+    """Return, the critic's explained variance, the action std and the throughput against
+    environment steps (one point per PPO iteration)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import pandas as pd
 
-    df = pd.read_csv(progress_csv)
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
-    ax1.plot(df["env_steps"], df["episode_return_mean"], marker=".")
-    ax1.set_xlabel("environment steps")
-    ax1.set_ylabel("episode return (mean of last episodes)")
-    ax1.set_title(title)
-    ax2.plot(df["env_steps"], df["steps_per_s"], marker=".", color="tab:green")
-    ax2.set_xlabel("environment steps")
-    ax2.set_ylabel("env steps / s (per iteration)")
-    ax2.set_title("training throughput")
+    df = pd.read_csv(training_csv)
+    panels = (("return_mean_unscaled", "episode return (paper's reward units)", "tab:blue"),
+              ("vf_explained_var", "value function: explained variance", "tab:purple"),
+              ("action_std_mps2", "policy action std (m/s²)", "tab:orange"),
+              ("steps_per_s", "env steps / s", "tab:green"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(16, 3.8), dpi=110)
+    for ax, (col, label, color) in zip(axes, panels):
+        if col in df:
+            ax.plot(df["env_steps"], df[col], marker=".", color=color)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(label)
+    axes[1].axhline(0.5, color="0.6", ls="--", lw=1)
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -474,7 +506,7 @@ def log_to_mlflow(result: TrainResult, spec: TrainSpec, tracking_uri: str, exper
         import pandas as pd
 
         for row in pd.read_csv(progress).to_dict("records"):
-            for name in ("episode_return_mean", "steps_per_s", "entropy", "mean_kl"):
+            for name in MLFLOW_CURVES:
                 v = row.get(name)
                 if v is not None and math.isfinite(v):
                     client.log_metric(rid, f"train/{name}", float(v), step=int(row["env_steps"]))
@@ -526,14 +558,15 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
                                  tracking_uri=mlflow_tracking_uri, validator=validator)
     figures = {}
     if (policy_dir / PROGRESS_FILE).is_file():
-        figures["training_curve"] = training_curve_figure(
-            policy_dir / PROGRESS_FILE, out / CURVE_FILE, f"{spec.controller} ({spec.role}, {spec.env}, "
+        figures["training_curve"] = training_curve_figure(  # kept beside training.csv in the policy
+            policy_dir / PROGRESS_FILE, policy_dir / CURVE_FILE, f"{spec.controller} ({spec.role}, {spec.env}, "
             f"p={spec.trained_penetration:g})")
     shutil.copyfile(policy_dir / POLICY_FILE, out / POLICY_FILE)
     metrics = {
         "reused": reused, "iterations_done": meta.get("iterations_done"), "env_steps": meta.get("env_steps"),
         "train_time_s": meta.get("train_time_s"), "steps_per_s": meta.get("steps_per_s"),
         "final_episode_return_mean": meta.get("final_episode_return_mean"), "wall_s": time.perf_counter() - t0,
+        "vf_explained_var_last10": meta.get("vf_explained_var_last10"),
         "role": spec.role, "csc_source": meta.get("csc_source"), "policy_dir": str(policy_dir),
         "policy_key": spec.key(), "trained_penetration": spec.trained_penetration,
     }

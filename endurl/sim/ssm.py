@@ -57,7 +57,7 @@ def read_ssm(path: Path) -> pd.DataFrame:
             time = _values(elem.find("timeSpan"), 0)
             n = len(time)
             ttc, drac = _values(elem.find("TTCSpan"), n), _values(elem.find("DRACSpan"), n)
-            kind = _values(elem.find("typeSpan"), n)
+            kind = np.nan_to_num(_values(elem.find("typeSpan"), n), nan=-1)
             keep = ~(np.isnan(ttc) & np.isnan(drac))
             if keep.any():
                 chunks.append(pd.DataFrame({"ego": elem.get("ego"), "foe": elem.get("foe"), "time_s": time[keep],
@@ -81,6 +81,7 @@ def match_rows(ssm: pd.DataFrame, rows: pd.DataFrame, dt: float) -> pd.DataFrame
 
 
 def _finite(x: float) -> float | None:
+    """``x``, or None when it is not finite (JSON)."""
     return x if math.isfinite(x) else None
 
 
