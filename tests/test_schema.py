@@ -74,7 +74,7 @@ def test_bad_values_name_the_field(path, value, field, words):
 
 def test_unknown_key_lists_the_allowed_ones():
     msg = error_of(with_("stages.evaluate.seed", [0]))
-    assert "allowed: enabled, protocol, envs, controllers, penetrations, seeds" in msg
+    assert "allowed: enabled, protocol, envs, controllers, penetrations, controller_penetrations, seeds" in msg
 
 
 def test_missing_required_key():
@@ -128,7 +128,9 @@ def test_quick_and_paper_validate_and_quick_has_every_stage():
     assert set(raw["stages"]) == {"csc", "train", "evaluate", "stability", "report"}
     plan = {sp.name: sp for sp in build_plan(quick, check_available=False)}
     assert all(plan[s].status in ("run", "disabled") for s in plan)
-    assert len(plan["evaluate"].trials) == 2 * 5 * 2 * 2
+    # 2 envs × 5 classic controllers × 2 rates × 2 seeds, and the learned ring leader at 5 % × 2 seeds
+    assert len(plan["evaluate"].trials) == 2 * 5 * 2 * 2 + 2
+    assert len(plan["train"].trials) == 1
     load_sweep(ROOT / "tune_configs" / "paper.yaml")
 
 
@@ -255,3 +257,22 @@ def test_validation_seeds_must_not_be_the_evaluation_seeds():
     assert "safe_approach" in error_of(with_("stages.train", {"policies": ["endurl_safety"], "safe_approach": "deployed"}))
     msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "ttc_penalty_below_s": 3}))
     assert "stages.train.ttc_penalty_below_s" in msg and "turn on ttc_penalty" in msg
+
+
+def test_a_controller_can_have_its_own_penetrations_and_a_learned_one_runs_where_it_is_trained():
+    data = copy.deepcopy(BASE)
+    data["stages"]["evaluate"].update(envs={"ring": {"densities": [85]}, "bottleneck": {"inflows": [3600]}},
+                                      controllers=["fs", "endurl_safety", "endurl_safety_shielded"],
+                                      controller_penetrations={"endurl_safety": [0.05],
+                                                               "endurl_safety_shielded": [0.05]})
+    data["stages"]["train"] = {"policies": ["endurl_safety"], "envs": ["ring"], "penetrations": [0.05]}
+    plan = {sp.name: sp for sp in build_plan(parse_sweep(data), check_available=False)}
+    cells = {(t.params["env"], t.params["controller"], t.params["penetration"]) for t in plan["evaluate"].trials}
+    assert {c for c in cells if c[1] != "fs"} == {("ring", "endurl_safety", 0.05), ("ring", "endurl_safety_shielded", 0.05)}
+    assert ("bottleneck", "fs", 0.2) in cells  # the others keep the stage's penetrations and envs
+    # the shielded controller drives the safety policy the train stage makes
+    shielded = next(t for t in plan["evaluate"].trials if t.params["controller"] == "endurl_safety_shielded")
+    assert shielded.params["policy"] == "train:endurl_safety"
+    msg = error_of(with_("stages.evaluate.controller_penetrations", {"lacc": [0.05]}))
+    assert "stages.evaluate.controller_penetrations.lacc" in msg and "not one of this stage's controllers" in msg
+    assert "endurl_safety_shielded" in error_of(with_("stages.train", {"policies": ["endurl_safety_shielded"]}))

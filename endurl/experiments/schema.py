@@ -218,11 +218,23 @@ class EvaluateStage(Stage):
     envs: EnvGrid = EnvGrid(ring=RingLevels(), bottleneck=BottleneckLevels())
     controllers: Annotated[list[ControllerName], Field(min_length=1), AfterValidator(_unique)]
     penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] = [0.05, 0.2, 0.4, 0.6]
+    # a controller evaluated at other penetrations than ``penetrations`` (e.g. a learned leader
+    # trained for 5 % only, beside classic controllers at 5 and 20 %)
+    controller_penetrations: dict[ControllerName, Annotated[list[Penetration], Field(min_length=1),
+                                                           AfterValidator(_unique)]] = {}
     seeds: Seeds = [0, 1, 2, 3, 4]
     steps_scale: StepsScale = 1.0  # shrinks every step budget of the protocol (smoke runs, tests)
     horizon_s: Annotated[float, Field(gt=0)] = 1200.0  # ring: time the RVs get to stabilise before the window
     # explicit policies for learned controllers: an MLflow run id or a checkpoint directory
     policies: dict[LearnedControllerName, str] = {}
+
+    @model_validator(mode="after")
+    def _penetrations_of_known_controllers(self) -> EvaluateStage:
+        for name in self.controller_penetrations:
+            if name not in self.controllers:
+                raise _FieldError(("stages", "evaluate", "controller_penetrations", name),
+                                  f"{name} is not one of this stage's controllers")
+        return self
 
 
 class StabilityStage(Stage):

@@ -140,6 +140,13 @@ def _learned_params(sweep: Sweep, stage_cfg, controller: str, train_digests: dic
     return out
 
 
+def _trained_for(sweep: Sweep, stage_cfg, controller: str, env: str) -> bool:
+    """False when ``controller``'s policy comes from this sweep's train stage but that stage does
+    not train it for ``env``."""
+    policy = _policy_param(sweep, stage_cfg, controller)
+    return not (policy or "").startswith("train:") or env in sweep.stages.train.envs
+
+
 def plan_evaluate(sweep: Sweep) -> list[Phase]:
     cfg = sweep.stages.evaluate
     trials: list[Trial] = []
@@ -148,7 +155,9 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
         for controller in cfg.controllers:
             if env not in CONTROLLER_ENVS.get(controller, ENVS):
                 continue  # RL+L is a ring controller, RL+G a bottleneck one (SPEC §3)
-            for p in cfg.penetrations:
+            if not _trained_for(sweep, cfg, controller, env):
+                continue  # this sweep trains the controller's policy for other environments only
+            for p in cfg.controller_penetrations.get(controller, cfg.penetrations):
                 for seed in cfg.seeds:
                     params = {"env": env, level: value, "controller": controller, "penetration": p,
                               "seed": seed, "protocol": cfg.protocol, "horizon_s": cfg.horizon_s,
