@@ -1,12 +1,16 @@
-"""A sweep's report in ``results/<sweep>/`` (PLATFORM.md, Outputs; SPEC §6, §7).
+"""A sweep's report in ``results/<sweep>/`` (docs/sweeps.md; docs/method.md §6, §7).
 
 - ``table.md`` / ``table.csv``: the paper's main table. Rows are penetration × controller,
   columns per environment (and density/inflow) the six metrics TTC, DRAC, FE, throughput,
   CAV, WAR; each cell ``mean ± std (n)`` over the seeds (sample std, ddof = 1). RL+L (ring)
   and RL+G (bottleneck) share the ``RL`` row; the ``EnduRL`` row takes its safety and
   stability cells (TTC, DRAC, CAV, WAR) from the safety+stability RV and its efficiency cells
-  (FE, throughput) from the efficiency RV (SPEC §7). ``table_values.csv`` has the same numbers
+  (FE, throughput) from the efficiency RV (docs/method.md §7); the safety policy under the
+  safe-approach bound is its own row. Each environment has a ``Collisions`` column and every cell
+  from runs with collisions is marked. ``table_values.csv`` has the same numbers
   in long form.
+- ``table_companion.md`` / ``.csv``: every controller alone, the measures beside the paper's
+  cells (network-wide TTC/DRAC, platoon-internal TTC and gap, TET, fleet mpg, RV overrides).
 - ``stabilization.md`` / ``.csv``: paper Table I. For each controller and seed the minimum RV
   count that stabilised the ring (searched upwards), then the time to stabilise and the
   average speed once stable at that count; mean ± std over the seeds that stabilised.
@@ -348,7 +352,7 @@ def write_report(sweep_name: str, records: list[dict], results_dir: Path, trials
     sdf = frame(st, "stability")
     stab = stabilization_table(sdf)
     head = (f"# {sweep_name}: stabilisation (paper Table I)\n\nRing, RVs take over after the warm-up, "
-            f"stable = speed std across vehicles ≤ 0.2 m/s for 100 steps (SPEC §6). Time: mean ± std "
+            f"stable = speed std across vehicles ≤ 0.2 m/s for 100 steps (docs/method.md §6.3). Time: mean ± std "
             f"(seeds) at the minimum stabilising RV count.\n\n")
     atomic_write_text(results_dir / "stabilization.md", head + markdown(stab) + failures_md(st))
     atomic_write_text(results_dir / "stabilization.csv", stab.to_csv(index=False))
