@@ -63,7 +63,9 @@ def mlflow_runs(tmp_path: Path, experiment: str) -> list:
 
     client = MlflowClient(tracking_uri=f"sqlite:///{STORE / 'mlflow.db'}")
     exp = client.get_experiment_by_name(experiment)
-    return list(client.search_runs([exp.experiment_id], max_results=1000)), client
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    # the trials and the report (the sweep's and the stages' runs, their parents, have no trial key)
+    return [r for r in runs if "trial_key" in r.data.tags], client
 
 
 def check_complete(tmp_path: Path, name: str, n_trials: int) -> pd.DataFrame:

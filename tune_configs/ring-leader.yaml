@@ -18,7 +18,7 @@
 #   RV pays for SUMO's safe-speed braking and for commands it cannot follow;
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
 name: ring-leader
-description: ring safety+stability leader - 30-minute PPO training, evaluation against IDM at 5 %
+description: ring safety+stability leader - PPO training with checkpoint selection, the policy alone and with the safe-approach bound against IDM at 5 %
 tracking:
   store: mlruns
 results_dir: results

@@ -1,8 +1,10 @@
 """MLflow tracking of CSCs (SPEC §4, PLATFORM.md Outputs) and finding one by configuration.
 
 One MLflow run per CSC, tagged ``stage=csc``, ``env`` and ``config_key`` (:meth:`CSCConfig.key`);
-params = the configuration; metrics per epoch (train/val loss and accuracy) and the held-out
-``test_accuracy``, class counts and wall times; the network logged with ``mlflow.pytorch``
+params = the configuration; the collected samples as an MLflow dataset input (digest over
+every row, sample counts per target stage: :func:`samples_dataset`); metrics per epoch
+(train/val loss and accuracy) and the held-out ``test_accuracy``, class counts and wall times;
+the network logged with ``mlflow.pytorch``
 (pickle format, with an input example) carrying ``csc_state.pt`` (what
 :meth:`CongestionStageClassifier.load` reads); figures: the test confusion matrix and a
 k-means + t-SNE cluster plot of a subset of the test inputs (scikit-learn).
@@ -112,10 +114,31 @@ def cluster_figure(X: np.ndarray, y: np.ndarray, n_points: int = 1000, seed: int
 
 
 # -- logging ----------------------------------------------------------------------------------
+def samples_dataset(samples, env: str, config_key: str, source: str | None = None):
+    """The collected CSC samples as an MLflow dataset (digest: sha256 over every row; target
+    ``label_future``) and the tags of its input: the sample count per target stage (docs/csc.md)."""
+    import hashlib
+    import warnings
+
+    import mlflow.data
+    import pandas as pd
+
+    digest = hashlib.sha256(pd.util.hash_pandas_object(samples, index=False).to_numpy().tobytes()).hexdigest()[:16]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a local path reads as more than one kind of dataset source
+        dataset = mlflow.data.from_pandas(samples, source=source, name=f"csc-{env}-samples-{config_key[:8]}",
+                                          targets="label_future", digest=digest)
+    counts = samples["label_future"].value_counts()
+    tags = {f"count.{STAGE_NAMES[int(k)]}": str(int(n)) for k, n in sorted(counts.items())}
+    tags["samples"] = str(len(samples))
+    return dataset, tags
+
+
 def log_csc_run(result, config, tracking_uri: str, experiment: str, artifact_root: str | Path | None = None,
                 tags: dict | None = None, collection_wall_s: float | None = None,
-                cluster_points: int = 1000) -> str:
-    """Log a trained CSC (:class:`CSCTrainResult` of ``config``) as one MLflow run; its id."""
+                cluster_points: int = 1000, samples=None, samples_source: str | None = None) -> str:
+    """Log a trained CSC (:class:`CSCTrainResult` of ``config``) as one MLflow run; its id.
+    ``samples`` (the collected data it trained on) is logged as the run's training dataset."""
     import matplotlib.pyplot as plt
     import mlflow
     import mlflow.pytorch
@@ -129,6 +152,10 @@ def log_csc_run(result, config, tracking_uri: str, experiment: str, artifact_roo
     with mlflow.start_run(experiment_id=exp_id, run_name=f"csc-{result.env}-{key[:8]}", tags=run_tags) as run:
         run_id = run.info.run_id
         mlflow.log_params(config.params())
+        if samples is not None:
+            dataset, input_tags = samples_dataset(samples, result.env, key, samples_source)
+            mlflow.log_input(dataset, context="training", tags=input_tags)
+            mlflow.set_tag("csc.dataset_digest", dataset.digest)
         now = int(time.time() * 1000)
         metrics = [Metric(name, float(row[name]), now, int(row["epoch"]))
                    for row in result.history.to_dict("records")

@@ -98,8 +98,9 @@ for _name, _factory in (("idm", _idm), ("fs", _fs), ("piws", _piws), ("bcm", _bc
     register(_name, _factory)
 
 
-# Learned controllers: options policy (a policy dir, an MLflow run id, or "train:<name>" with
-# trials_dir), csc, tracking_uri; see endurl.rl.controller.
+# Learned controllers: options policy (a policy dir, an MLflow run id, a registered version
+# models:/NAME@ALIAS or models:/NAME/VERSION, or "train:<name>" with trials_dir), csc (also a
+# models:/ reference), tracking_uri; see endurl.rl.controller.
 def _learned(name: str) -> ControllerFactory:
     def factory(env_name: str, network: Network, **options):
         from endurl.rl.controller import make_learned_controller

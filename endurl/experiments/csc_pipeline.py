@@ -9,6 +9,7 @@ already in the tracking store.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -75,11 +76,13 @@ def train_and_log(config: CSCConfig, sample_paths, tracking_uri: str, experiment
     """Train ``config``'s CSC on the collected files and log it to MLflow."""
     from endurl.csc.tracking import log_csc_run, model_uri
 
+    sample_paths = [Path(p) for p in sample_paths]
     samples = read_samples(sample_paths)
     result = train_csc(samples, config.env, progress=progress, **config.train_kwargs())
-    del samples
+    source = str(Path(os.path.commonpath([p.resolve() for p in sample_paths]))) if sample_paths else None
     run_id = log_csc_run(result, config, tracking_uri, experiment, artifact_root=artifact_root, tags=tags,
-                         collection_wall_s=collection_wall_s)
+                         collection_wall_s=collection_wall_s, samples=samples, samples_source=source)
+    del samples
     return CSCOutcome(config.env, config.key(), run_id, model_uri(run_id), False, result.test_accuracy,
                       result.class_counts, result.wall_s, collection_wall_s)
 

@@ -225,7 +225,9 @@ class EvaluateStage(Stage):
     seeds: Seeds = [0, 1, 2, 3, 4]
     steps_scale: StepsScale = 1.0  # shrinks every step budget of the protocol (smoke runs, tests)
     horizon_s: Annotated[float, Field(gt=0)] = 1200.0  # ring: time the RVs get to stabilise before the window
-    # explicit policies for learned controllers: an MLflow run id or a checkpoint directory
+    # explicit policies for learned controllers: an MLflow run id, a checkpoint directory or a
+    # registered version models:/NAME@ALIAS | models:/NAME/VERSION (checked in the store before
+    # the sweep starts: endurl.experiments.tracking.resolve_references)
     policies: dict[LearnedControllerName, str] = {}
 
     @model_validator(mode="after")

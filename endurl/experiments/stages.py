@@ -19,6 +19,7 @@ changed budget or grid is a new trial, and an unchanged one is found again on re
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib
 import json
@@ -347,9 +348,44 @@ STAGES: dict[str, StageSpec] = {
 assert tuple(STAGES) == STAGE_ORDER
 
 
-def build_plan(sweep: Sweep, check_available: bool = True) -> list[StagePlan]:
-    """Every stage of ``sweep`` in order, with its trials (pure; imports stage code only to
-    check it). Raises :class:`SweepError` when a stage's own configuration check refuses it."""
+def pin_models(phases: list[Phase], models: dict[str, str]) -> list[Phase]:
+    """Trials that drive a ``models:/`` policy carry the version it resolved to (param
+    ``policy_version``): their key changes when the alias moves, so a new version is evaluated
+    anew instead of being taken for the old one's results (docs/sweeps.md, "Model registry")."""
+    for ph in phases:
+        pinned = []
+        for t in ph.trials:
+            version = models.get(str(t.params.get("policy")))
+            if version is not None:
+                params = {**t.params, "policy_version": version}
+                t = dataclasses.replace(t, params=params, key=trial_key(t.key.rsplit("-", 1)[0], params))
+            pinned.append(t)
+        ph.trials = pinned
+    return phases
+
+
+def _current_pins(sweep: Sweep) -> dict[str, str]:
+    """The versions the sweep's ``models:/`` policies name in its store now, or none when they do
+    not resolve (the launcher then refuses the sweep, naming the reference)."""
+    from endurl.experiments.tracking import model_references, resolve_references
+
+    if not model_references(sweep):
+        return {}
+    from endurl.experiments.sweep import store_dir
+
+    try:
+        return resolve_references(sweep, store_dir(sweep))
+    except ValueError:
+        return {}
+
+
+def build_plan(sweep: Sweep, check_available: bool = True, models: dict[str, str] | None = None) -> list[StagePlan]:
+    """Every stage of ``sweep`` in order, with its trials (pure but for reading the store when
+    the sweep names ``models:/`` policies; imports stage code only to check it). ``models``: the
+    ``NAME/VERSION`` each such reference resolved to (:func:`pin_models`; default: looked up when
+    ``check_available``). Raises :class:`SweepError` when a stage's own configuration check refuses it."""
+    if models is None and check_available:
+        models = _current_pins(sweep)
     out: list[StagePlan] = []
     for name in STAGE_ORDER:
         cfg = getattr(sweep.stages, name)
@@ -368,6 +404,8 @@ def build_plan(sweep: Sweep, check_available: bool = True) -> list[StagePlan]:
                 phases = spec.plan(sweep)
             except ImportError as e:
                 reason = reason or f"not implemented yet ({e})"
+        if models:
+            phases = pin_models(phases, models)
         out.append(StagePlan(name, "unavailable" if reason else "run", reason or "", phases))
     return out
 
@@ -415,13 +453,36 @@ def budget_options(env: str, steps_scale: float, horizon_s: float) -> dict:
 
 
 def _policy_options(params: dict, context: dict | None = None) -> dict:
-    """The learned controllers' options: the policy, and where ``train:<name>`` is looked up."""
+    """The learned controllers' options: the policy (a ``models:/`` one as the version the sweep
+    pinned), where ``train:<name>`` is looked up, and the sweep's MLflow store."""
     if not params.get("policy"):
         return {}
-    out = {"policy": params["policy"]}
+    out = {"policy": f"models:/{params['policy_version']}" if params.get("policy_version") else params["policy"]}
     if str(params["policy"]).startswith("train:") and context and context.get("trials_dir"):
         out["trials_dir"] = context["trials_dir"]
+    if context and context.get("tracking_uri"):
+        out["tracking_uri"] = context["tracking_uri"]
     return out
+
+
+def models_used(params: dict, context: dict | None = None) -> dict:
+    """What a learned controller's trial loads, for the driver to name the registered versions
+    on its run (docs/sweeps.md, "Model registry"): per role the policy's configuration key and the
+    CSC it was trained with, and the ``NAME/VERSION`` the sweep pinned. Empty for classic ones."""
+    options = _policy_options(params, context)
+    if not options:
+        return {}
+    from endurl.rl.controller import resolve_policies
+    from endurl.rl.policy import read_policy_info
+
+    controller = params["controller"]
+    dirs = resolve_policies(POLICY_OF.get(controller, controller), params["env"], options["policy"],
+                            options.get("trials_dir"), options.get("tracking_uri"), params.get("penetration"))
+    policies = {}
+    for role, path in dirs.items():
+        meta = read_policy_info(path).meta
+        policies[role] = {"key": meta.get("key"), "csc": meta.get("csc")}
+    return {"policies": policies, "pinned": params.get("policy_version")}
 
 
 def evaluate_trial(params: dict, out_dir: Path, context: dict) -> dict:
@@ -436,7 +497,8 @@ def evaluate_trial(params: dict, out_dir: Path, context: dict) -> dict:
     metrics = {k: _plain(v) for k, v in result.metrics.items()}
     check_metrics(metrics)
     (out_dir / "summary.json").write_text(json.dumps(result.summary(), indent=1, default=str))
-    return {"metrics": metrics, "figures": {k: str(v) for k, v in (result.figures or {}).items()}}
+    return {"metrics": metrics, "figures": {k: str(v) for k, v in (result.figures or {}).items()},
+            "models": models_used(params, context)}
 
 
 def stability_trial(params: dict, out_dir: Path, context: dict) -> dict:
@@ -466,7 +528,8 @@ def stability_trial(params: dict, out_dir: Path, context: dict) -> dict:
                "war": study.war, "rvs_tried": len(study.tried),
                "collisions": sum(int(t.get("collisions") or 0) for t in study.tried)}
     figures = {p.stem: str(p) for p in sorted(out_dir.glob("*.png"))}
-    return {"metrics": {k: _plain(v) for k, v in metrics.items()}, "figures": figures}
+    return {"metrics": {k: _plain(v) for k, v in metrics.items()}, "figures": figures,
+            "models": models_used(params, context)}
 
 
 def csc_collect_trial(params: dict, out_dir: Path, context: dict) -> dict:
@@ -490,7 +553,8 @@ def csc_train_trial(params: dict, out_dir: Path, context: dict) -> dict:
     from endurl.experiments.csc_pipeline import train_and_log
 
     config = CSCConfig(**params["config"])
-    tags = {"trial_key": context["key"], "sweep": context["sweep"], "stage": "csc", "phase": "train"}
+    tags = {**context.get("run_tags", {}), "trial_key": context["key"], "sweep": context["sweep"], "stage": "csc",
+            "phase": "train"}
     if params.get("reuse", True):
         uri = find_existing_csc(context["tracking_uri"], config.env, config.key())
         if uri is not None:
@@ -516,7 +580,8 @@ def train_policy_trial(params: dict, out_dir: Path, context: dict) -> dict:
     stage=train, env, policy)."""
     from endurl.rl.train import train_policy
 
-    tags = {"trial_key": context["key"], "sweep": context["sweep"]} if "key" in context else {}
+    # lineage and the parent (stage) run come from the driver (docs/sweeps.md, "Finding things in MLflow")
+    tags = {**context.get("run_tags", {}), "trial_key": context["key"], "sweep": context["sweep"]} if "key" in context else {}
     params = {k: v for k, v in params.items() if k != "selection_format"}  # in the trial key only
     validator = None
     if params.get("select_seeds"):

@@ -7,7 +7,12 @@ The driver (this module, in the launcher's process) is the only writer of the re
 2. the rest run as one Ray Tune grid, one trial per grid point, ``cpus_per_trial`` each and as
    many at a time as the cluster's CPUs allow;
 3. a Tune callback records every trial as it ends (record.json, MLflow run, runs.csv), so a
-   kill at any moment loses at most the trials that were running.
+   kill at any moment loses at most the trials that were running;
+4. the models of a phase's finished trials (CSCs, policies) are registered in the MLflow model
+   registry, idempotently (a rerun registers what a kill left out, never a version twice).
+
+In MLflow the sweep is one run, each stage a run under it and each trial a run under its stage
+(docs/sweeps.md, "Finding things in MLflow"); every run carries :func:`lineage_tags`.
 
 **One process per trial.** libsumo holds one simulation per process (PITFALLS), so every
 trial runs in a fresh Ray actor: Tune's ``reuse_actors=False`` starts a new worker process
@@ -24,6 +29,7 @@ from __future__ import annotations
 
 import fcntl
 import fnmatch
+import hashlib
 import json
 import os
 import shutil
@@ -37,7 +43,14 @@ from pathlib import Path
 from endurl.experiments.progress import Progress, format_duration
 from endurl.experiments.schema import Sweep, SweepError
 from endurl.experiments.stages import STAGES, StagePlan, Trial, build_plan
-from endurl.experiments.tracking import ResultStore, Tracker, record_files, remove_results
+from endurl.experiments.tracking import (
+    ResultStore,
+    Tracker,
+    policy_model_name,
+    record_files,
+    remove_results,
+    resolve_references,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 HEARTBEAT_S = 20.0
@@ -52,6 +65,12 @@ def results_dir(sweep: Sweep, root: Path = REPO_ROOT) -> Path:
 def store_dir(sweep: Sweep, root: Path = REPO_ROOT) -> Path:
     base = Path(sweep.tracking.store)
     return (base if base.is_absolute() else root / base).resolve()
+
+
+def sweep_digest(sweep: Sweep) -> str:
+    """A digest of the validated sweep (its content: comments and key order do not count); the
+    sweep's MLflow run is found again by it."""
+    return hashlib.sha1(json.dumps(sweep.model_dump(), sort_keys=True).encode()).hexdigest()[:12]
 
 
 def failing_patterns() -> list[str]:
@@ -279,8 +298,14 @@ class Driver:
                 self.echo(f"  notice: figure {name} of {t.key} is not in its trial directory ({path}); not logged")
         own_run = result.get("run_id") if self_tracked else None
         if self_tracked and own_run is None:  # e.g. a reused model: the driver records the trial itself
-            run_id = self.tracker.start(t.key, t.tags, t.key, self.tracker.runs().get(t.key))
+            run_id = self.tracker.start(t.key, t.tags, t.key, self.tracker.runs().get(t.key),
+                                        parent=self.tracker.stage_run(t.stage))
         extra = {"model_uri": result["model_uri"]} if result.get("model_uri") else {}
+        if result.get("models"):  # the registered versions a learned controller loaded
+            try:
+                extra["models"] = self.tracker.registry.describe_used(result["models"])
+            except Exception as e:
+                self.echo(f"  warning: could not name the registered models {t.key} used: {e}")
         rec = self.make_record(t, "finished", metrics=result.get("metrics") or {}, figures=figures,
                                wall_s=result.get("wall_s"), run_id=own_run or run_id, **extra)
         self.store.write(rec)
@@ -291,7 +316,8 @@ class Driver:
 
     def on_failed(self, t: Trial, run_id: str | None, error_text: str) -> None:
         if run_id is None:  # a self-tracked trial: the driver records its failure
-            run_id = self.tracker.start(t.key, t.tags, t.key, self.tracker.runs().get(t.key))
+            run_id = self.tracker.start(t.key, t.tags, t.key, self.tracker.runs().get(t.key),
+                                        parent=self.tracker.stage_run(t.stage))
         rec = self.make_record(t, "failed", metrics={}, figures={}, error=short_error(error_text),
                                traceback=error_text[-20000:], run_id=run_id)
         out_dir = self.store.out_dir(t.key)
@@ -352,8 +378,10 @@ class Driver:
         self.ensure_ray()
         by_key = {t.key: t for t in trials}
         patterns = failing_patterns()
+        parent = self.tracker.stage_run(stage)
         context = {"sweep": self.sweep.name, "tracking_uri": self.tracker.uri, "experiment": self.sweep.experiment,
-                   "artifact_root": self.tracker.artifact_root, "trials_dir": str(self.store.trials_dir)}
+                   "artifact_root": self.tracker.artifact_root, "trials_dir": str(self.store.trials_dir),
+                   "run_tags": self.tracker.run_tags(parent)}
         payload = [{"key": t.key, "function": t.function, "params": t.params, "context": context,
                     "out_dir": str(self.store.out_dir(t.key)),
                     "inject_failure": any(fnmatch.fnmatchcase(t.key, p) for p in patterns)} for t in trials]
@@ -383,7 +411,7 @@ class Driver:
                 if self_tracked:
                     return
                 try:
-                    self.run_ids[key] = driver.tracker.start(key, by_key[key].tags, key, runs.get(key))
+                    self.run_ids[key] = driver.tracker.start(key, by_key[key].tags, key, runs.get(key), parent=parent)
                 except Exception as e:  # tracking trouble must not stop the sweep; reconciled next run
                     driver.echo(f"  warning: MLflow could not open the run of {key}: {e}")
 
@@ -457,15 +485,53 @@ class Driver:
             self.echo(f"resume: logged {fixed} recorded trial(s) that MLflow was missing")
         self.records = self.store.load_all(keys)
         self.write_runs_csv()
+        runs = self.tracker.runs()
         for sp in self.plan:
             if sp.status in ("absent", "disabled"):
                 self.echo(f"[{sp.name}] skipped ({sp.note})")
                 continue
             t_stage = time.monotonic()
+            self.tracker.adopt(sp.name, [t.key for t in sp.trials], runs)  # opens the stage's run
             self._run_stage(sp)
-            self._stage_done(sp.name, time.monotonic() - t_stage)
+            wall = time.monotonic() - t_stage
+            self._stage_done(sp.name, wall)
+            status = [self.records.get(t.key, {}).get("status") for t in sp.trials]
+            self.tracker.close_stage(sp.name, {"trials": len(status), "finished": status.count("finished"),
+                                               "failed": status.count("failed"), "wall_s": wall})
         failed = [k for k in keys if self.records.get(k, {}).get("status") == "failed"]
         return len(failed)
+
+    def register(self, label: str, phase) -> None:
+        """Register the models of the phase's finished trials (docs/sweeps.md, "Model registry"):
+        a CSC per ``csc`` train trial, a policy per ``train`` trial; ``champion`` and the sweep's
+        alias go to each model's version of the lowest trained penetration of this sweep."""
+        kind = {"csc_train": "csc", "train_policy": "policy"}.get(phase.trials[0].function if phase.trials else "")
+        if kind is None:
+            return
+        recs = [self.records[t.key] for t in phase.trials if self.records.get(t.key, {}).get("status") == "finished"]
+        if kind == "policy":
+            recs = [r for r in recs if r.get("run_id") and "policy_key" in (r.get("metrics") or {})]
+            name_of = {r["key"]: policy_model_name(r["params"]["env"], r["params"]["policy"], r["metrics"]["role"])
+                       for r in recs}
+            lowest: dict[str, dict] = {}
+            for r in sorted(recs, key=lambda r: float(r["metrics"]["trained_penetration"])):
+                lowest.setdefault(name_of[r["key"]], r)
+            champions = {r["key"] for r in lowest.values()}
+        else:
+            recs = [r for r in recs if r.get("model_uri")]
+            champions = {r["key"] for r in recs}
+        registry = self.tracker.registry
+        for rec in recs:
+            champion = rec["key"] in champions
+            try:
+                mv, new = (registry.register_csc if kind == "csc" else registry.register_policy)(rec, champion=champion)
+                if champion:
+                    self.tracker.client.set_tag(self.tracker.sweep_run_id, f"registered.{mv.name}", str(mv.version))
+            except Exception as e:  # tracking trouble must not stop the sweep; the next run retries
+                self.echo(f"  warning: registering the model of {rec['key']} failed: {e}")
+                continue
+            aliases = f" (aliases champion, {registry.alias})" if champion else ""
+            self.echo(f"[{label}] {'registered' if new else 'registered before:'} {mv.name} version {mv.version}{aliases}")
 
     def _stage_done(self, name: str, wall_s: float) -> None:
         """Print the stage's wall time and keep it in ``<results>/stage_times.json`` (this run's)."""
@@ -498,11 +564,12 @@ class Driver:
             if not todo:
                 if len(skip) < len(ph.trials):
                     self.echo(f"[{label}] all {len(ph.trials)} trials finished earlier")
-                continue
-            retry = sum(self.records.get(t.key, {}).get("status") == "failed" for t in todo)
-            self.echo(f"[{label}] {len(todo)} of {len(ph.trials)} trials to run"
-                      + (f" ({retry} failed before, retried)" if retry else ""))
-            self.run_phase(sp.name, ph.name, todo, len(done), len(ph.trials), ph.self_tracked)
+            else:
+                retry = sum(self.records.get(t.key, {}).get("status") == "failed" for t in todo)
+                self.echo(f"[{label}] {len(todo)} of {len(ph.trials)} trials to run"
+                          + (f" ({retry} failed before, retried)" if retry else ""))
+                self.run_phase(sp.name, ph.name, todo, len(done), len(ph.trials), ph.self_tracked)
+            self.register(label, ph)
 
     def report(self) -> None:
         from endurl.experiments.reports import write_report
@@ -515,7 +582,9 @@ class Driver:
         files.append(self.store.dir / "sweep.json")
         copies = self.store.dir / "figures" / "runs"  # per-run figures: already in their own runs
         logged = [f for f in files if Path(f).parent != copies]
-        self.tracker.log_report(logged, {k: float(v) for k, v in out["summary"].items()})
+        tables = [self.store.dir / n for n in ("table.md", "stabilization.md") if (self.store.dir / n).is_file()]
+        note = "\n\n".join(p.read_text() for p in tables)
+        self.tracker.log_report(logged, {k: float(v) for k, v in out["summary"].items()}, note=note)
         self.echo(f"[report] {self.store.dir}: runs.csv, table.md, stabilization.md, "
                   f"{sum(Path(f).suffix == '.png' for f in out['files'])} figures; logged as the 'report' run")
 
@@ -524,23 +593,40 @@ def run_sweep(sweep: Sweep, source: str, root: Path = REPO_ROOT, address: str | 
               verbose: bool = False, echo: Callable[[str], None] = print) -> int:
     """Validate availability, then run ``sweep``; returns the number of failed trials."""
     t0 = time.perf_counter()
-    plan = build_plan(sweep)
+    try:  # models:/ policies must name registered versions before anything starts
+        models = resolve_references(sweep, store_dir(sweep, root))
+    except ValueError as e:
+        raise SweepError(f"{source}: {e}") from None
+    plan = build_plan(sweep, models=models)
     err = unavailable_error(plan, source)
     if err is not None:
         raise err
     results = results_dir(sweep, root)
     with sweep_lock(results):
-        tracker = Tracker(store_dir(sweep, root), sweep.experiment, sweep.name)
+        tracker = Tracker(store_dir(sweep, root), sweep.experiment, sweep.name, description=sweep.description,
+                          source=source)
         if fresh:
             n = tracker.delete_runs()
             remove_results(results)
             echo(f"--fresh: removed {results} and deleted {n} MLflow run(s) of experiment {sweep.experiment!r}")
         results.mkdir(parents=True, exist_ok=True)
+        note = "\n\n".join(x for x in (sweep.description, f"Sweep file `{source}`; results in `{results}`.") if x)
+        tracker.open_sweep(sweep_digest(sweep), note=note, files=[Path(source)])
         driver = Driver(sweep, source, ResultStore(results), tracker, echo, address, verbose, plan=plan)
         echo(f"sweep {sweep.name}: results in {results}, MLflow experiment {sweep.experiment!r} at {tracker.uri}")
+        status = "KILLED"
         try:
             failed = driver.run()
+            status = "FINISHED"
+        except Exception:
+            status = "FAILED"
+            raise
         finally:
+            try:
+                tracker.close_sweep(status, {"trials": len(driver.all_trials()), "failed": failed}
+                                    if status == "FINISHED" else None)
+            except Exception as e:  # never hides the sweep's own outcome
+                echo(f"  warning: could not close the sweep's MLflow run: {e}")
             driver.shutdown()
     wall = time.perf_counter() - t0
     status = f"{failed} trial(s) FAILED (see table.md; rerun to retry them)" if failed else "all trials finished"
