@@ -24,11 +24,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import pandas as pd  # noqa: E402
-from pydantic import ValidationError  # noqa: E402
+import pandas as pd
+from pydantic import ValidationError
 
-from endurl.drivers.perturbation import PerturbationProfile  # noqa: E402
-from endurl.realworld import (  # noqa: E402
+from endurl.drivers.perturbation import PerturbationProfile
+from endurl.realworld import (
     AccelHistogram,
     CarFollowingData,
     FilterConfig,
@@ -36,7 +36,7 @@ from endurl.realworld import (  # noqa: E402
     car_following_data,
     fit_profile,
 )
-from endurl.realworld.i24 import FEET_M  # noqa: E402
+from endurl.realworld.i24 import FEET_M
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:

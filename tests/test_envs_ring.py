@@ -2,7 +2,6 @@
 (short warm-up and horizon; one process for all SUMO work, libsumo allows one simulation per
 process and the envs run one after the other)."""
 
-import numpy as np
 import pytest
 from conftest import run_result_script
 

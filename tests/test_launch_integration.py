@@ -54,7 +54,7 @@ def write_sweep(tmp_path: Path, name: str, controllers=("idm", "fs"), penetratio
 def launch(*args: str, env_extra: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "ENDURL_FAIL_TRIALS")}
     env.update(env_extra or {})
-    return subprocess.run([PYTHON, "jobs/launch.py", *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([PYTHON, "jobs/launch.py", *args], check=False, cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout, env=env)
 
 

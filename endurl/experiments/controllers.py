@@ -10,7 +10,7 @@ does not know with a ``ValueError`` naming the option, before any simulation sta
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from endurl.drivers.base import RVController
 from endurl.drivers.controllers import (
@@ -71,7 +71,6 @@ def desired_speed(env_name: str, network: Network) -> float:
 
 def _idm(env_name: str, network: Network, **options) -> None:
     _no_options("idm", options)
-    return None
 
 
 def _fs(env_name: str, network: Network, **options) -> FollowerStopper:

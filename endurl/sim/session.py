@@ -21,7 +21,7 @@ OVERRIDE_TOLERANCE_MPS = 1e-3
 # FLOW's speed mode 25: SUMO's safe-speed check on, its acceleration limits off.
 SPEED_MODE_SAFE = 25
 
-_open_session: "SumoSession | None" = None
+_open_session: SumoSession | None = None
 
 
 def _backend(name: str):
@@ -196,7 +196,7 @@ class SumoSession:
             "--device.emissions.probability", "0", *self.sumo_args,
         ]
 
-    def start(self) -> "SumoSession":
+    def start(self) -> SumoSession:
         global _open_session
         if _open_session is not None and _open_session is not self:
             raise RuntimeError(
@@ -238,7 +238,7 @@ class SumoSession:
         return {name: {"min_gap_m": float(self.sumo.vehicletype.getMinGap(name)), "car_follow_model": models[name]}
                 for name in KIND_NAMES}
 
-    def __enter__(self) -> "SumoSession":
+    def __enter__(self) -> SumoSession:
         return self.start()
 
     def __exit__(self, *exc) -> None:
