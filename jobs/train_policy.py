@@ -51,6 +51,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--select-seeds", type=int, nargs="+", default=None, metavar="SEED",
                    help="ring leader: keep the checkpoint that scores best under the perturbed protocol on these "
                         "validation seeds (endurl/experiments/selection.py)")
+    p.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
+                   help="iterations between checkpoints (default 10); with --select-seeds each one is validated")
     p.add_argument("--csc", default=None, help="trained CSC (path or MLflow URI); default: ground-truth labels")
     p.add_argument("--warmup-steps", type=int, default=2500)
     p.add_argument("--horizon-steps", type=int, default=4500)
@@ -68,7 +70,7 @@ def parse(argv=None) -> argparse.Namespace:
 OPTIONAL = {"lr": "lr", "entropy_coeff": "entropy_coeff", "initial_action_std": "initial_action_std",
             "perturb": "perturb", "reward_accel": "reward_accel", "forming_penalty": "forming_penalty",
             "ttc_penalty": "ttc_penalty", "ttc_penalty_below": "ttc_penalty_below_s",
-            "select_seeds": "select_seeds"}
+            "select_seeds": "select_seeds", "checkpoint_every": "checkpoint_every"}
 
 
 def main(argv=None) -> int:

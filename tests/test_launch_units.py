@@ -152,6 +152,22 @@ def test_stabilization_table_minimum_rvs():
     assert t.loc["LACC", "Min. RVs"] == "not stable with ≤ 5"
 
 
+def test_stabilization_table_has_endurl_platoon_rows():
+    df = pd.DataFrame([
+        {"controller": "endurl_safety", "seed": 0, "min_rvs": 1, "time_to_stabilize_s": 130.0,
+         "stable_mean_speed": 5.28, "rvs_from": 1, "rvs_to": 1},
+        {"controller": "endurl_safety", "seed": 0, "min_rvs": 9, "time_to_stabilize_s": 185.0,
+         "stable_mean_speed": 5.53, "rvs_from": 9, "rvs_to": 9, "platoon": 0.4},
+        {"controller": "endurl_safety", "seed": 0, "min_rvs": 4, "time_to_stabilize_s": 59.0,
+         "stable_mean_speed": 4.86, "rvs_from": 4, "rvs_to": 4, "platoon": 0.2},
+    ])
+    t = stabilization_table(df)
+    assert list(t["Controller"]) == ["EnduRL safety+stability", "EnduRL safety+stability, 20 % platoon",
+                                     "EnduRL safety+stability, 40 % platoon"]
+    assert list(t["Min. RVs"]) == ["1", "4", "9"]
+    assert t.iloc[2]["Time to stabilise (s)"].startswith("185.0")
+
+
 def test_write_report_lists_failures(tmp_path):
     ok = _record("ring-a", fuel_mpg=10.0, ttc_worst_s=5.0, drac_worst=0.1, throughput_veh_per_h=1.0, cav=0.1,
                  war=0.2, stable=True)

@@ -85,6 +85,26 @@ def test_platoon_neighbours_in_a_ring():
     assert [s.ids[i] for i in w["behind"]] == ["hv_05", "hv_04", "hv_03"]
 
 
+def test_spread_rvs_measure_war_around_one_rv():
+    # RL+L's RVs spread round the ring: WAR is measured on the first RV and the HVs around it
+    s = ring_state([RV, HV, HV, RV, HV, HV])
+    w = protocol.ring_wave_vehicles(s)
+    assert [s.ids[i] for i in w["rvs"]] == ["rv_00"]
+    assert (s.ids[w["lead"]], s.ids[w["follow"]]) == ("hv_01", "hv_05")
+    assert [s.ids[i] for i in w["behind"]] == ["hv_05", "hv_04", "rv_03"]
+
+
+def test_ring_rv_slots_platoon_and_spread():
+    from endurl.envs.scenario import ring_rv_slots
+
+    assert ring_rv_slots(4) == [0, 1, 2, 3]
+    assert ring_rv_slots(4, layout="spread") == [0, 5, 11, 16]
+    assert ring_rv_slots(9, layout="spread") == [0, 2, 4, 7, 9, 12, 14, 17, 19]
+    assert ring_rv_slots(1, layout="spread") == [0]
+    with pytest.raises(ValueError, match="rv_layout"):
+        ring_rv_slots(2, layout="random")
+
+
 def test_platoon_without_a_follower_has_no_follow_hv():
     s = ring_state([HV, RV, HV])
     s.follower[1] = -1  # e.g. the last vehicle of a bottleneck lane: nobody behind the RV

@@ -116,3 +116,20 @@ def test_ttc_penalty_charges_each_second_below_the_critical_four():
     assert np.allclose(out, [-1.0, -0.5, 0.0])
     with pytest.raises(ValueError, match="ttc_penalty_below_s"):
         R.check_ttc_penalty_below(0)
+
+
+def test_headway_follower_reward_peaks_at_the_target_gap():
+    # at 5 m/s the target gap is 2 + 1.2·5 = 8 m; 3 m off it costs 2·3 = 6
+    assert R.follower_target_gap(5.0) == pytest.approx(8.0)
+    assert R.headway_follower_reward(8.0, 5.0, 0.0, 0.0) == pytest.approx(10.0)
+    assert R.headway_follower_reward(5.0, 5.0, 0.0, 0.0) == pytest.approx(4.0)
+    assert R.headway_follower_reward(11.0, 5.0, 0.5, -0.25) == pytest.approx(10 - 6 - 2 - 1)
+    # the paper's form prefers the bumper; the headway form does not
+    assert R.platoon_follower_reward(0.5, 0.0, 0.0) > R.platoon_follower_reward(8.0, 0.0, 0.0)
+    assert R.headway_follower_reward(0.5, 5.0, 0.0, 0.0) < R.headway_follower_reward(8.0, 5.0, 0.0, 0.0)
+
+
+def test_follower_reward_form_is_checked():
+    assert R.check_follower_reward("headway") == "headway"
+    with pytest.raises(ValueError, match="follower_reward"):
+        R.check_follower_reward("bumper")

@@ -62,3 +62,32 @@ def test_no_runs_or_a_missing_baseline_is_an_error():
         selection_score([], [])
     with pytest.raises(ValueError, match="idm_runs"):
         selection_score([run(), run()], [IDM])
+
+
+def clean(extra=None, **kw):
+    return {**run(**kw), "collisions": 0, "override_share_rv": 0.002, "min_gap_rv_behind_rv_m": 3.0,
+            **(extra or {})}
+
+
+def test_a_platoon_checkpoint_must_be_clean_and_keep_its_gaps():
+    from endurl.experiments.selection import platoon_selection_score
+
+    ok = platoon_selection_score([clean(war=0.85), clean(war=0.95)], [IDM, IDM])
+    assert ok["score"] == pytest.approx(1.9) and ok["min_gap_rv_behind_rv_m"] == 3.0
+    for extra, words in (({"collisions": 2}, "2 collisions"), ({"override_share_rv": 0.05}, "5.0%"),
+                         ({"min_gap_rv_behind_rv_m": 0.4}, "0.40 m behind")):
+        out = platoon_selection_score([clean(), clean(extra)], [IDM, IDM])
+        assert out["score"] is None and words in out["note"]
+    unstable = platoon_selection_score([clean(stable=False), clean({"collisions": 1})], [IDM, IDM])
+    assert "not stable" in unstable["note"] and "1 collisions" in unstable["note"]
+
+
+def test_an_efficiency_checkpoint_scores_its_throughput_over_idms():
+    from endurl.experiments.selection import efficiency_selection_score
+
+    idm = {"throughput_veh_per_h": 1000.0}
+    fast = [clean({"throughput_veh_per_h": 1300.0}), clean({"throughput_veh_per_h": 1100.0})]
+    out = efficiency_selection_score(fast, [idm, idm])
+    assert out["score"] == pytest.approx(1.2) and out["note"] == "eligible"
+    crash = efficiency_selection_score([clean({"throughput_veh_per_h": 2000.0, "collisions": 1})], [idm])
+    assert crash["score"] is None and crash["throughput_ratio"] == pytest.approx(2.0)

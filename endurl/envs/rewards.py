@@ -39,6 +39,15 @@ LAMBDA_9 = 10.0  # follower: constant offset
 RL_LOCAL_SPEED_WEIGHT = 0.2
 RL_LOCAL_ACCEL_WEIGHT = 4.0
 
+# Platoon followers, "headway" form (docs/method.md §5, §8): the gap term charges the distance to a
+# target gap s0 + T·v instead of the gap itself. SUMO's safe-speed check (RV tau 1 s, decel
+# 7.5 m/s²) lets a car follow at equal speed only with gap ≥ tau·v, so the paper's −2·gap drives
+# followers to the gap floor where SUMO brakes them on most steps; T = 1.2 s keeps the platoon
+# tight but above that floor.
+FOLLOWER_STANDSTILL_GAP_M = 2.0
+FOLLOWER_TIME_HEADWAY_S = 1.2
+FOLLOWER_REWARDS = ("paper", "headway")
+
 REWARD_KINDS = ("safety", "efficiency")
 REWARD_ACCELS = ("commanded", "realised", "larger")
 # ring safety+stability: when the Forming penalty applies (SPEC §5: always; the reference code:
@@ -144,6 +153,26 @@ def bottleneck_rv_reward(kind: str, speed, accel, stage):
     if check_reward_kind(kind) == "safety":
         return safety_stability_bottleneck_reward(speed, speed, accel, stage)
     return efficiency_reward(speed, accel, stage)
+
+
+def check_follower_reward(which: str) -> str:
+    if which not in FOLLOWER_REWARDS:
+        raise ValueError(f"follower_reward: must be one of {', '.join(FOLLOWER_REWARDS)}, got {which!r}")
+    return which
+
+
+def follower_target_gap(speed_mps):
+    """``s0 + T·v``: the gap a "headway" follower is rewarded for holding (FOLLOWER_* above)."""
+    return FOLLOWER_STANDSTILL_GAP_M + FOLLOWER_TIME_HEADWAY_S * np.asarray(speed_mps, dtype=float)
+
+
+def headway_follower_reward(gap_m, speed_mps, speed_mismatch_mps, accel):
+    """``λ6·|gap − (s0 + T·v)| + λ7·r_v + λ8·|a| + λ9``: the follower reward with the gap term
+    measured from the target gap (docs/method.md §8). ``accel`` should be the larger in magnitude
+    of the commanded and the realised acceleration, so SUMO's braking for the follower is charged."""
+    r_p = np.abs(np.asarray(gap_m, dtype=float) - follower_target_gap(speed_mps))
+    r_v = -np.abs(np.asarray(speed_mismatch_mps, dtype=float))
+    return LAMBDA_6 * r_p + LAMBDA_7 * r_v + LAMBDA_8 * np.abs(np.asarray(accel, dtype=float)) + LAMBDA_9
 
 
 def platoon_follower_reward(gap_m, speed_mismatch_mps, accel):

@@ -9,7 +9,9 @@ accelerations, e.g. :func:`endurl.rl.policy.load_policy`), frozen; each follower
 policy. Follower observations have the same size at every p
 (:func:`endurl.envs.observations.follower_observations`), so a follower policy trained at 20 %
 runs at 40 % and 60 %. Reward of follower j (SPEC §5):
-``−2·gap_j − 4·|v_{j−1} − v_j| − 4·|a_j| + 10`` (:func:`endurl.envs.rewards.platoon_follower_reward`).
+``−2·gap_j − 4·|v_{j−1} − v_j| − 4·|a_j| + 10`` (:func:`endurl.envs.rewards.platoon_follower_reward`);
+``follower_reward="headway"`` charges ``|gap_j − (2 m + 1.2 s·v_j)|`` instead of ``gap_j`` and the
+larger of the commanded and realised ``|a_j|`` (:func:`endurl.envs.rewards.headway_follower_reward`).
 
 The episode is that of :mod:`endurl.envs.ring` (warm-up 2500 steps all IDM, horizon 4500).
 """
@@ -28,7 +30,12 @@ from endurl.envs.observations import (
     make_stage_source,
     platoon_order,
 )
-from endurl.envs.rewards import platoon_follower_reward
+from endurl.envs.rewards import (
+    charged_accel,
+    check_follower_reward,
+    headway_follower_reward,
+    platoon_follower_reward,
+)
 from endurl.envs.ring import (
     RING_HORIZON_STEPS,
     RING_LENGTH_M,
@@ -51,8 +58,10 @@ class RingPlatoonEnv(MultiAgentEnv):
 
     def __init__(self, leader_policy: LeaderPolicy | None = None, penetration: float = 0.2, csc=None,
                  ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
-                 horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False) -> None:
+                 horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
+                 follower_reward: str = "paper") -> None:
         super().__init__()
+        self.follower_reward = check_follower_reward(follower_reward)
         if leader_policy is None or not callable(leader_policy):
             raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
                              "(a callable from (n, 9) observations to (n,) accelerations, e.g. "
@@ -112,7 +121,12 @@ class RingPlatoonEnv(MultiAgentEnv):
         rv_accel[self._slot] = a
         state = self.run.step(rv_accel)
         m = self.members
-        rewards = platoon_follower_reward(state.gap_m[m[1:]], state.speed_mps[m[:-1]] - state.speed_mps[m[1:]], a[1:])
+        mismatch = state.speed_mps[m[:-1]] - state.speed_mps[m[1:]]
+        if self.follower_reward == "paper":
+            rewards = platoon_follower_reward(state.gap_m[m[1:]], mismatch, a[1:])
+        else:  # SUMO's braking for a follower is charged too
+            charged = charged_accel("larger", a[1:], state.accel_mps2[m[1:]])
+            rewards = headway_follower_reward(state.gap_m[m[1:]], state.speed_mps[m[1:]], mismatch, charged)
         done = self.run.truncated
         obs = self._observe(state)
         rew = {agent: float(rewards[i]) for i, agent in enumerate(self.possible_agents)}

@@ -30,6 +30,20 @@ def ring_rv_count(penetration: float, n_vehicles: int = 22) -> int:
     return max(1, round(n_vehicles * penetration))
 
 
+RV_LAYOUTS = ("platoon", "spread")
+
+
+def ring_rv_slots(n_rv: int, n_vehicles: int = 22, layout: str = "platoon") -> list[int]:
+    """Which of the ring's evenly spaced start slots (0 … n−1, in road order) hold RVs: the
+    first ``n_rv`` ("platoon": one contiguous platoon, EnduRL, docs/method.md §1.1) or
+    ``n_rv`` slots spread evenly round the ring ("spread": RL+L as Wu et al. place them)."""
+    if layout not in RV_LAYOUTS:
+        raise ValueError(f"rv_layout: must be one of {', '.join(RV_LAYOUTS)}, got {layout!r}")
+    if layout == "platoon" or n_rv == 0:
+        return list(range(n_rv))
+    return sorted({int(k * n_vehicles // n_rv) for k in range(n_rv)})
+
+
 def validate_penetration(penetration: float) -> float:
     if not (0 <= penetration < 1):
         raise ValueError(f"penetration: must be in [0, 1), got {penetration}")
@@ -40,7 +54,8 @@ class Scenario:
     """Ring or bottleneck with ``penetration`` RVs, seeded; one per process (libsumo)."""
 
     def __init__(self, network: Network, penetration: float = 0.0, seed: int = 0,
-                 idm: IDMParams = IDMParams(), backend: str = "libsumo", sumo_args: tuple[str, ...] = ()) -> None:
+                 idm: IDMParams = IDMParams(), backend: str = "libsumo", sumo_args: tuple[str, ...] = (),
+                 rv_layout: str = "platoon") -> None:
         self.network = network
         self.penetration = validate_penetration(penetration)
         self.seed = seed
@@ -49,6 +64,10 @@ class Scenario:
         if isinstance(network, BottleneckNetwork) and network.penetration != penetration:
             raise ValueError("penetration: the bottleneck network and the scenario disagree")
         self.is_ring = isinstance(network, RingNetwork)
+        if rv_layout != "platoon" and not self.is_ring:
+            raise ValueError(f"rv_layout: {rv_layout!r} is a ring layout; the bottleneck's RVs enter with the inflow")
+        n_rv = ring_rv_count(penetration, network.n_vehicles) if self.is_ring else 0
+        self.rv_slots = frozenset(ring_rv_slots(n_rv, network.n_vehicles, rv_layout)) if self.is_ring else frozenset()
         files = network.build()
         if self.is_ring:
             offsets = {e: i * network.edge_length_m for i, e in enumerate(network.edges)}
@@ -93,14 +112,14 @@ class Scenario:
         self.close()
 
     def _place_ring_vehicles(self) -> None:
-        """22 cars spread uniformly, speed 0; the RVs form one contiguous platoon (SPEC §1.1)."""
+        """22 cars spread uniformly, speed 0; the RVs in ``rv_slots`` (one contiguous platoon
+        by default, SPEC §1.1)."""
         net: RingNetwork = self.network
-        n_rv = ring_rv_count(self.penetration, net.n_vehicles)
         spacing = net.length_m / net.n_vehicles
         for i in range(net.n_vehicles):
             pos = i * spacing
             edge = min(int(pos // net.edge_length_m), 3)
-            kind = RV if i < n_rv else HV
+            kind = RV if i in self.rv_slots else HV
             # ids sort in road order so that a platoon is rv_00 (last) … rv_k (leader)
             vid = f"rv_{i:02d}" if kind == RV else f"hv_{i:02d}"
             self.session.add_vehicle(vid, f"from_{net.edges[edge]}", kind, pos - edge * net.edge_length_m)

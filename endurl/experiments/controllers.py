@@ -111,3 +111,12 @@ def _learned(name: str) -> ControllerFactory:
 
 for _name in ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded"):
     register(_name, _learned(_name))
+
+# Where a controller's RVs start on the ring (endurl.envs.scenario.ring_rv_slots): one contiguous
+# platoon unless listed. RL+L's RVs are spread evenly, as Wu et al. evaluate them.
+_RING_RV_LAYOUT = {"rl_local": "spread"}
+
+
+def ring_rv_layout(name: str) -> str:
+    """"platoon" or "spread": how controller ``name``'s RVs are placed on the ring."""
+    return _RING_RV_LAYOUT.get(check_controller(name), "platoon")

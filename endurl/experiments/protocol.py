@@ -54,7 +54,7 @@ from endurl.envs.scenario import (
     ring_rv_count,
     validate_penetration,
 )
-from endurl.experiments.controllers import check_controller, make_controller
+from endurl.experiments.controllers import check_controller, make_controller, ring_rv_layout
 from endurl.metrics import safety
 from endurl.metrics.fuel import fleet_fuel_economy_mpg, fuel_economy_mpg
 from endurl.metrics.stability import (
@@ -271,11 +271,18 @@ def followers_chain(state: VehicleState, start: int | None, n: int) -> list[int]
 
 def ring_wave_vehicles(state: VehicleState) -> dict[str, Any]:
     """The ring's WAR vehicles: the RV platoon (or the slot ``hv_00`` without RVs), the HV
-    just ahead (perturbed) and the HVs just behind."""
+    just ahead (perturbed) and the HVs just behind. With RVs spread round the ring (RL+L), the
+    "platoon" is the first run of consecutive RVs."""
     members = state.kind == RV
     if not members.any():
         members = np.zeros(state.n, dtype=bool)
         members[state.index.get("hv_00", 0)] = True
+    front, _, _ = platoon_neighbours(state, members)
+    if front is not None:  # keep the one run of RVs that starts at the front member
+        run = followers_chain(state, front, int(members.sum()))
+        cut = next((k for k, i in enumerate(run) if not members[i]), len(run))
+        members = np.zeros(state.n, dtype=bool)
+        members[run[:cut]] = True
     front, lead, follow = platoon_neighbours(state, members)
     # members in road order, front first
     rv = followers_chain(state, front, int(members.sum())) if front is not None else []
@@ -462,7 +469,8 @@ def evaluate(env: str, controller: str, penetration: float, seed: int, density: 
     phases = _Phases(plan, dt)
     record_from = plan.warmup_steps if plan.record_from_step is None else plan.record_from_step
     t0 = time.perf_counter()
-    with Scenario(network, plan.scenario_penetration, seed=seed, sumo_args=sumo_args) as scenario:
+    layout = ring_rv_layout(controller) if env == "ring" else "platoon"
+    with Scenario(network, plan.scenario_penetration, seed=seed, sumo_args=sumo_args, rv_layout=layout) as scenario:
         vehicle_types = scenario.session.vehicle_types()
         run = rollout(scenario, phases.max_steps, rv_controller, takeover_step=plan.warmup_steps,
                       record_from=record_from, override=phases.override, stop=phases.stop)

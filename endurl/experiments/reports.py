@@ -203,15 +203,24 @@ def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
     order = {c: i for i, c in enumerate(("idm", "fs", "piws", "bcm", "lacc", "endurl_safety", "endurl_safety_shielded",
                                          "endurl_efficiency", "rl_local"))}
     rows = []
-    for controller, g in sorted(df.groupby("controller"), key=lambda kv: order.get(kv[0], 99)):
+    df = df.assign(platoon=_to_float(df["platoon"]) if "platoon" in df else np.nan)
+
+    def rank(item) -> tuple:  # the controller's place, then its search row before its platoon rows
+        (controller, platoon), _ = item
+        return order.get(controller, 99), -1.0 if pd.isna(platoon) else float(platoon)
+
+    for (controller, platoon), g in sorted(df.groupby(["controller", "platoon"], dropna=False), key=rank):
         n = len(g)
+        name = CONTROLLER_NAMES.get(controller, controller)
+        if not pd.isna(platoon):  # EnduRL's platoon rows (paper Table I "Ours 20 %")
+            name = f"{name}, {round(float(platoon) * 100):g} % platoon"
         mins = [int(m) for m in _to_float(g["min_rvs"]) if np.isfinite(m)]
         stable = g[np.isfinite(_to_float(g["min_rvs"]))]
         tried = f"{int(g['rvs_from'].min())}–{int(g['rvs_to'].max())}"
         if controller == "idm":
             tried = "no RVs (all IDM)"
         if not mins:
-            rows.append({"Controller": ROW_NAMES.get(controller, controller),
+            rows.append({"Controller": name,
                          "Min. RVs": "never stable" if controller == "idm"
                          else f"not stable with ≤ {int(g['rvs_to'].max())}",
                          "Time to stabilise (s)": "—", "Avg. speed once stable (m/s)": "—",
@@ -219,7 +228,7 @@ def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
             continue
         t = summarize(stable["time_to_stabilize_s"].tolist(), "time")
         v = summarize(stable["stable_mean_speed"].tolist(), "speed")
-        rows.append({"Controller": ROW_NAMES.get(controller, controller),
+        rows.append({"Controller": name,
                      "Min. RVs": f"{min(mins)}" if min(mins) == max(mins) else f"{min(mins)}–{max(mins)}",
                      "Time to stabilise (s)": format_cell(t, "time", 1),
                      "Avg. speed once stable (m/s)": format_cell(v, "speed", 2),

@@ -40,6 +40,10 @@ LearnedControllerName = Literal["endurl_safety", "endurl_efficiency", "rl_local"
                                 "endurl_safety_shielded"]
 
 
+# the controllers whose RVs above 5 % form a platoon of a leader and followers (docs/method.md §5)
+PLATOON_CONTROLLERS = ("endurl_safety", "endurl_efficiency", "endurl_safety_shielded")
+
+
 class SweepError(ValueError):
     """A sweep file that cannot run; ``str()`` is one line naming the file and the field."""
 
@@ -252,6 +256,9 @@ class StabilityStage(Stage):
     horizon_s: Annotated[float, Field(gt=0)] = 1200.0  # time the RVs get to stabilise the ring
     steps_scale: StepsScale = 1.0
     policies: dict[LearnedControllerName, str] = {}
+    # EnduRL's platoon rows of Table I: each listed EnduRL controller also runs the ring with the
+    # platoon of round(22·p) RVs (its leader and followers) at each p, e.g. [0.2, 0.4]
+    platoons: Annotated[list[Penetration], AfterValidator(_unique)] = []
 
     @field_validator("controllers")
     @classmethod
@@ -266,6 +273,13 @@ class StabilityStage(Stage):
         if self.min_rvs > self.max_rvs:
             raise _FieldError(("stages", "stability", "min_rvs"),
                               f"must not exceed max_rvs ({self.min_rvs} > {self.max_rvs})")
+        for i, p in enumerate(self.platoons):
+            if round(RING_VEHICLES * p) < 2:
+                raise _FieldError(("stages", "stability", "platoons", i),
+                                  f"{p:g} gives {max(1, round(RING_VEHICLES * p))} RV; a platoon needs at least 2")
+        if self.platoons and not set(self.controllers) & set(PLATOON_CONTROLLERS):
+            raise _FieldError(("stages", "stability", "platoons"),
+                              f"platoon rows are run by {', '.join(PLATOON_CONTROLLERS)}; none is in controllers")
         return self
 
 

@@ -1,4 +1,4 @@
-"""Checkpoint selection of a ring leader on validation seeds (issue 7).
+"""Checkpoint selection of the ring's learned RVs on validation seeds (docs/rl.md).
 
 PPO's checkpoints of one run differ a lot in what the study measures (docs/rl.md: WAR swings
 between 0.3 and 0.95 from one snapshot to the next). Like the CSC keeps its best validation
@@ -14,7 +14,7 @@ of the final run were looked at:
   defined and the ring still moves (mean speed in the window ≥ 1 m/s: a halted ring is "stable"
   with WAR ≈ 1 and TTC ∞, the degenerate pass the SPEC reward can lead to), and when the RV's
   worst TTC in the perturbed window, averaged over the seeds as the results table averages a
-  cell (finite values; all ∞ passes), is above the IDM baseline's on the same seeds (issue 7's
+  cell (finite values; all ∞ passes), is above the IDM baseline's on the same seeds (the study's
   safety bar; the IDM runs are made once per validator). A per-seed TTC bar was tried first: on
   the prototype's validation seeds one seed's single event (the RV's leader perturbed to a
   standstill) rejected every checkpoint with WAR above 0.7 (docs/rl.md);
@@ -23,6 +23,11 @@ of the final run were looked at:
   ``TARGET_WAR``): such a checkpoint beats any that is safe only on the mean. The best score is
   kept (ties: the later checkpoint). With no eligible checkpoint the run keeps its last one and
   says so.
+
+A platoon's follower checkpoint (:func:`platoon_selection_score`) drives the platoon behind its
+frozen leader and must also be clean (no collision, SUMO overrides on < 1 % of RV steps) and keep
+every follower ≥ 1 m behind the RV ahead. An efficiency checkpoint
+(:func:`efficiency_selection_score`) is scored by its ring throughput over IDM's, when clean.
 """
 from __future__ import annotations
 
@@ -31,7 +36,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 MIN_MOVING_SPEED_MPS = 1.0  # a ring below this mean speed in the window has been stopped by the RV
-TARGET_WAR = 0.8  # issue 7's wave-attenuation bar for the ring leader
+TARGET_WAR = 0.8  # the wave-attenuation bar of the ring leader (docs/rl.md)
 
 
 def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
@@ -68,6 +73,53 @@ def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
             "note": "; ".join(why) if why else "eligible"}
 
 
+MAX_OVERRIDE_SHARE = 0.01  # of the RVs' steps on which SUMO's safe-speed check may correct them
+MIN_PLATOON_GAP_M = 1.0  # the closest a follower may come to the RV ahead of it
+
+
+def _clean(runs: Sequence[dict]) -> list[str]:
+    """Why ``runs`` are not clean: collisions, or SUMO correcting the RVs on ≥ 1 % of their steps."""
+    why = []
+    crashes = sum(int(r.get("collisions") or 0) for r in runs)
+    if crashes:
+        why.append(f"{crashes} collisions")
+    shares = _values(runs, "override_share_rv")
+    if any(not v < MAX_OVERRIDE_SHARE for v in shares if not math.isnan(v)):
+        why.append(f"SUMO overrides the RVs on {max(shares):.1%} of their steps")
+    return why
+
+
+def platoon_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
+    """A safety+stability follower checkpoint, driving the platoon behind its leader: the
+    leader's criterion (:func:`selection_score`), and eligible only when the runs are clean (no
+    collision, overrides < 1 % of RV steps) and no follower comes within 1 m of the RV ahead."""
+    out = selection_score(runs, idm_runs)
+    why = [] if out["score"] is not None else [out["note"]]
+    why += _clean(runs)
+    gaps = _values(runs, "min_gap_rv_behind_rv_m")
+    if any(not g >= MIN_PLATOON_GAP_M for g in gaps):
+        why.append(f"a follower {min(gaps):.2f} m behind the RV ahead (< {MIN_PLATOON_GAP_M:g} m)")
+    out["min_gap_rv_behind_rv_m"] = min(gaps)
+    if why:
+        out.update(score=None, note="; ".join(why))
+    return out
+
+
+def efficiency_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
+    """An efficiency checkpoint: score the ring throughput over IDM's on the same seeds (means),
+    eligible only when its runs are clean (no collision, overrides < 1 % of RV steps)."""
+    if not runs or len(idm_runs) != len(runs):
+        raise ValueError(f"idm_runs: need one IDM run per validation seed ({len(runs)}), got {len(idm_runs)}")
+    flow, idm_flow = _values(runs, "throughput_veh_per_h"), _values(idm_runs, "throughput_veh_per_h")
+    ratio = (sum(flow) / len(flow)) / (sum(idm_flow) / len(idm_flow))
+    why = _clean(runs)
+    return {"score": None if why or not math.isfinite(ratio) else ratio, "throughput_ratio": ratio,
+            "throughput_mean": sum(flow) / len(flow), "idm_throughput_mean": sum(idm_flow) / len(idm_flow),
+            "override_share_max": max(_values(runs, "override_share_rv")),
+            "note": "; ".join(why) if why else "eligible"}
+
+
+
 def _values(runs: Sequence[dict], key: str) -> list[float]:
     return [float(r[key]) if r.get(key) is not None else math.nan for r in runs]
 
@@ -84,8 +136,10 @@ def _table_mean(values: Sequence[float]) -> float:
 def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: float,
                           penetration: float = 0.05, **protocol_options) -> Callable[[Path], dict]:
     """``validator(policy_dir)`` for :func:`endurl.rl.train.train_policy`: the perturbed protocol
-    on each of ``seeds`` with the checkpoint as the RV's policy, scored by :func:`selection_score`.
-    ``protocol_options`` (e.g. a shorter ``window_s`` in tests) go to ``evaluate``."""
+    on each of ``seeds`` with the checkpoint as the RVs' policy at ``penetration``, scored by
+    :func:`selection_score` (one RV), :func:`platoon_selection_score` (a platoon) or, for the
+    efficiency controller, :func:`efficiency_selection_score`. ``protocol_options`` (e.g. a
+    shorter ``window_s`` in tests) go to ``evaluate``."""
     from endurl.experiments.protocol import evaluate
 
     seeds = [int(s) for s in seeds]
@@ -100,6 +154,13 @@ def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: 
                                 **protocol_options).metrics for seed in seeds)
         runs = [evaluate("ring", controller, penetration, seed, protocol="perturbed", ring_length_m=ring_length_m,
                          policy=str(policy_dir), **protocol_options).metrics for seed in seeds]
-        return selection_score(runs, idm)
+        return score(runs, idm)
+
+    from endurl.envs.scenario import ring_rv_count
+
+    if controller == "endurl_efficiency":
+        score = efficiency_selection_score
+    else:
+        score = selection_score if ring_rv_count(penetration) == 1 else platoon_selection_score
 
     return validate

@@ -28,7 +28,17 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from endurl.experiments.schema import CONTROLLER_ENVS, ENVS, POLICY_OF, RING_VEHICLES, STAGE_ORDER, Sweep, SweepError
+from endurl.experiments.schema import (
+    CONTROLLER_ENVS,
+    ENVS,
+    PLATOON_CONTROLLERS,
+    POLICY_OF,
+    RING_VEHICLES,
+    STAGE_ORDER,
+    Sweep,
+    SweepError,
+)
+from endurl.envs.scenario import ring_rv_count as ring_platoon_size
 from endurl.sim.networks import BottleneckNetwork
 
 # Core metrics that a successful evaluation must give as finite numbers; NaN there means the
@@ -177,15 +187,24 @@ def plan_stability(sweep: Sweep) -> list[Phase]:
     trials: list[Trial] = []
     digests = _train_digests(sweep)
     for controller in cfg.controllers:
-        for seed in cfg.seeds:
-            params = {"env": "ring", "density": cfg.density, "controller": controller, "seed": seed,
-                      "protocol": "stability", "rvs_from": cfg.min_rvs, "rvs_to": cfg.max_rvs,
-                      "horizon_s": cfg.horizon_s,
-                      "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller, digests)}
-            tags = {"stage": "stability", "env": "ring", "density": _num(cfg.density), "controller": controller,
-                    "seed": str(seed), "protocol": "stability"}
-            readable = f"stability-{_level_code('density', cfg.density)}-{controller}-s{seed}"
-            trials.append(Trial("stability", "stability", "stability", trial_key(readable, params), params, tags))
+        # the RV-count search, then (EnduRL) each platoon of round(22·p) RVs on its own
+        searches = [(None, cfg.min_rvs, cfg.max_rvs)]
+        if controller in PLATOON_CONTROLLERS:
+            searches += [(p, ring_platoon_size(p), ring_platoon_size(p)) for p in cfg.platoons]
+        for platoon, rvs_from, rvs_to in searches:
+            for seed in cfg.seeds:
+                params = {"env": "ring", "density": cfg.density, "controller": controller, "seed": seed,
+                          "protocol": "stability", "rvs_from": rvs_from, "rvs_to": rvs_to,
+                          "horizon_s": cfg.horizon_s,
+                          "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller, digests)}
+                tags = {"stage": "stability", "env": "ring", "density": _num(cfg.density), "controller": controller,
+                        "seed": str(seed), "protocol": "stability"}
+                readable = f"stability-{_level_code('density', cfg.density)}-{controller}-s{seed}"
+                if platoon is not None:  # absent otherwise: the keys of the search trials stay as they were
+                    params["platoon"] = platoon
+                    tags["platoon"] = _num(platoon)
+                    readable = f"stability-{_level_code('density', cfg.density)}-{controller}-{penetration_code(platoon)}-s{seed}"
+                trials.append(Trial("stability", "stability", "stability", trial_key(readable, params), params, tags))
     return [Phase("stability", "stability", trials)]
 
 

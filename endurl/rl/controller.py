@@ -7,7 +7,7 @@
   policy is needed. RVs outside the platoon (none in the ring) act with the leader policy on
   their own observation, which is how dispersed RVs (the bottleneck, issue 8) will run.
 - ``rl_local`` (RL+L): every RV acts with the one-RV policy on its local observation (SPEC §3;
-  the paper's RL+L spreads RVs evenly, here they sit where the scenario puts them).
+  the ring spreads RL+L's RVs evenly, ``endurl.experiments.controllers.ring_rv_layout``).
 - ``endurl_*`` in the bottleneck: every (dispersed) RV acts with the shared bottleneck policy on
   its own 9-number observation, the CSC with the bottleneck's thresholds.
 - ``rl_global`` (RL+G, bottleneck): one policy sees the road by cells and changes each controlled
