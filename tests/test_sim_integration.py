@@ -136,3 +136,17 @@ def test_traci_baseline_reads_the_same_state_as_libsumo(env):
     a, b = out["libsumo"], out["traci"]
     assert a["ids"] == b["ids"] and a["leader"] == b["leader"] and a["overrides"] == b["overrides"]
     assert np.allclose(a["speed"], b["speed"], atol=1e-9) and np.allclose(a["x"], b["x"], atol=1e-6)
+
+
+def test_spread_rvs_start_evenly_round_the_ring():
+    from endurl.envs.scenario import Scenario
+    from endurl.sim.networks import RingNetwork
+    from endurl.sim.session import RV
+
+    with Scenario(RingNetwork(), 4 / 22, seed=0, rv_layout="spread") as scenario:
+        s = scenario.state
+        rvs = np.flatnonzero(s.kind == RV)
+        assert sorted(s.ids[i] for i in rvs) == ["rv_00", "rv_05", "rv_11", "rv_16"]
+        assert not (s.kind[s.leader[rvs]] == RV).any()  # every RV drives behind an HV
+    with pytest.raises(ValueError, match="rv_layout"):
+        Scenario(RingNetwork(), 0.2, rv_layout="ring")
