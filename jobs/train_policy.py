@@ -22,6 +22,35 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+# flags kept beside the option's own (--ttc-penalty-below-s)
+ALIASES = {"ttc_penalty_below_s": ("--ttc-penalty-below",)}
+_TYPES = {"number": float, "integer": int, "string": str}
+
+
+def add_option_flags(p: argparse.ArgumentParser) -> None:
+    """One flag per training option (``endurl.rl.options.TrainOptions``: ``--reward-accel``, ...),
+    from its type and text; an option is passed on only when given (absent: its default)."""
+    from endurl.rl.options import TrainOptions
+
+    for name, prop in TrainOptions.model_json_schema()["properties"].items():
+        kind = next(k for k in prop.get("anyOf", [prop]) if k.get("type") != "null")
+        default = prop.get("default")
+        shown = " ".join(map(str, default)) if isinstance(default, list) else default
+        kw = {"dest": name, "default": None, "help": prop.get("description", "").replace("%", "%%")}
+        if kind.get("type") != "boolean":
+            kw["help"] += f" (default: {shown if shown not in (None, '') else 'none'})"
+        if "enum" in kind:
+            kw["choices"] = kind["enum"]
+        elif kind["type"] == "boolean":
+            kw["action"] = "store_true"
+        elif kind["type"] == "array":
+            n = kind.get("minItems")
+            kw.update(type=_TYPES[kind["items"]["type"]], nargs=n if n is not None and n == kind.get("maxItems") else "+")
+        else:
+            kw["type"] = _TYPES[kind["type"]]
+        p.add_argument("--" + name.replace("_", "-"), *ALIASES.get(name, ()), **kw)
+
+
 def parse(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", required=True, choices=("endurl_safety", "endurl_efficiency", "rl_local"))
@@ -33,26 +62,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--num-envs-per-env-runner", type=int, default=16)
     p.add_argument("--train-batch-size", type=int, default=9000)
     p.add_argument("--minibatch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=None, help="PPO learning rate (default SPEC §5: 5e-5)")
-    p.add_argument("--entropy-coeff", type=float, nargs=2, default=None, metavar=("START", "END"),
-                   help="entropy coefficient annealed linearly over the budget (default SPEC §5: 0.1 0.01)")
-    p.add_argument("--initial-action-std", type=float, default=None, metavar="M_S2",
-                   help="the policy's action std before training, m/s² (default RLlib's: 3)")
-    p.add_argument("--perturb", action="store_true",
-                   help="train under SPEC §2.2 real-world perturbations of the HVs")
-    p.add_argument("--reward-accel", choices=("commanded", "realised", "larger"), default=None,
-                   help="the a_n the ring leader's reward charges (default commanded)")
-    p.add_argument("--forming-penalty", choices=("always", "accelerating"), default=None,
-                   help="ring safety+stability leader: Forming penalty always (SPEC §5, default) or only when a_n >= 0")
-    p.add_argument("--ttc-penalty", action="store_true",
-                   help="ring leader: add -max(0, T - TTC) to the reward, T = --ttc-penalty-below (not in SPEC §5)")
-    p.add_argument("--ttc-penalty-below", type=float, default=None, metavar="S",
-                   help="the TTC penalty's threshold T in seconds (default 4, SPEC §6's critical TTC)")
-    p.add_argument("--select-seeds", type=int, nargs="+", default=None, metavar="SEED",
-                   help="ring leader: keep the checkpoint that scores best under the perturbed protocol on these "
-                        "validation seeds (endurl/experiments/selection.py)")
-    p.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
-                   help="iterations between checkpoints (default 10); with --select-seeds each one is validated")
+    add_option_flags(p)
     p.add_argument("--csc", default=None, help="trained CSC (path or MLflow URI); default: ground-truth labels")
     p.add_argument("--warmup-steps", type=int, default=2500)
     p.add_argument("--horizon-steps", type=int, default=4500)
@@ -66,25 +76,20 @@ def parse(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-# command-line argument → TrainSpec field, passed on only when given
-OPTIONAL = {"lr": "lr", "entropy_coeff": "entropy_coeff", "initial_action_std": "initial_action_std",
-            "perturb": "perturb", "reward_accel": "reward_accel", "forming_penalty": "forming_penalty",
-            "ttc_penalty": "ttc_penalty", "ttc_penalty_below": "ttc_penalty_below_s",
-            "select_seeds": "select_seeds", "checkpoint_every": "checkpoint_every"}
 
 
 def main(argv=None) -> int:
     args = parse(argv)
     from endurl.rl.config import TrainSpec
+    from endurl.rl.options import TrainOptions
     from endurl.rl.train import train_policy
 
     options = {"num_envs_per_env_runner": args.num_envs_per_env_runner, "train_batch_size": args.train_batch_size,
                    "minibatch_size": args.minibatch_size, "csc": args.csc, "warmup_steps": args.warmup_steps,
                    "horizon_steps": args.horizon_steps}
-    for arg, option in OPTIONAL.items():  # only what was given: the TrainSpec defaults otherwise
-        value = getattr(args, arg)
-        if value is not None and value is not False and value != []:
-            options[option] = tuple(value) if isinstance(value, list) else value
+    for name in TrainOptions.model_fields:  # only what was given: the TrainSpec defaults otherwise
+        if getattr(args, name) is not None:
+            options[name] = getattr(args, name)
     try:
         spec = TrainSpec(args.policy, env=args.env, penetration=args.penetration, iterations=args.iterations,
                          seed=args.seed, num_env_runners=args.num_env_runners, **options)

@@ -77,7 +77,7 @@ def test_perturbed_training_reaches_the_env_config():
 
 
 @pytest.mark.parametrize("kwargs, field", [
-    ({"controller": "fs"}, "policy"),
+    ({"controller": "fs"}, "controller"),
     ({"controller": "rl_local", "env": "bottleneck"}, "env"),
     ({"controller": "rl_global", "env": "ring"}, "env"),
     ({"controller": "endurl_safety", "env": "bottleneck", "inflow_veh_per_h": 0}, "inflow_veh_per_h"),
@@ -104,7 +104,7 @@ def test_perturbed_training_reaches_the_env_config():
     ({"controller": "endurl_safety", "ttc_penalty_below_s": 3}, "ttc_penalty_below_s"),  # without the penalty
     ({"controller": "endurl_safety", "reward_scale": 0}, "reward_scale"),
     ({"controller": "endurl_safety", "reward_scale": True}, "reward_scale"),
-    ({"controller": "endurl_safety_shielded"}, "policy"),  # not trainable: it drives endurl_safety's policy
+    ({"controller": "endurl_safety_shielded"}, "controller"),  # not trainable: it drives endurl_safety's policy
 ])
 def test_bad_requests_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):

@@ -8,20 +8,32 @@ keys, types are strict (no "0.5" for 0.5, no ``true`` for 1), and impossible val
 or above the jam density, SPEC §1.1; a penetration outside (0, 1); a learned controller without
 a policy) are errors. :func:`load_sweep` turns every problem into one line naming the field.
 
-This module imports only pydantic, PyYAML and the network constants, so validating a sweep
-takes well under a second (Ray and MLflow are imported later, by the runner).
+This module imports only pydantic, PyYAML, the network constants and the training options
+(``endurl.rl.options``), so validating a sweep takes well under a second (Ray and MLflow are
+imported later, by the runner).
 """
 from __future__ import annotations
 
 import re
 import typing
+from copy import copy
 from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
 from endurl.drivers.base import CONTROLLER_ENVS, POLICY_OF
+from endurl.rl.options import TrainOptions
 from endurl.sim.networks import JAM_DENSITY_VEH_PER_KM
 
 ENVS = ("ring", "bottleneck")
@@ -162,23 +174,42 @@ class CSCStage(Stage):
     reuse: bool = True  # reuse a CSC trained earlier with the same configuration (any sweep)
 
 
-class PPOOptions(Strict):
-    """Overrides of the SPEC §5 PPO configuration (``endurl.rl.config.TrainSpec``; absent keys
-    keep its defaults)."""
+# The train stage's options are endurl.rl.options.TrainOptions' fields as it declares them (type,
+# range, default, meaning): the PPO ones under ``ppo``, the others on the stage. A train trial gets
+# those that differ from the stage's defaults and that its policy's role uses
+# (endurl.rl.options.ROLE_OPTIONS). The PPO options and checkpoint_every default to none here
+# (absent: TrainSpec's default), so a value written, even TrainSpec's default, reaches the trials.
+PPO_OPTIONS = ("lr", "entropy_coeff", "initial_action_std", "reward_scale")
+STAGE_OPTIONS = tuple(n for n in TrainOptions.model_fields if n not in PPO_OPTIONS)
+NONE_BY_DEFAULT = (*PPO_OPTIONS, "checkpoint_every")
 
-    lr: Annotated[float, Field(gt=0, lt=1)] | None = None
-    entropy_coeff: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=2, max_length=2)] | None = None
+
+def _option_fields(names: tuple[str, ...]) -> dict:
+    out = {}
+    for name in names:
+        f = copy(TrainOptions.model_fields[name])
+        if name in NONE_BY_DEFAULT:
+            f.default = None
+        out[name] = (f.annotation | None if name in NONE_BY_DEFAULT else f.annotation, f)
+    return out
+
+
+class _PPOOverrides(Strict):
+    """Overrides of the PPO configuration of docs/method.md §5 (``endurl.rl.config.TrainSpec``;
+    absent keys keep its defaults)."""
+
     train_batch_size: Annotated[int, Field(ge=1)] | None = None
     minibatch_size: Annotated[int, Field(ge=1)] | None = None
     num_envs_per_env_runner: Annotated[int, Field(ge=1)] | None = None
-    # the Gaussian policy's action std (m/s²) at the start; absent: RLlib's (3 m/s² on ±3 m/s²)
-    initial_action_std: Annotated[float, Field(gt=0, le=3)] | None = None
-    # rewards × this for the critic (absent: the role's, endurl/rl/config.py REWARD_SCALE)
-    reward_scale: Annotated[float, Field(gt=0)] | None = None
 
 
-class TrainStage(Stage):
-    """PPO policies (SPEC §5) for the learned controllers, per environment and penetration."""
+PPOOptions = create_model("PPOOptions", __base__=_PPOOverrides, __module__=__name__, __doc__=_PPOOverrides.__doc__,
+                          **_option_fields(PPO_OPTIONS))
+
+
+class _TrainStage(Stage):
+    """PPO policies (docs/method.md §5) for the learned controllers, per environment and
+    penetration, with the training options of endurl.rl.options.TrainOptions."""
 
     policies: Annotated[list[TrainableName], Field(min_length=1), AfterValidator(_unique)]
     envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = ["ring", "bottleneck"]
@@ -190,29 +221,17 @@ class TrainStage(Stage):
     seed: Seed = 0
     reuse: bool = True  # reuse a policy trained earlier with the same configuration
     time_budget_s: Annotated[float, Field(gt=0)] | None = None  # stop a policy's training after this wall time
-    checkpoint_every: Annotated[int, Field(ge=1)] | None = None  # iterations between checkpoints (default 10)
     ppo: PPOOptions | None = None
-    perturb: bool = False  # ring: train under SPEC §2.2's real-world perturbations of the HVs
-    # ring leader: the a_n its reward charges: the commanded acceleration, the realised one (SUMO's
-    # safe-speed braking included) or the larger of the two (endurl/envs/rewards.py)
-    reward_accel: Literal["commanded", "realised", "larger"] = "commanded"
-    # ring safety+stability leader: the Forming penalty always (SPEC §5) or only when a_n ≥ 0
-    # (the reference code's rule)
-    forming_penalty: Literal["always", "accelerating"] = "always"
-    # ring leader: keep the checkpoint that scores best under the perturbed protocol on these
-    # validation seeds (endurl/experiments/selection.py); none: keep the last iteration
-    select_seeds: Annotated[list[Seed], Field(min_length=1), AfterValidator(_unique)] | None = None
-    # ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (not in SPEC §5;
-    # endurl/envs/rewards.py); the threshold defaults to SPEC §6's critical 4 s
-    ttc_penalty: bool = False
-    ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60)] = 4.0
 
-    @model_validator(mode="after")
-    def _ttc_threshold_needs_the_penalty(self) -> TrainStage:
-        if self.ttc_penalty_below_s != 4.0 and not self.ttc_penalty:
-            raise _FieldError(("stages", "train", "ttc_penalty_below_s"),
-                              "sets the TTC penalty's threshold: turn on ttc_penalty with it")
-        return self
+    def options(self) -> dict:
+        """The training options not at their defaults (``ppo``'s included), as JSON values."""
+        own = self.model_dump(mode="json", include=set(STAGE_OPTIONS), exclude_defaults=True)
+        ppo = self.ppo.model_dump(mode="json", include=set(PPO_OPTIONS), exclude_defaults=True) if self.ppo else {}
+        return {**own, **ppo}
+
+
+TrainStage = create_model("TrainStage", __base__=_TrainStage, __module__=__name__, __doc__=_TrainStage.__doc__,
+                          **_option_fields(STAGE_OPTIONS))
 
 
 class EvaluateStage(Stage):

@@ -28,17 +28,19 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from endurl.envs.scenario import ring_rv_count as ring_platoon_size
 from endurl.experiments.schema import (
     CONTROLLER_ENVS,
     ENVS,
     PLATOON_CONTROLLERS,
     POLICY_OF,
+    PPO_OPTIONS,
     RING_VEHICLES,
     STAGE_ORDER,
     Sweep,
     SweepError,
 )
-from endurl.envs.scenario import ring_rv_count as ring_platoon_size
+from endurl.rl.options import for_role, role_of
 from endurl.sim.networks import BottleneckNetwork
 
 # Core metrics that a successful evaluation must give as finite numbers; NaN there means the
@@ -277,6 +279,7 @@ def csc_reused(sweep: Sweep, tracking_uri: str) -> dict[str, str]:
 
 def plan_train(sweep: Sweep) -> list[Phase]:
     cfg = sweep.stages.train
+    options = cfg.options()
     trials: list[Trial] = []
     for policy in cfg.policies:
         for env in cfg.envs:
@@ -288,24 +291,15 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                           "num_env_runners": cfg.num_env_runners, "seed": cfg.seed, "reuse": cfg.reuse}
                 if cfg.time_budget_s is not None:  # only when given: other sweeps keep their trial keys
                     params["time_budget_s"] = cfg.time_budget_s
-                if cfg.checkpoint_every is not None:
-                    params["checkpoint_every"] = cfg.checkpoint_every
-                if cfg.ppo is not None:
-                    params.update({k: v for k, v in cfg.ppo.model_dump().items() if v is not None})
-                if cfg.perturb and env == "ring":  # only when asked for: other sweeps keep their trial keys
-                    params["perturb"] = True
-                if cfg.reward_accel != "commanded" and env == "ring" and policy != "rl_local":
-                    params["reward_accel"] = cfg.reward_accel
-                if cfg.forming_penalty != "always" and env == "ring" and policy == "endurl_safety":
-                    params["forming_penalty"] = cfg.forming_penalty
-                if cfg.ttc_penalty and env == "ring" and policy != "rl_local":
-                    params["ttc_penalty"] = True
-                    if cfg.ttc_penalty_below_s != 4.0:
-                        params["ttc_penalty_below_s"] = cfg.ttc_penalty_below_s
-                if cfg.select_seeds and env == "ring" and policy != "rl_local":  # a follower's: its leader's
+                if cfg.ppo is not None:  # the batch and runner overrides (its options are in options below)
+                    params.update({k: v for k, v in cfg.ppo.model_dump(exclude=set(PPO_OPTIONS)).items()
+                                   if v is not None})
+                # the options set, for the trials whose role uses them (a follower's select_seeds and
+                # reward options are its leader's); only when set: other sweeps keep their trial keys
+                params.update(for_role(options, role_of(policy, env, p), policy))
+                if "select_seeds" in params:
                     from endurl.rl.config import SELECTION_FORMAT
 
-                    params["select_seeds"] = list(cfg.select_seeds)
                     params["selection_format"] = SELECTION_FORMAT  # a new selection code trains anew
                 tags = {"stage": "train", "env": env, "controller": policy, "penetration": _num(p),
                         "seed": str(cfg.seed)}

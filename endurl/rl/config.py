@@ -1,7 +1,8 @@
 """What to train and the RLlib PPO configuration of SPEC §5.
 
-:class:`TrainSpec` names one policy (controller × env × penetration) and its budget; it is
-validated on construction (``ValueError`` naming the field). :func:`ppo_config` turns it into
+:class:`TrainSpec` names one policy (controller × env × penetration) and its budget, and holds the
+options of what it learns (:class:`endurl.rl.options.TrainOptions`, with the table of which role
+uses which); it is validated on construction (``ValueError`` naming the field). :func:`ppo_config` turns it into
 RLlib's ``PPOConfig`` (new API stack) with SPEC §5's hyperparameters: lr 5e-5, γ 0.999, GAE λ
 0.97, KL target 0.02, entropy coefficient 0.1 → 0.01 (linear over the budget), value-function
 2 SGD epochs per batch, tanh MLPs (ring leader and follower [64, 32, 16], RL+L
@@ -29,8 +30,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, field
 from functools import partial
+from typing import Annotated, Literal, get_args
+
+from pydantic import Field, model_validator
 
 from endurl.drivers.base import CONTROLLER_ENVS, RV_ACCEL_BOUND_MPS2
 from endurl.envs.bottleneck import (
@@ -40,10 +43,23 @@ from endurl.envs.bottleneck import (
     GLOBAL_OBS_SIZE,
 )
 from endurl.envs.observations import FOLLOWER_OBS_SIZE, LEADER_OBS_SIZE, RL_LOCAL_OBS_SIZE
-from endurl.envs.rewards import check_forming_penalty, check_reward_accel, check_ttc_penalty_below
 from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS
+from endurl.rl.options import (
+    ENTROPY_END,
+    ENTROPY_START,
+    LEARNING_RATE,
+    ROLE_OPTIONS,
+    TrainOptions,
+    env_options,
+    key_options,
+    role_of,
+    role_problems,
+)
 
-CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global")
+LearnedController = Literal["endurl_safety", "endurl_efficiency", "rl_local", "rl_global"]
+EnvName = Literal["ring", "bottleneck"]
+CONTROLLERS = get_args(LearnedController)
+ENVS = get_args(EnvName)
 # bumped whenever an env or reward changes what a role's policy learns, so the policy cache never
 # hands back a policy trained on other code (leader 2 was the realised-acceleration reward, since
 # withdrawn); a follower's key also holds its leader's key
@@ -55,7 +71,6 @@ SELECTION_FORMAT = 3
 FORMAT = {"leader": 2, "follower": 2, "local": 2, "dispersed": 2, "global": 2}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
 LEADER_PENETRATION = 0.05  # SPEC §1.1: one RV; the leader policy of every platoon
-ENVS = ("ring", "bottleneck")
 MULTI_AGENT_ROLES = ("follower", "dispersed")
 
 # docs/method.md §5. No value clip: RLlib 2.x's vf_clip_param clamps the *squared* value error
@@ -63,7 +78,7 @@ MULTI_AGENT_ROLES = ("follower", "dispersed")
 # hundreds the paper's 20 zeroes the critic's gradient (docs/method.md §8). The critic learns
 # scaled rewards instead (REWARD_SCALE).
 PPO_HYPERPARAMETERS = {
-    "lr": 5e-5,
+    "lr": LEARNING_RATE,
     "gamma": 0.999,
     "lambda_": 0.97,
     "kl_target": 0.02,
@@ -77,7 +92,6 @@ PPO_HYPERPARAMETERS = {
 # Per step the leader, RL+L and the bottleneck RVs earn ~0.5-2, a platoon follower up to 10 and
 # RL+G's outflow reward a few vehicles.
 REWARD_SCALE = {"leader": 0.02, "local": 0.02, "follower": 0.002, "dispersed": 0.01, "global": 0.01}
-ENTROPY_START, ENTROPY_END = 0.1, 0.01
 HIDDEN = {"leader": (64, 32, 16), "follower": (64, 32, 16), "local": (32, 32, 32), "dispersed": (32, 16, 8),
           "global": (256, 256)}
 OBS_SIZE = {"leader": LEADER_OBS_SIZE, "follower": FOLLOWER_OBS_SIZE, "local": RL_LOCAL_OBS_SIZE,
@@ -96,135 +110,65 @@ BATCH_DEFAULT = {"ring": 9000, "bottleneck": 2600}
 MULTI_AGENT_ENV_RUNNERS = 0
 
 
-def _int(name: str, value, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name}: must be an integer ≥ {minimum}, got {value!r}")
-    return value
+Count = Annotated[int, Field(ge=1)]
 
 
-@dataclass(frozen=True)
-class TrainSpec:
-    """One policy to train and its budget."""
+class TrainSpec(TrainOptions):
+    """One policy to train and its budget: the structure below plus the options of
+    :class:`endurl.rl.options.TrainOptions`. ``TrainSpec("endurl_safety", penetration=0.2,
+    perturb=True)``; invalid values raise ``ValueError`` with one line naming the field. The
+    structure is in every policy key, the options as their key rule says (``key``)."""
 
-    controller: str
-    env: str = "ring"
-    penetration: float = LEADER_PENETRATION
-    iterations: int = 100
-    seed: int = 0
-    num_env_runners: int = 0
-    num_envs_per_env_runner: int = 16
-    train_batch_size: int | None = None  # None: two episodes of the env (ring 9000, bottleneck 2600)
-    minibatch_size: int = 128
+    controller: LearnedController
+    env: EnvName = "ring"
+    penetration: Annotated[float, Field(gt=0, lt=1)] = LEADER_PENETRATION
+    iterations: Count = 100
+    seed: Annotated[int, Field(ge=0)] = 0
+    num_env_runners: Annotated[int, Field(ge=0)] = 0
+    num_envs_per_env_runner: Count = 16
+    train_batch_size: Count | None = None  # None: two episodes of the env (ring 9000, bottleneck 2600)
+    minibatch_size: Count = 128
     csc: str | None = None  # path/URI of a trained CSC; None: ground-truth-label fallback
-    ring_length_m: float = RING_LENGTH_M
-    warmup_steps: int | None = None  # None: the env's (ring 2500, bottleneck 100)
-    horizon_steps: int | None = None  # None: the env's (ring 4500, bottleneck 1300)
-    inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H
-    checkpoint_every: int = 10
-    lr: float = PPO_HYPERPARAMETERS["lr"]
-    entropy_coeff: tuple[float, float] = (ENTROPY_START, ENTROPY_END)  # linear over the budget
-    # the Gaussian policy's action std (m/s²) before training; None: RLlib's (1 in its normalised
-    # action space, i.e. 3 m/s²)
-    initial_action_std: float | None = None
-    perturb: bool = False  # ring: SPEC §2.2 real-world perturbations of the HVs in training episodes
-    # ring leader (a follower's: its leader's): a_n of the reward: commanded, realised or larger (envs/rewards.py)
-    reward_accel: str = "commanded"
-    # ring safety+stability leader: Forming penalty "always" (SPEC §5) or only when a_n ≥ 0
-    # ("accelerating", the reference code's rule; envs/rewards.py)
-    forming_penalty: str = "always"
-    # ring leader: validation seeds (never the evaluation's) on which every checkpoint is evaluated
-    # under the perturbed protocol; the policy keeps the best one (rl/train.py). Empty: the last.
-    select_seeds: tuple[int, ...] = ()
-    # ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (envs/rewards.py; not in SPEC §5)
-    ttc_penalty: bool = False
-    ttc_penalty_below_s: float = 4.0
-    # rewards × this in training (None: the role's REWARD_SCALE); the critic's targets scale with it
-    reward_scale: float | None = None
-    extra: dict = field(default_factory=dict, compare=False, hash=False)
+    ring_length_m: Annotated[float, Field(gt=0)] = RING_LENGTH_M
+    warmup_steps: Annotated[int, Field(ge=0)] | None = None  # None: the env's (ring 2500, bottleneck 100)
+    horizon_steps: Count | None = None  # None: the env's (ring 4500, bottleneck 1300)
+    inflow_veh_per_h: Annotated[float, Field(gt=0, allow_inf_nan=False)] = BOTTLENECK_INFLOW_VEH_PER_H
 
-    def __post_init__(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"policy: unknown learned controller {self.controller!r} "
-                             f"(choose from {', '.join(CONTROLLERS)})")
+    def __init__(self, controller: str | None = None, /, **data) -> None:
+        if controller is not None:
+            if "controller" in data:
+                raise TypeError("TrainSpec: controller given twice")
+            data["controller"] = controller
+        super().__init__(**data)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _env_defaults(cls, data):
+        env = data.get("env", "ring") if isinstance(data, dict) else None
+        if isinstance(env, str) and env in EPISODE_DEFAULTS:
+            warmup, horizon = EPISODE_DEFAULTS[env]
+            for name, default in (("warmup_steps", warmup), ("horizon_steps", horizon),
+                                  ("train_batch_size", BATCH_DEFAULT[env])):
+                if data.get(name) is None:
+                    data = {**data, name: default}
+        return data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TrainSpec:
         allowed = CONTROLLER_ENVS.get(self.controller, ENVS)
-        if self.env not in allowed:
-            raise ValueError(f"env: {self.controller} trains on {', '.join(allowed)}, got {self.env!r}")
-        warmup, horizon = EPISODE_DEFAULTS[self.env]
-        for name, default in (("warmup_steps", warmup), ("horizon_steps", horizon),
-                              ("train_batch_size", BATCH_DEFAULT[self.env])):
-            if getattr(self, name) is None:
-                object.__setattr__(self, name, default)
-        q = self.inflow_veh_per_h
-        if isinstance(q, bool) or not isinstance(q, (int, float)) or not (q > 0) or not math.isfinite(q):
-            raise ValueError(f"inflow_veh_per_h: must be a positive number, got {q!r}")
-        p = self.penetration
-        if isinstance(p, bool) or not isinstance(p, (int, float)) or not (0 < p < 1) or not math.isfinite(p):
-            raise ValueError(f"penetration: must be in (0, 1), got {p!r}")
-        _int("iterations", self.iterations, 1)
-        _int("seed", self.seed, 0)
-        _int("num_env_runners", self.num_env_runners, 0)
-        _int("num_envs_per_env_runner", self.num_envs_per_env_runner, 1)
-        _int("train_batch_size", self.train_batch_size, 1)
-        _int("minibatch_size", self.minibatch_size, 1)
-        _int("warmup_steps", self.warmup_steps, 0)
-        _int("horizon_steps", self.horizon_steps, 1)
-        _int("checkpoint_every", self.checkpoint_every, 1)
-        if not (isinstance(self.lr, (int, float)) and not isinstance(self.lr, bool) and 0 < self.lr < 1):
-            raise ValueError(f"lr: must be in (0, 1), got {self.lr!r}")
-        ent = tuple(self.entropy_coeff) if isinstance(self.entropy_coeff, (list, tuple)) else ()
-        if len(ent) != 2 or not all(isinstance(e, (int, float)) and not isinstance(e, bool) and e >= 0 for e in ent):
-            raise ValueError(f"entropy_coeff: must be (start, end) with non-negative numbers, got {self.entropy_coeff!r}")
-        object.__setattr__(self, "entropy_coeff", (float(ent[0]), float(ent[1])))
-        std = self.initial_action_std
-        if std is not None and (isinstance(std, bool) or not isinstance(std, (int, float))
-                                or not 0 < std <= RV_ACCEL_BOUND_MPS2):
-            raise ValueError(f"initial_action_std: must be in (0, {RV_ACCEL_BOUND_MPS2:g}] m/s², got {std!r}")
-        if not isinstance(self.perturb, bool):
-            raise ValueError(f"perturb: must be true or false, got {self.perturb!r}")
-        check_reward_accel(self.reward_accel)
-        if self.reward_accel != "commanded" and self.role not in ("leader", "follower"):
-            raise ValueError("reward_accel: only the ring leader's reward (also of a platoon's leader) can charge "
-                             "the realised acceleration")
-        check_forming_penalty(self.forming_penalty)
-        if not isinstance(self.ttc_penalty, bool):
-            raise ValueError(f"ttc_penalty: must be true or false, got {self.ttc_penalty!r}")
-        if self.ttc_penalty and self.role not in ("leader", "follower"):
-            raise ValueError("ttc_penalty: only the ring leader's reward (also of a platoon's leader) takes it")
-        object.__setattr__(self, "ttc_penalty_below_s", check_ttc_penalty_below(self.ttc_penalty_below_s))
-        if self.ttc_penalty_below_s != 4.0 and not self.ttc_penalty:
-            raise ValueError("ttc_penalty_below_s: sets the TTC penalty's threshold; turn on ttc_penalty with it")
-        rs = self.reward_scale
-        if rs is not None and (isinstance(rs, bool) or not isinstance(rs, (int, float)) or not (0 < rs < math.inf)):
-            raise ValueError(f"reward_scale: must be a positive number, got {rs!r}")
-        seeds = self.select_seeds
-        if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (list, tuple)):
-            raise ValueError(f"select_seeds: must be a list of seeds, got {seeds!r}")
-        for s in seeds:
-            _int("select_seeds", s, 0)
-        if len(set(seeds)) != len(seeds):
-            raise ValueError(f"select_seeds: repeated seed in {list(seeds)}")
-        object.__setattr__(self, "select_seeds", tuple(seeds))
-        if seeds and self.role not in ("leader", "follower"):  # a follower's: its leader's
-            raise ValueError("select_seeds: checkpoint selection is built for the ring leader only")
-        if self.forming_penalty != "always" and (self.role not in ("leader", "follower")
-                                                 or REWARD_OF.get(self.controller) != "safety"):
-            raise ValueError("forming_penalty: only the ring safety+stability leader's reward (also of a platoon's "
-                             "leader) has a Forming penalty")
-        if self.perturb and self.env != "ring":
-            raise ValueError("perturb: training under perturbations is built for the ring envs only")
+        problems = [] if self.env in allowed else [f"env: {self.controller} trains on {', '.join(allowed)}, got "
+                                                   + repr(self.env)]
         if self.minibatch_size > self.train_batch_size:
-            raise ValueError(f"minibatch_size: must not exceed train_batch_size ({self.minibatch_size} > "
-                             f"{self.train_batch_size})")
+            problems.append(f"minibatch_size: must not exceed train_batch_size ({self.minibatch_size} > "
+                            f"{self.train_batch_size})")
+        problems += role_problems(self, self.role, self.controller)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
 
     @property
     def role(self) -> str:
-        if self.controller == "rl_local":
-            return "local"
-        if self.controller == "rl_global":
-            return "global"
-        if self.env == "bottleneck":
-            return "dispersed"
-        return "leader" if self.n_rv == 1 else "follower"
+        return role_of(self.controller, self.env, self.penetration)
 
     @property
     def effective_reward_scale(self) -> float:
@@ -246,36 +190,40 @@ class TrainSpec:
         """RL+L is trained with one RV (Wu et al.); above 5 % its policy is shared by every RV."""
         return LEADER_PENETRATION if self.role == "local" else self.penetration
 
+    def replace(self, **changes) -> TrainSpec:
+        """This spec with ``changes``, validated."""
+        return TrainSpec(**{**self.fields(), **changes})
+
     def leader_spec(self) -> TrainSpec:
-        """The frozen 5 % leader a follower policy trains behind (same kind, budget and seed)."""
-        return TrainSpec(**{**self.fields(), "penetration": LEADER_PENETRATION})
+        """The frozen 5 % leader a follower policy trains behind (same kind, budget and seed, and
+        the options a leader uses: ROLE_OPTIONS)."""
+        follower_only = [n for n in TrainOptions.model_fields if not ROLE_OPTIONS[n].allows("leader", self.controller)]
+        return TrainSpec(**{**{k: v for k, v in self.fields().items() if k not in follower_only},
+                            "penetration": LEADER_PENETRATION})
 
     def fields(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if k != "extra"}
+        """Every field, the structure first."""
+        return {**self.model_dump(exclude=set(TrainOptions.model_fields)), **self.options()}
 
     def key(self) -> str:
-        """Readable name + hash of everything that changes the trained policy (the reuse key)."""
-        data = {**self.fields(), "penetration": self.trained_penetration,
-                "hyper": {**PPO_HYPERPARAMETERS, "lr": self.lr}, "hidden": HIDDEN[self.role], "format": FORMAT[self.role]}
+        """Readable name + hash of everything that changes the trained policy (the reuse key): the
+        structure, the options as :func:`endurl.rl.options.key_options` gives them (a new option at
+        its default leaves every key alone), the hyperparameters, the role's network and format."""
+        data = {**self.model_dump(exclude=set(TrainOptions.model_fields)), **key_options(self),
+                "penetration": self.trained_penetration, "hyper": {**PPO_HYPERPARAMETERS, "lr": self.lr},
+                "hidden": HIDDEN[self.role], "format": FORMAT[self.role]}
         if self.role == "follower":
             data["leader"] = self.leader_spec().key()
-        if not self.select_seeds:  # with selection, the snapshot interval changes the result
-            data.pop("checkpoint_every")
-        else:
+        if self.select_seeds:  # with selection, the snapshot interval changes the result
             data["selection_format"] = SELECTION_FORMAT
-        for k, default in (("initial_action_std", None), ("perturb", False), ("reward_accel", "commanded"),
-                           ("forming_penalty", "always"), ("select_seeds", ()),
-                           ("ttc_penalty", False), ("ttc_penalty_below_s", 4.0),
-                           ("reward_scale", None)):  # keys from before these options
-            if data[k] == default:
-                data.pop(k)
         digest = hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:10]
         pct = f"{round(self.trained_penetration * 100, 6):g}"
         return f"{self.env}-{self.controller}-{self.role}-p{pct}-{digest}"
 
     def env_config(self, leader_policy_dir: str | None = None, csc_path: str | None = None) -> dict:
         """The env's keyword arguments; ``csc_path`` is a local copy of ``csc`` (an MLflow URI
-        cannot be resolved inside the sub-env processes)."""
+        cannot be resolved inside the sub-env processes). The options the role's env takes
+        (ROLE_OPTIONS) are passed when not at their defaults."""
         cfg = {"kind": ENV_KIND[self.role], "warmup_steps": self.warmup_steps, "horizon_steps": self.horizon_steps,
                "reward_scale": self.effective_reward_scale}
         if self.env == "ring":
@@ -287,16 +235,7 @@ class TrainSpec:
             cfg["csc"] = csc_path or self.csc
         if self.role in ("leader", "dispersed"):
             cfg["reward"] = REWARD_OF[self.controller]
-        if self.perturb:
-            cfg["perturb"] = True
-        if self.reward_accel != "commanded" and self.role == "leader":
-            cfg["reward_accel"] = self.reward_accel
-        if self.forming_penalty != "always" and self.role == "leader":
-            cfg["forming_penalty"] = self.forming_penalty
-        if self.ttc_penalty and self.role == "leader":
-            cfg["ttc_penalty"] = True
-            if self.ttc_penalty_below_s != 4.0:
-                cfg["ttc_penalty_below_s"] = self.ttc_penalty_below_s
+        cfg.update(env_options(self, self.role))
         if self.role == "follower":
             if leader_policy_dir is None:
                 raise ValueError("leader_policy_dir: a follower policy trains behind a leader policy")

@@ -27,7 +27,6 @@ learner: PPO's small minibatches ran 3× slower with two threads contending on t
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import fcntl
 import json
 import math
@@ -41,10 +40,9 @@ from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
 from endurl.rl.config import HIDDEN, LEADER_PENETRATION, MODULE_ID, OBS_SIZE, PPO_HYPERPARAMETERS, REWARD_OF, TrainSpec
 from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
 
-SPEC_OPTIONS = ("num_envs_per_env_runner", "train_batch_size", "minibatch_size", "csc", "ring_length_m",
-                "warmup_steps", "horizon_steps", "checkpoint_every", "lr", "entropy_coeff", "inflow_veh_per_h",
-                "initial_action_std", "perturb", "reward_accel", "forming_penalty", "select_seeds", "ttc_penalty",
-                "ttc_penalty_below_s", "reward_scale")
+# the TrainSpec fields train_policy takes as keyword options (the others are its arguments)
+SPEC_OPTIONS = tuple(n for n in TrainSpec.model_fields
+                     if n not in ("controller", "env", "penetration", "iterations", "seed", "num_env_runners"))
 STATE_FILE = "train_state.json"
 SELECTION_FILE = "selection.csv"  # one row per validated checkpoint
 SELECTED_DIR = "selected_checkpoint"  # the validated checkpoint the policy keeps
@@ -548,7 +546,7 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
     spec = TrainSpec(controller=policy, env=env, penetration=penetration, iterations=iterations, seed=seed,
                      num_env_runners=num_env_runners, **options)
     if spec.role == "local" and spec.penetration != LEADER_PENETRATION:
-        spec = dataclasses.replace(spec, penetration=LEADER_PENETRATION)  # RL+L: trained with one RV
+        spec = spec.replace(penetration=LEADER_PENETRATION)  # RL+L: trained with one RV
     out = Path(out_dir if out_dir is not None else Path.cwd() / f"train-{spec.key()}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     cache = Path(cache_dir).resolve() if cache_dir is not None else default_cache_dir(out)

@@ -1,0 +1,224 @@
+"""The training options that change what a policy learns, declared once (docs/method.md §5).
+
+:class:`TrainOptions` holds each option's type, range, default and meaning (the text under it);
+:data:`ROLE_OPTIONS` says which roles may set it and whose env takes it as a keyword argument.
+:class:`endurl.rl.config.TrainSpec` is a ``TrainOptions`` plus the structure and budget of one
+policy; the sweep file's train stage (:mod:`endurl.experiments.schema`) and
+``jobs/train_policy.py`` build their option fields from ``TrainOptions.model_fields``. Light to
+import (pydantic, no Ray, no SUMO): the sweep schema imports it.
+
+Roles (:func:`role_of`): ``leader`` (the ring RV at 5 %, and a platoon's leader above 5 %),
+``follower`` (a ring platoon's followers above 5 %, behind the frozen 5 % leader), ``local``
+(RL+L), ``dispersed`` (EnduRL's RVs in the bottleneck), ``global`` (RL+G).
+
+The policy key (``TrainSpec.key``) holds an option only when it differs from its default, so
+that a new option leaves the keys of the policies trained before it alone; a :class:`KeyRule`
+in a field's annotation says otherwise.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo
+
+from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
+
+ROLES = ("leader", "follower", "local", "dispersed", "global")
+RING_ROLES = ("leader", "follower", "local")
+# a follower takes the ring leader's options for its frozen 5 % leader (TrainSpec.leader_spec)
+RING_LEADER_ROLES = ("leader", "follower")
+
+# the envs' enumerations (endurl/envs/rewards.py, which imports pandas: too slow for the sweep
+# schema), written again here; tests/test_train_options.py checks that they agree
+RewardAccel = Literal["commanded", "realised", "larger"]  # endurl/envs/rewards.py REWARD_ACCELS
+FormingPenalty = Literal["always", "accelerating"]  # endurl/envs/rewards.py FORMING_PENALTIES
+FollowerReward = Literal["paper", "headway"]  # endurl/envs/rewards.py FOLLOWER_REWARDS
+Seed = Annotated[int, Field(ge=0, lt=2**31)]
+NonNegative = Annotated[float, Field(ge=0)]
+
+LEARNING_RATE = 5e-5  # docs/method.md §5
+ENTROPY_START, ENTROPY_END = 0.1, 0.01  # docs/method.md §5, linear over the budget
+TTC_PENALTY_BELOW_S = 4.0  # the critical TTC of docs/method.md §6.1 (endurl.metrics.safety.CRITICAL_TTC_S)
+CHECKPOINT_EVERY = 10
+
+
+@dataclass(frozen=True)
+class KeyRule:
+    """How an option enters the policy key, where not by the default rule (only when it differs
+    from its default)."""
+
+    at_default: bool = False  # at its default too: the options the first key format had
+    only_with: str | None = None  # only when this other option is not at its default (it matters only then)
+
+
+def _unique(values: tuple) -> tuple:
+    repeated = sorted({v for v in values if values.count(v) > 1})
+    if repeated:
+        raise ValueError(f"repeated entries {repeated}")
+    return values
+
+
+def _needs_ttc_penalty(value: float, info: ValidationInfo) -> float:
+    if value != TTC_PENALTY_BELOW_S and not info.data.get("ttc_penalty"):
+        raise ValueError("sets the TTC penalty's threshold: turn on ttc_penalty with it")
+    return value
+
+
+class TrainOptions(BaseModel):
+    """What a policy learns beyond its structure and budget. Types are strict (no ``"0.5"`` for
+    0.5, no ``True`` for 1); a list is taken for a tuple. Invalid values raise ``ValueError``
+    with one line naming the field (:func:`one_line`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, use_attribute_docstrings=True)
+
+    lr: Annotated[float, Field(gt=0, lt=1), KeyRule(at_default=True)] = LEARNING_RATE
+    """PPO learning rate (docs/method.md §5)"""
+    entropy_coeff: Annotated[tuple[NonNegative, ...], Field(min_length=2, max_length=2, strict=False),
+                             KeyRule(at_default=True)] = (ENTROPY_START, ENTROPY_END)
+    """entropy coefficient (start, end), annealed linearly over the budget (docs/method.md §5)"""
+    initial_action_std: Annotated[float, Field(gt=0, le=RV_ACCEL_BOUND_MPS2)] | None = None
+    """the Gaussian policy's action std (m/s²) before training; none: RLlib's, 3 m/s² on the ±3 m/s² box"""
+    reward_scale: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    """rewards × this in training (none: the role's, endurl/rl/config.py REWARD_SCALE); the critic's
+    targets scale with it"""
+    perturb: bool = False
+    """ring: train under the real-world perturbations of the HVs (docs/method.md §2.2)"""
+    reward_accel: RewardAccel = "commanded"
+    """ring leader: the a_n its reward charges: the commanded acceleration, the realised one (SUMO's
+    safe-speed braking included) or the larger of the two (endurl/envs/rewards.py)"""
+    forming_penalty: FormingPenalty = "always"
+    """ring safety+stability leader: the Forming penalty always (docs/method.md §5) or only when
+    a_n ≥ 0 (the reference code's rule)"""
+    ttc_penalty: bool = False
+    """ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (not in docs/method.md §5)"""
+    ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60),
+                                   AfterValidator(_needs_ttc_penalty)] = TTC_PENALTY_BELOW_S
+    """the TTC penalty's threshold in seconds (the default is the critical TTC of docs/method.md §6.1)"""
+    follower_reward: FollowerReward = "paper"
+    """platoon followers: the reward of docs/method.md §5 ("paper") or its "headway" form (§8)"""
+    select_seeds: Annotated[tuple[Seed, ...], Field(strict=False), AfterValidator(_unique)] = ()
+    """ring leader: validation seeds (never the evaluation's) on which every checkpoint is evaluated
+    under the perturbed protocol; the policy keeps the best one (endurl/experiments/selection.py).
+    Empty: the last iteration"""
+    checkpoint_every: Annotated[int, Field(ge=1), KeyRule(at_default=True, only_with="select_seeds")] = \
+        CHECKPOINT_EVERY
+    """iterations between checkpoints; with select_seeds each one is validated"""
+
+    def __init__(self, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as e:
+            raise ValueError(one_line(e)) from None
+
+    def is_set(self, name: str) -> bool:
+        """The option ``name`` differs from its default."""
+        return getattr(self, name) != TrainOptions.model_fields[name].default
+
+    def options(self) -> dict:
+        """The options' values (the fields of :class:`TrainOptions` only)."""
+        return {name: getattr(self, name) for name in TrainOptions.model_fields}
+
+
+@dataclass(frozen=True)
+class OptionUse:
+    """Who uses an option: the ``roles`` that may set it (as ``who`` says in an error), only for
+    these ``controllers`` (empty: any), and the roles whose env takes it as a keyword argument of
+    the same name (``env``, when not at its default; the others act in the trainer)."""
+
+    who: str = "every role"
+    roles: tuple[str, ...] = ROLES
+    env: tuple[str, ...] = ()
+    controllers: tuple[str, ...] = ()
+
+    def allows(self, role: str, controller: str) -> bool:
+        return role in self.roles and (not self.controllers or controller in self.controllers)
+
+
+_RING_LEADER = "the ring leader (and a platoon's leader)"
+# which role may use which option (docs/method.md §5: the ring leader's reward, the followers'
+# reward, the bottleneck's); every field of TrainOptions has its row
+ROLE_OPTIONS: dict[str, OptionUse] = {
+    "lr": OptionUse(),
+    "entropy_coeff": OptionUse(),
+    "initial_action_std": OptionUse(),
+    "reward_scale": OptionUse(),  # the env always gets the scale in force (TrainSpec.effective_reward_scale)
+    "perturb": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
+    "reward_accel": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
+    "forming_penalty": OptionUse("the ring safety+stability leader (and a platoon's leader)", RING_LEADER_ROLES,
+                                 env=("leader",), controllers=("endurl_safety",)),
+    "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
+    "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
+    "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
+    "select_seeds": OptionUse(_RING_LEADER, RING_LEADER_ROLES),
+    "checkpoint_every": OptionUse(),
+}
+
+
+def role_of(controller: str, env: str, penetration: float) -> str:
+    """The role a policy of ``controller`` trained for ``env`` at ``penetration`` plays."""
+    if controller == "rl_local":
+        return "local"
+    if controller == "rl_global":
+        return "global"
+    if env == "bottleneck":
+        return "dispersed"
+    from endurl.envs.scenario import ring_rv_count
+
+    return "leader" if ring_rv_count(penetration) == 1 else "follower"
+
+
+def role_problems(options: TrainOptions, role: str, controller: str) -> list[str]:
+    """One message per option set that ``role`` (of ``controller``) does not use."""
+    out = []
+    for name, use in ROLE_OPTIONS.items():
+        if options.is_set(name) and not use.allows(role, controller):
+            whose = f"{controller} (role {role!r})" if role in use.roles else f"role {role!r}"
+            out.append(f"{name}: only {use.who} uses it, not {whose}")
+    return out
+
+
+def for_role(values: Mapping[str, Any], role: str, controller: str) -> dict:
+    """The entries of ``values`` (option name → value) that ``role`` of ``controller`` uses."""
+    return {k: v for k, v in values.items() if ROLE_OPTIONS[k].allows(role, controller)}
+
+
+def env_options(options: TrainOptions, role: str) -> dict:
+    """The options that ``role``'s env takes as keyword arguments, those not at their defaults."""
+    return {name: getattr(options, name) for name, use in ROLE_OPTIONS.items()
+            if role in use.env and options.is_set(name)}
+
+
+def key_options(options: TrainOptions) -> dict:
+    """The options as they enter the policy key: those not at their defaults, and as their
+    :class:`KeyRule` says."""
+    out = {}
+    for name, field in TrainOptions.model_fields.items():
+        rule = next((m for m in field.metadata if isinstance(m, KeyRule)), KeyRule())
+        if rule.only_with is not None and not options.is_set(rule.only_with):
+            continue
+        if rule.at_default or options.is_set(name):
+            out[name] = getattr(options, name)
+    return out
+
+
+def field_path(loc: tuple) -> str:
+    """``('select_seeds', 1)`` → ``select_seeds[1]``."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else ("." if out else "") + str(part)
+    return out
+
+
+def one_line(exc: ValidationError) -> str:
+    """``field: problem`` for every problem of ``exc``, on one line."""
+    lines = []
+    for err in exc.errors():
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] != "value_error":
+            msg = f"{msg} (got {err.get('input')!r})"
+        where = field_path(tuple(err["loc"]))
+        lines.append(f"{where}: {msg}" if where else msg)
+    return "; ".join(dict.fromkeys(lines))
+
