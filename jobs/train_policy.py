@@ -98,9 +98,9 @@ def main(argv=None) -> int:
         return 2
     out = args.out or ROOT / "results" / "policies" / spec.key()
     if spec.select_seeds:
-        from endurl.experiments.selection import ring_leader_validator
+        from endurl.experiments.selection import checkpoint_validator
 
-        options["validator"] = ring_leader_validator(spec.controller, spec.select_seeds, spec.ring_length_m)
+        options["validator"] = checkpoint_validator
     uri = None
     if not args.no_mlflow:
         uri = args.tracking_uri or f"sqlite:///{(ROOT / 'mlruns' / 'mlflow.db').resolve()}"

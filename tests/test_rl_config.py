@@ -64,10 +64,10 @@ def test_key_changes_with_what_changes_the_policy_only():
 
 
 def test_options_added_later_keep_the_keys_of_policies_trained_before():
-    # keys of the policy format 2 (no value clip, scaled rewards): options added since at their
-    # defaults leave them alone, so cached policies stay valid
+    # keys of the policy format 2 (no value clip, scaled rewards; followers 3): options added since
+    # at their defaults leave them alone, so cached policies stay valid
     assert TrainSpec("endurl_safety").key() == "ring-endurl_safety-leader-p5-c01c146082"
-    assert TrainSpec("endurl_safety", penetration=0.2, csc="x").key() == "ring-endurl_safety-follower-p20-35016863e1"
+    assert TrainSpec("endurl_safety", penetration=0.2, csc="x").key() == "ring-endurl_safety-follower-p20-282e75d62a"
     assert TrainSpec("rl_global", env="bottleneck").key() == "bottleneck-rl_global-global-p5-002ccb9b6b"
 
 
@@ -97,7 +97,7 @@ def test_perturbed_training_reaches_the_env_config():
     ({"controller": "endurl_safety", "select_seeds": 5}, "select_seeds"),
     ({"controller": "endurl_safety", "select_seeds": [1, 1]}, "select_seeds"),
     ({"controller": "endurl_safety", "select_seeds": [-1]}, "select_seeds"),
-    ({"controller": "rl_local", "select_seeds": [1000]}, "select_seeds"),
+    ({"controller": "rl_global", "env": "bottleneck", "select_seeds": [1000]}, "select_seeds"),
     ({"controller": "endurl_safety", "ttc_penalty": 1}, "ttc_penalty"),
     ({"controller": "rl_local", "ttc_penalty": True}, "ttc_penalty"),
     ({"controller": "endurl_safety", "ttc_penalty": True, "ttc_penalty_below_s": -1}, "ttc_penalty_below_s"),

@@ -47,8 +47,19 @@ def main(tmp):
     except ValueError as e:
         out["no_validator"] = str(e)
     sel = train_policy("endurl_safety", iterations=2, out_dir=tmp / "selected", select_seeds=[1000],
-                       checkpoint_every=1, validator=fake_validator, **tiny)
+                       checkpoint_every=1, validator=lambda spec: fake_validator, **tiny)
     out["selected"] = {**sel.metrics, "seen": seen, "figures": sorted(sel.figures)}
+    # a follower selects its own checkpoints, driving the platoon behind its (selected) leader
+    validated = []
+    def per_spec(spec):
+        def score(d):
+            meta = json.loads((d / "policy.json").read_text())
+            validated.append([spec.role, spec.trained_penetration, meta["leader"], (d / "leader" / "policy.json").is_file()])
+            return {"score": 1.0}
+        return score
+    fsel = train_policy("endurl_safety", penetration=0.2, iterations=1, out_dir=tmp / "fsel", select_seeds=[1000],
+                        checkpoint_every=1, validator=per_spec, **tiny)
+    out["follower_selection"] = {"validated": validated, "selected_iteration": fsel.metrics.get("selected_iteration")}
     # selection only observes: the last checkpoint is the one of the same run without selection
     import torch
     from ray.rllib.core.rl_module.rl_module import RLModule
@@ -63,7 +74,7 @@ def main(tmp):
     from endurl.experiments.selection import ring_leader_validator
     short = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
     real = train_policy("endurl_safety", iterations=1, out_dir=tmp / "validated", select_seeds=[3],
-                        validator=ring_leader_validator("endurl_safety", [3], 260.0, **short), **tiny)
+                        validator=lambda spec: ring_leader_validator("endurl_safety", [3], 260.0, **short), **tiny)
     out["validated"] = real.metrics
     out["validated_rows"] = (tmp / "validated" / "policy" / "selection.csv").read_text()
     ray.shutdown()
@@ -206,6 +217,15 @@ def test_checkpoint_selection_keeps_the_best_validated_checkpoint(trained):
     assert filecmp.dircmp(kept, last).diff_files or filecmp.dircmp(kept, last).common_funny
     assert out["selected"]["policy_key"] != out["leader"]["policy_key"]
     assert out["selection_observes_only"]
+
+
+@pytest.mark.integration
+def test_a_follower_selects_its_checkpoints_in_the_platoon(trained):
+    _, out = trained
+    fs = out["follower_selection"]
+    # the leader first (alone), then the follower's checkpoint with the leader beside it
+    assert fs["validated"] == [["leader", 0.05, None, False], ["follower", 0.2, "leader", True]]
+    assert fs["selected_iteration"] == 1
 
 
 @pytest.mark.integration

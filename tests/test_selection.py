@@ -91,3 +91,13 @@ def test_an_efficiency_checkpoint_scores_its_throughput_over_idms():
     assert out["score"] == pytest.approx(1.2) and out["note"] == "eligible"
     crash = efficiency_selection_score([clean({"throughput_veh_per_h": 2000.0, "collisions": 1})], [idm])
     assert crash["score"] is None and crash["throughput_ratio"] == pytest.approx(2.0)
+
+
+def test_rl_local_checkpoints_must_also_stabilise_the_ring():
+    from endurl.experiments.selection import efficiency_selection_score
+
+    idm = {"throughput_veh_per_h": 1000.0}
+    runs = [clean({"throughput_veh_per_h": 1050.0}), clean({"throughput_veh_per_h": 1050.0}, stable=False)]
+    assert efficiency_selection_score(runs, [idm, idm])["score"] == pytest.approx(1.05)
+    out = efficiency_selection_score(runs, [idm, idm], stable=True)
+    assert out["score"] is None and out["note"].startswith("not stable on 1 of 2")

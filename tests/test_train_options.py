@@ -129,7 +129,8 @@ def test_keys_of_cached_policies_stay_as_they_were():
 
 
 @pytest.mark.parametrize("kwargs, key", [
-    # keys computed before the options model existed (every role, most options)
+    # keys computed before the options model existed (every role, most options); the followers' as of their
+    # format 3 (they select their own checkpoints)
     ({"controller": "endurl_safety"}, "ring-endurl_safety-leader-p5-c01c146082"),
     ({"controller": "endurl_safety", "perturb": True}, "ring-endurl_safety-leader-p5-c5088a7254"),
     ({"controller": "endurl_safety", "forming_penalty": "accelerating"}, "ring-endurl_safety-leader-p5-49fa58799c"),
@@ -140,17 +141,17 @@ def test_keys_of_cached_policies_stay_as_they_were():
      "ring-endurl_safety-leader-p5-a50726f32a"),
     ({"controller": "endurl_safety", "perturb": True, "ttc_penalty": True, "forming_penalty": "accelerating",
       "reward_scale": 0.01}, "ring-endurl_safety-leader-p5-da6accb14f"),
-    ({"controller": "endurl_safety", "penetration": 0.2}, "ring-endurl_safety-follower-p20-0a62cab9a1"),
-    ({"controller": "endurl_safety", "penetration": 0.2, "csc": "x"}, "ring-endurl_safety-follower-p20-35016863e1"),
+    ({"controller": "endurl_safety", "penetration": 0.2}, "ring-endurl_safety-follower-p20-467654b465"),
+    ({"controller": "endurl_safety", "penetration": 0.2, "csc": "x"}, "ring-endurl_safety-follower-p20-282e75d62a"),
     ({"controller": "endurl_safety", "penetration": 0.2, "reward_accel": "larger"},
-     "ring-endurl_safety-follower-p20-190a17e7c7"),
+     "ring-endurl_safety-follower-p20-6ebd8dbb58"),
     ({"controller": "endurl_safety", "penetration": 0.2, "perturb": True, "reward_accel": "larger",
       "initial_action_std": 0.3, "entropy_coeff": (0.01, 0.001), "select_seeds": (1000, 1001, 1002, 1003),
-      "checkpoint_every": 20, "iterations": 120}, "ring-endurl_safety-follower-p20-a37f207989"),
+      "checkpoint_every": 20, "iterations": 120}, "ring-endurl_safety-follower-p20-48842093a7"),
     ({"controller": "endurl_efficiency", "penetration": 0.4, "select_seeds": [1000], "checkpoint_every": 5},
-     "ring-endurl_efficiency-follower-p40-ba5cc427a0"),
+     "ring-endurl_efficiency-follower-p40-e3720373d3"),
     ({"controller": "endurl_efficiency", "penetration": 0.4, "reward_scale": 0.05},
-     "ring-endurl_efficiency-follower-p40-4e282a756e"),
+     "ring-endurl_efficiency-follower-p40-4f34447d3d"),
     ({"controller": "rl_local", "penetration": 0.2}, "ring-rl_local-local-p5-509bf84b01"),
     ({"controller": "rl_local", "penetration": 0.2, "perturb": True}, "ring-rl_local-local-p5-d301df316c"),
     ({"controller": "rl_local", "penetration": 0.2, "initial_action_std": 0.3}, "ring-rl_local-local-p5-438efc443e"),

@@ -27,11 +27,13 @@ of the final run were looked at:
 A platoon's follower checkpoint (:func:`platoon_selection_score`) drives the platoon behind its
 frozen leader and must also be clean (no collision, SUMO overrides on < 1 % of RV steps) and keep
 every follower ≥ 1 m behind the RV ahead. An efficiency checkpoint
-(:func:`efficiency_selection_score`) is scored by its ring throughput over IDM's, when clean.
+(:func:`efficiency_selection_score`) is scored by its ring throughput over IDM's, when clean; so is
+RL+L's, which must also stabilise the ring.
 """
 from __future__ import annotations
 
 import math
+from functools import partial
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -105,14 +107,17 @@ def platoon_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> d
     return out
 
 
-def efficiency_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
+def efficiency_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict], stable: bool = False) -> dict:
     """An efficiency checkpoint: score the ring throughput over IDM's on the same seeds (means),
-    eligible only when its runs are clean (no collision, overrides < 1 % of RV steps)."""
+    eligible only when its runs are clean (no collision, overrides < 1 % of RV steps) and, with
+    ``stable`` (RL+L, a stabilising controller), when the RVs stabilise the ring on every seed."""
     if not runs or len(idm_runs) != len(runs):
         raise ValueError(f"idm_runs: need one IDM run per validation seed ({len(runs)}), got {len(idm_runs)}")
     flow, idm_flow = _values(runs, "throughput_veh_per_h"), _values(idm_runs, "throughput_veh_per_h")
     ratio = (sum(flow) / len(flow)) / (sum(idm_flow) / len(idm_flow))
     why = _clean(runs)
+    if stable and not all(r.get("stable") for r in runs):
+        why.insert(0, f"not stable on {sum(not r.get('stable') for r in runs)} of {len(runs)} seeds")
     return {"score": None if why or not math.isfinite(ratio) else ratio, "throughput_ratio": ratio,
             "throughput_mean": sum(flow) / len(flow), "idm_throughput_mean": sum(idm_flow) / len(idm_flow),
             "override_share_max": max(_values(runs, "override_share_rv")),
@@ -131,6 +136,13 @@ def _table_mean(values: Sequence[float]) -> float:
 
     cell = summarize(values, "ttc_worst_s")
     return math.inf if cell["n"] and cell["n_inf"] == cell["n"] else cell["mean"]
+
+
+def checkpoint_validator(spec) -> Callable[[Path], dict]:
+    """The scorer of ``spec``'s checkpoints (a :class:`endurl.rl.config.TrainSpec` with
+    ``select_seeds``): :func:`ring_leader_validator` on its validation seeds at the penetration it
+    trains for. ``endurl.rl.train.train_policy(validator=checkpoint_validator)``."""
+    return ring_leader_validator(spec.controller, spec.select_seeds, spec.ring_length_m, spec.trained_penetration)
 
 
 def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: float,
@@ -160,6 +172,8 @@ def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: 
 
     if controller == "endurl_efficiency":
         score = efficiency_selection_score
+    elif controller == "rl_local":
+        score = partial(efficiency_selection_score, stable=True)
     else:
         score = selection_score if ring_rv_count(penetration) == 1 else platoon_selection_score
 

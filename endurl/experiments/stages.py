@@ -596,13 +596,9 @@ def train_policy_trial(params: dict, out_dir: Path, context: dict) -> dict:
     # lineage and the parent (stage) run come from the driver (docs/sweeps.md, "Finding things in MLflow")
     tags = {**context.get("run_tags", {}), "trial_key": context["key"], "sweep": context["sweep"]} if "key" in context else {}
     params = {k: v for k, v in params.items() if k != "selection_format"}  # in the trial key only
-    validator = None
-    if params.get("select_seeds"):
-        from endurl.envs.ring import RING_LENGTH_M
-        from endurl.experiments.selection import ring_leader_validator
+    from endurl.experiments.selection import checkpoint_validator
 
-        validator = ring_leader_validator(params["policy"], params["select_seeds"],
-                                          params.get("ring_length_m", RING_LENGTH_M))
+    validator = checkpoint_validator if params.get("select_seeds") else None
     out = train_policy(out_dir=out_dir, mlflow_tracking_uri=context.get("tracking_uri"),
                        mlflow_experiment=context.get("experiment", "train"),
                        mlflow_artifact_root=context.get("artifact_root"), mlflow_tags=tags, csc="auto",

@@ -68,7 +68,8 @@ ENVS = get_args(EnvName)
 # 3 = a checkpoint safe on every validation seed with WAR ≥ 0.8 outranks one safe only on the mean
 SELECTION_FORMAT = 3
 # 2: no value clip, scaled rewards
-FORMAT = {"leader": 2, "follower": 2, "local": 2, "dispersed": 2, "global": 2}
+# follower 3: selects its own checkpoints (driving the platoon) where select_seeds chose the leader's only
+FORMAT = {"leader": 2, "follower": 3, "local": 2, "dispersed": 2, "global": 2}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
 LEADER_PENETRATION = 0.05  # SPEC §1.1: one RV; the leader policy of every platoon
 MULTI_AGENT_ROLES = ("follower", "dispersed")

@@ -99,7 +99,7 @@ class TrainOptions(BaseModel):
     follower_reward: FollowerReward = "paper"
     """platoon followers: the reward of docs/method.md §5 ("paper") or its "headway" form (§8)"""
     select_seeds: Annotated[tuple[Seed, ...], Field(strict=False), AfterValidator(_unique)] = ()
-    """ring leader: validation seeds (never the evaluation's) on which every checkpoint is evaluated
+    """ring roles: validation seeds (never the evaluation's) on which every checkpoint is evaluated
     under the perturbed protocol; the policy keeps the best one (endurl/experiments/selection.py).
     Empty: the last iteration"""
     checkpoint_every: Annotated[int, Field(ge=1), KeyRule(at_default=True, only_with="select_seeds")] = \
@@ -151,7 +151,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
-    "select_seeds": OptionUse(_RING_LEADER, RING_LEADER_ROLES),
+    "select_seeds": OptionUse("a ring role (leader, follower, local)", RING_ROLES),
     "checkpoint_every": OptionUse(),
 }
 

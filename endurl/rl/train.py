@@ -221,10 +221,11 @@ class Selection:
     eligible). The best score so far (ties: the later checkpoint) is kept in ``selected_checkpoint/``;
     every row is in ``selection.csv``, so a resumed run knows its best."""
 
-    def __init__(self, spec: TrainSpec, policy_dir: Path, validator, echo) -> None:
+    def __init__(self, spec: TrainSpec, policy_dir: Path, validator, echo, leader_dir: Path | None = None) -> None:
         import pandas as pd
 
         self.spec, self.dir, self.validator, self.echo = spec, policy_dir, validator, echo
+        self.leader_dir = leader_dir  # a follower's checkpoints drive the platoon behind this leader
         f = policy_dir / SELECTION_FILE
         self.rows = pd.read_csv(f).to_dict("records") if f.is_file() else []
         self.validation_s = sum(float(r.get("validation_s", 0.0)) for r in self.rows)
@@ -246,7 +247,9 @@ class Selection:
         shutil.copytree(ckpt, snap / CHECKPOINT_DIR)
         if csc_path:
             shutil.copyfile(csc_path, snap / CSC_FILE)
-        _write_meta(self.spec, snap, {"iterations_done": iteration}, None)
+        if self.leader_dir is not None:
+            os.symlink(self.leader_dir.resolve(), snap / "leader", target_is_directory=True)
+        _write_meta(self.spec, snap, {"iterations_done": iteration}, self.leader_dir)
         out = _without_touching_rngs(self.validator, snap)
         score = out.get("score")
         best = self.best()
@@ -277,8 +280,8 @@ class Selection:
 def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget_s: float | None,
          echo, tracking_uri: str | None = None, validator=None) -> dict:
     """Train (or resume) ``spec`` into ``policy_dir``; returns the summary of the run. With
-    ``spec.select_seeds``, every checkpoint goes through ``validator`` (:class:`Selection`)."""
-    select = bool(spec.select_seeds) and spec.role == "leader"  # a follower's select_seeds are its leader's
+    ``spec.select_seeds``, every checkpoint goes through ``validator(spec)`` (:class:`Selection`)."""
+    select = bool(spec.select_seeds)
     if select and validator is None:
         raise ValueError("select_seeds: checkpoint selection needs a validator (the sweep's train stage and "
                          "jobs/train_policy.py supply the evaluation protocol's)")
@@ -302,7 +305,7 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
     algo = ppo_config(spec, str(leader_dir) if leader_dir else None, csc_path, remote_runners=remote).build_algo()
     rows: list[dict] = []
     done, elapsed_before = 0, 0.0
-    selection = Selection(spec, policy_dir, validator, echo) if select else None
+    selection = Selection(spec, policy_dir, validator(spec), echo, leader_dir) if select else None
     try:
         if state_path.is_file() and ckpt.is_dir():
             state = json.loads(state_path.read_text())
@@ -534,8 +537,9 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
     :class:`TrainSpec` fields (``num_envs_per_env_runner``, ``train_batch_size``,
     ``minibatch_size``, ``csc``, ``ring_length_m``, ``warmup_steps``, ``horizon_steps``,
     ``checkpoint_every``, ...); ``csc="auto"`` takes the newest ring CSC of ``mlflow_experiment``.
-    With ``select_seeds``, ``validator(policy_dir) -> {"score": float | None, ...}`` scores each
-    checkpoint and the best one is kept (:class:`Selection`)."""
+    With ``select_seeds``, ``validator(spec)`` gives the scorer of the checkpoints of ``spec`` (the
+    policy's, and a follower's leader's): ``scorer(policy_dir) -> {"score": float | None, ...}``,
+    and the best checkpoint is kept (:class:`Selection`)."""
     if options.get("csc") == "auto":  # the sweep's own CSC, else the ground-truth-label fallback
         options["csc"] = find_csc(mlflow_tracking_uri, mlflow_experiment, env)
     unknown = [k for k in options if k not in SPEC_OPTIONS]
@@ -568,7 +572,7 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
         "role": spec.role, "csc_source": meta.get("csc_source"), "policy_dir": str(policy_dir),
         "policy_key": spec.key(), "trained_penetration": spec.trained_penetration,
     }
-    if spec.select_seeds and spec.role == "leader":
+    if spec.select_seeds:
         metrics.update(selected_iteration=meta.get("selected_iteration"), selected_score=meta.get("selected_score"),
                        validation_time_s=meta.get("validation_time_s"))
         if (policy_dir / SELECTION_FILE).is_file():
