@@ -276,3 +276,28 @@ def test_a_controller_can_have_its_own_penetrations_and_a_learned_one_runs_where
     msg = error_of(with_("stages.evaluate.controller_penetrations", {"lacc": [0.05]}))
     assert "stages.evaluate.controller_penetrations.lacc" in msg and "not one of this stage's controllers" in msg
     assert "endurl_safety_shielded" in error_of(with_("stages.train", {"policies": ["endurl_safety_shielded"]}))
+
+
+def test_each_policy_can_have_its_own_recipe():
+    data = copy.deepcopy(BASE)
+    data["stages"]["train"] = {
+        "policies": ["endurl_safety", "endurl_efficiency", "rl_local"], "envs": ["ring"], "penetrations": [0.05, 0.2],
+        "iterations": 50, "reward_accel": "larger", "ppo": {"initial_action_std": 0.3},
+        "recipes": {"endurl_efficiency": {"iterations": 150, "ppo": {"entropy_coeff": [0.01, 0.001]}},
+                    "endurl_safety": {"follower_reward": "headway", "select_seeds": [1000, 1001]},
+                    "rl_local": {"perturb": True, "ppo": {"train_batch_size": 4500}}}}
+    plan = {sp.name: sp for sp in build_plan(parse_sweep(data), check_available=False)}
+    trials = {(t.params["policy"], t.params["penetration"]): t.params for t in plan["train"].trials}
+    eff = trials[("endurl_efficiency", 0.05)]
+    assert eff["iterations"] == 150 and eff["entropy_coeff"] == [0.01, 0.001] and eff["initial_action_std"] == 0.3
+    assert "follower_reward" not in eff and "select_seeds" not in eff  # endurl_safety's own
+    assert trials[("endurl_safety", 0.05)]["iterations"] == 50
+    assert trials[("endurl_safety", 0.05)]["select_seeds"] == [1000, 1001]
+    assert "follower_reward" not in trials[("endurl_safety", 0.05)]  # a follower's option, not its leader's
+    assert trials[("endurl_safety", 0.2)]["follower_reward"] == "headway"
+    local = trials[("rl_local", 0.05)]
+    assert local["perturb"] is True and local["train_batch_size"] == 4500 and "reward_accel" not in local
+    msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "recipes": {"rl_local": {"iterations": 5}}}))
+    assert "stages.train.recipes.rl_local" in msg and "not one of this stage's policies" in msg
+    assert "stages.train.recipes.endurl_safety.iterations" in error_of(
+        with_("stages.train", {"policies": ["endurl_safety"], "recipes": {"endurl_safety": {"iterations": 0}}}))

@@ -184,13 +184,13 @@ STAGE_OPTIONS = tuple(n for n in TrainOptions.model_fields if n not in PPO_OPTIO
 NONE_BY_DEFAULT = (*PPO_OPTIONS, "checkpoint_every")
 
 
-def _option_fields(names: tuple[str, ...]) -> dict:
+def _option_fields(names: tuple[str, ...], none_by_default: tuple[str, ...] = NONE_BY_DEFAULT) -> dict:
     out = {}
     for name in names:
         f = copy(TrainOptions.model_fields[name])
-        if name in NONE_BY_DEFAULT:
+        if name in none_by_default:
             f.default = None
-        out[name] = (f.annotation | None if name in NONE_BY_DEFAULT else f.annotation, f)
+        out[name] = (f.annotation | None if name in none_by_default else f.annotation, f)
     return out
 
 
@@ -205,6 +205,25 @@ class _PPOOverrides(Strict):
 
 PPOOptions = create_model("PPOOptions", __base__=_PPOOverrides, __module__=__name__, __doc__=_PPOOverrides.__doc__,
                           **_option_fields(PPO_OPTIONS))
+
+
+class _TrainRecipe(Strict):
+    """One policy's own settings where they differ from the train stage's (each key optional):
+    its budget and any training option, e.g. ``endurl_efficiency: {iterations: 150}``."""
+
+    iterations: Annotated[int, Field(ge=1)] | None = None
+    ppo: PPOOptions | None = None
+
+    def overrides(self) -> tuple[dict, dict]:
+        """``(options, ppo batch settings)`` written in this recipe, as JSON values."""
+        own = self.model_dump(mode="json", include=set(STAGE_OPTIONS), exclude_none=True)
+        ppo = self.ppo.model_dump(mode="json", exclude_none=True) if self.ppo else {}
+        return {**own, **{k: v for k, v in ppo.items() if k in PPO_OPTIONS}}, \
+            {k: v for k, v in ppo.items() if k not in PPO_OPTIONS}
+
+
+TrainRecipe = create_model("TrainRecipe", __base__=_TrainRecipe, __module__=__name__, __doc__=_TrainRecipe.__doc__,
+                           **_option_fields(STAGE_OPTIONS, STAGE_OPTIONS))
 
 
 class _TrainStage(Stage):
@@ -222,6 +241,15 @@ class _TrainStage(Stage):
     reuse: bool = True  # reuse a policy trained earlier with the same configuration
     time_budget_s: Annotated[float, Field(gt=0)] | None = None  # stop a policy's training after this wall time
     ppo: PPOOptions | None = None
+    # per policy: what its recipe sets differently from the stage (budget, options)
+    recipes: dict[TrainableName, TrainRecipe] = {}
+
+    @model_validator(mode="after")
+    def _recipes_of_trained_policies(self) -> _TrainStage:
+        for name in self.recipes:
+            if name not in self.policies:
+                raise _FieldError(("stages", "train", "recipes", name), f"{name} is not one of this stage's policies")
+        return self
 
     def options(self) -> dict:
         """The training options not at their defaults (``ppo``'s included), as JSON values."""

@@ -282,21 +282,25 @@ def plan_train(sweep: Sweep) -> list[Phase]:
     options = cfg.options()
     trials: list[Trial] = []
     for policy in cfg.policies:
+        recipe = cfg.recipes.get(policy)
+        own_options, own_batch = recipe.overrides() if recipe is not None else ({}, {})
+        iterations = recipe.iterations if recipe is not None and recipe.iterations else cfg.iterations
         for env in cfg.envs:
             if env not in CONTROLLER_ENVS.get(policy, ENVS):
                 continue
             rates = cfg.bottleneck_penetrations if env == "bottleneck" and cfg.bottleneck_penetrations else cfg.penetrations
             for p in rates:
-                params = {"policy": policy, "env": env, "penetration": p, "iterations": cfg.iterations,
+                params = {"policy": policy, "env": env, "penetration": p, "iterations": iterations,
                           "num_env_runners": cfg.num_env_runners, "seed": cfg.seed, "reuse": cfg.reuse}
                 if cfg.time_budget_s is not None:  # only when given: other sweeps keep their trial keys
                     params["time_budget_s"] = cfg.time_budget_s
                 if cfg.ppo is not None:  # the batch and runner overrides (its options are in options below)
                     params.update({k: v for k, v in cfg.ppo.model_dump(exclude=set(PPO_OPTIONS)).items()
                                    if v is not None})
-                # the options set, for the trials whose role uses them (a follower's select_seeds and
-                # reward options are its leader's); only when set: other sweeps keep their trial keys
-                params.update(for_role(options, role_of(policy, env, p), policy))
+                params.update(own_batch)
+                # the options set (the stage's, then the policy's recipe), for the trials whose role
+                # uses them; only when set: other sweeps keep their trial keys
+                params.update(for_role({**options, **own_options}, role_of(policy, env, p), policy))
                 if "select_seeds" in params:
                     from endurl.rl.config import SELECTION_FORMAT
 
