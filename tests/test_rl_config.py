@@ -154,3 +154,10 @@ def test_bottleneck_configs_one_shared_rv_policy_and_rl_global():
     g = ppo_config(TrainSpec("rl_global", env="bottleneck"))
     assert not g.is_multi_agent and g.model_config["fcnet_hiddens"] == [256, 256]
     assert g.env_config["kind"] == "bottleneck_global" and "reward" not in g.env_config
+
+
+def test_a_csc_does_not_change_the_policies_that_observe_no_stage():
+    for controller, env in (("rl_local", "ring"), ("rl_global", "bottleneck")):
+        plain = TrainSpec(controller, env=env)
+        assert TrainSpec(controller, env=env, csc="runs:/abc/csc/csc_state.pt").key() == plain.key()
+    assert TrainSpec("endurl_safety", csc="x").key() != TrainSpec("endurl_safety").key()

@@ -112,6 +112,7 @@ MULTI_AGENT_ENV_RUNNERS = 0
 
 
 Count = Annotated[int, Field(ge=1)]
+NO_STAGE_CONTROLLERS = ("rl_local", "rl_global")  # RL+L and RL+G: no CSC in their observation
 
 
 class TrainSpec(TrainOptions):
@@ -152,6 +153,8 @@ class TrainSpec(TrainOptions):
                                   ("train_batch_size", BATCH_DEFAULT[env])):
                 if data.get(name) is None:
                     data = {**data, name: default}
+        if isinstance(data, dict) and data.get("controller") in NO_STAGE_CONTROLLERS and data.get("csc") is not None:
+            data = {**data, "csc": None}  # they observe no congestion stage: a CSC changes nothing
         return data
 
     @model_validator(mode="after")
