@@ -58,6 +58,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--penetration", type=float, default=0.05)
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--leader-iterations", type=int, default=None, metavar="N",
+                   help="a follower (penetration > 5 %%): the iterations of its 5 %% leader (default: --iterations)")
     p.add_argument("--num-env-runners", type=int, default=0)
     p.add_argument("--num-envs-per-env-runner", type=int, default=16)
     p.add_argument("--train-batch-size", type=int, default=9000)
@@ -87,6 +89,8 @@ def main(argv=None) -> int:
     options = {"num_envs_per_env_runner": args.num_envs_per_env_runner, "train_batch_size": args.train_batch_size,
                    "minibatch_size": args.minibatch_size, "csc": args.csc, "warmup_steps": args.warmup_steps,
                    "horizon_steps": args.horizon_steps}
+    if args.leader_iterations is not None:
+        options["leader_iterations"] = args.leader_iterations
     for name in TrainOptions.model_fields:  # only what was given: the TrainSpec defaults otherwise
         if getattr(args, name) is not None:
             options[name] = getattr(args, name)

@@ -161,3 +161,14 @@ def test_a_csc_does_not_change_the_policies_that_observe_no_stage():
         plain = TrainSpec(controller, env=env)
         assert TrainSpec(controller, env=env, csc="runs:/abc/csc/csc_state.pt").key() == plain.key()
     assert TrainSpec("endurl_safety", csc="x").key() != TrainSpec("endurl_safety").key()
+
+
+def test_a_follower_may_train_for_fewer_iterations_than_its_leader():
+    lead = TrainSpec("endurl_safety", iterations=50)
+    f = TrainSpec("endurl_safety", penetration=0.2, iterations=20, leader_iterations=50)
+    assert f.leader_spec().key() == lead.key() and f.leader_spec().iterations == 50
+    assert f.key() != TrainSpec("endurl_safety", penetration=0.2, iterations=20).key()
+    # without it the leader trains as long as the follower: keys as before
+    assert TrainSpec("endurl_safety", penetration=0.2, iterations=50, leader_iterations=None).leader_spec().key() == lead.key()
+    with pytest.raises(ValueError, match="leader_iterations"):
+        TrainSpec("endurl_safety", iterations=20, leader_iterations=50)

@@ -284,7 +284,8 @@ def test_each_policy_can_have_its_own_recipe():
         "policies": ["endurl_safety", "endurl_efficiency", "rl_local"], "envs": ["ring"], "penetrations": [0.05, 0.2],
         "iterations": 50, "reward_accel": "larger", "ppo": {"initial_action_std": 0.3},
         "recipes": {"endurl_efficiency": {"iterations": 150, "ppo": {"entropy_coeff": [0.01, 0.001]}},
-                    "endurl_safety": {"follower_reward": "headway", "select_seeds": [1000, 1001]},
+                    "endurl_safety": {"follower_reward": "headway", "select_seeds": [1000, 1001],
+                                      "follower_iterations": 30},
                     "rl_local": {"perturb": True, "ppo": {"train_batch_size": 4500}}}}
     plan = {sp.name: sp for sp in build_plan(parse_sweep(data), check_available=False)}
     trials = {(t.params["policy"], t.params["penetration"]): t.params for t in plan["train"].trials}
@@ -295,6 +296,7 @@ def test_each_policy_can_have_its_own_recipe():
     assert trials[("endurl_safety", 0.05)]["select_seeds"] == [1000, 1001]
     assert "follower_reward" not in trials[("endurl_safety", 0.05)]  # a follower's option, not its leader's
     assert trials[("endurl_safety", 0.2)]["follower_reward"] == "headway"
+    assert (trials[("endurl_safety", 0.2)]["iterations"], trials[("endurl_safety", 0.2)]["leader_iterations"]) == (30, 50)
     local = trials[("rl_local", 0.05)]
     assert local["perturb"] is True and local["train_batch_size"] == 4500 and "reward_accel" not in local
     msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "recipes": {"rl_local": {"iterations": 5}}}))

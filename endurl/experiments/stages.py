@@ -292,6 +292,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
             for p in rates:
                 params = {"policy": policy, "env": env, "penetration": p, "iterations": iterations,
                           "num_env_runners": cfg.num_env_runners, "seed": cfg.seed, "reuse": cfg.reuse}
+                if recipe is not None and recipe.follower_iterations and role_of(policy, env, p) == "follower":
+                    params.update(iterations=recipe.follower_iterations, leader_iterations=iterations)
                 if cfg.time_budget_s is not None:  # only when given: other sweeps keep their trial keys
                     params["time_budget_s"] = cfg.time_budget_s
                 if cfg.ppo is not None:  # the batch and runner overrides (its options are in options below)

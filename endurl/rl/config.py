@@ -135,6 +135,8 @@ class TrainSpec(TrainOptions):
     warmup_steps: Annotated[int, Field(ge=0)] | None = None  # None: the env's (ring 2500, bottleneck 100)
     horizon_steps: Count | None = None  # None: the env's (ring 4500, bottleneck 1300)
     inflow_veh_per_h: Annotated[float, Field(gt=0, allow_inf_nan=False)] = BOTTLENECK_INFLOW_VEH_PER_H
+    # a follower: the iterations of the 5 % leader it trains behind (None: its own ``iterations``)
+    leader_iterations: Count | None = None
 
     def __init__(self, controller: str | None = None, /, **data) -> None:
         if controller is not None:
@@ -166,6 +168,8 @@ class TrainSpec(TrainOptions):
             problems.append(f"minibatch_size: must not exceed train_batch_size ({self.minibatch_size} > "
                             f"{self.train_batch_size})")
         problems += role_problems(self, self.role, self.controller)
+        if self.leader_iterations is not None and self.role != "follower":
+            problems.append(f"leader_iterations: only a platoon follower trains behind a leader, not role {self.role!r}")
         if problems:
             raise ValueError("; ".join(problems))
         return self
@@ -199,11 +203,12 @@ class TrainSpec(TrainOptions):
         return TrainSpec(**{**self.fields(), **changes})
 
     def leader_spec(self) -> TrainSpec:
-        """The frozen 5 % leader a follower policy trains behind (same kind, budget and seed, and
-        the options a leader uses: ROLE_OPTIONS)."""
+        """The frozen 5 % leader a follower policy trains behind (same kind, seed and budget, or
+        ``leader_iterations``, and the options a leader uses: ROLE_OPTIONS)."""
         follower_only = [n for n in TrainOptions.model_fields if not ROLE_OPTIONS[n].allows("leader", self.controller)]
+        follower_only.append("leader_iterations")
         return TrainSpec(**{**{k: v for k, v in self.fields().items() if k not in follower_only},
-                            "penetration": LEADER_PENETRATION})
+                            "penetration": LEADER_PENETRATION, "iterations": self.leader_iterations or self.iterations})
 
     def fields(self) -> dict:
         """Every field, the structure first."""
@@ -213,7 +218,8 @@ class TrainSpec(TrainOptions):
         """Readable name + hash of everything that changes the trained policy (the reuse key): the
         structure, the options as :func:`endurl.rl.options.key_options` gives them (a new option at
         its default leaves every key alone), the hyperparameters, the role's network and format."""
-        data = {**self.model_dump(exclude=set(TrainOptions.model_fields)), **key_options(self),
+        # leader_iterations reaches the key through the leader's key
+        data = {**self.model_dump(exclude={*TrainOptions.model_fields, "leader_iterations"}), **key_options(self),
                 "penetration": self.trained_penetration, "hyper": {**PPO_HYPERPARAMETERS, "lr": self.lr},
                 "hidden": HIDDEN[self.role], "format": FORMAT[self.role]}
         if self.role == "follower":
