@@ -1,40 +1,65 @@
-# Issue 7, must-shows 3-4: the safety+stability platoon (the 5 % leader of ring-leader.yaml and the
-# followers trained at 20 %, one follower policy run at 20 / 40 / 60 %) and RL+L (Wu et al., one
-# RV's policy on every RV) against IDM and FS on the 260 m ring, and the stability study with one
-# RV. Same PPO budget as tune_configs/ring-leader.yaml, so the leader trained there is reused
-# (results/.policies/), and so is anything trained before with jobs/train_policy.py and the same
-# settings. The efficiency RV: tune_configs/ring-efficiency.yaml.
+# Every learned RV of the 260 m ring (docs/method.md §5): the EnduRL safety+stability and
+# efficiency leaders (5 %) and their platoon followers (trained at 20 %, driving 20, 40 and 60 %),
+# and RL+L with its RVs spread evenly; each policy keeps its best checkpoint on the validation
+# seeds 1000-1005 (never the evaluation's 0-2), then the perturbed protocol at 5-60 % against
+# IDM and FS, and paper Table I with EnduRL's platoons. Results: results/ring-rl/ (a copy of one
+# run is in docs/results/ring-rl/).
 #
 #   .venv/bin/python jobs/launch.py tune_configs/ring-rl.yaml
+#
+# Budgets are env steps (iterations of 9000 steps); on 2 cores each policy trains in under 30
+# minutes (docs/results/ring-rl/README.md has the measured times). Where the recipe leaves the
+# paper's settings (docs/rl.md says what each fixed):
+# - initial_action_std 0.3 m/s² (RLlib starts at 3 m/s² on ±3 m/s²: the noise alone makes the
+#   −4|a| penalty teach crawling) and entropy 0.01 → 0.001 (the paper's 0.1 → 0.01 is for 8-12 M steps);
+# - perturb: the HVs get the real-world perturbations in training too;
+# - reward_accel larger: the leader pays for SUMO's safe-speed braking and for commands it
+#   cannot follow;
+# - follower_reward headway: followers are rewarded for the gap 2 m + 1.2 s·v instead of for
+#   closing to the bumper, and pay for SUMO's braking (docs/method.md §8);
+# - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
 name: ring-rl
-description: EnduRL safety+stability platoon and RL+L against IDM and FS at 5-60 %
+description: EnduRL leaders and platoons, RL+L, IDM and FS on the 260 m ring at 5-60 % with Table I
 tracking:
   store: mlruns
 results_dir: results
 ray:
   cpus_per_trial: 1
 stages:
-  train:
-    policies: [endurl_safety, rl_local]
+  csc:
+    preset: quick              # a few minutes; the same CSC is reused by every sweep that asks for it
     envs: [ring]
-    penetrations: [0.05, 0.2]     # 0.2: the followers (one policy for 20, 40, 60 %); RL+L is one-RV
-    iterations: 60
-    time_budget_s: 1680
-    num_env_runners: 0
+  train:
+    policies: [endurl_safety, endurl_efficiency, rl_local]
+    envs: [ring]
+    penetrations: [0.05, 0.2]  # 0.2: the followers (one policy for 20, 40, 60 %); RL+L trains one RV
+    iterations: 50
+    checkpoint_every: 5
+    num_env_runners: 0         # sample in the trial's process; the 16 sub-envs are processes of their own
+    perturb: true
+    reward_accel: larger
+    follower_reward: headway
+    select_seeds: [1000, 1001, 1002, 1003, 1004, 1005]
     ppo:
-      entropy_coeff: [0.01, 0.0064]
+      entropy_coeff: [0.01, 0.001]
+      initial_action_std: 0.3
+    recipes:
+      endurl_safety: {follower_iterations: 30}
+      endurl_efficiency: {iterations: 80, checkpoint_every: 10, follower_iterations: 30,
+                          select_seeds: [1000, 1001, 1002, 1003]}
+      rl_local: {iterations: 100, select_seeds: []}
   evaluate:
     protocol: perturbed
     envs:
-      ring: {densities: [84.615]}
-    controllers: [idm, fs, rl_local, endurl_safety]
+      ring: {densities: [84.615]}      # 22000 / 84.615 = the 260 m ring
+    controllers: [idm, fs, rl_local, endurl_safety, endurl_safety_shielded, endurl_efficiency]
     penetrations: [0.05, 0.2, 0.4, 0.6]
     seeds: [0, 1, 2]
   stability:
-    density: 84.615
+    density: 81
     controllers: [idm, fs, rl_local, endurl_safety]
-    min_rvs: 1
-    max_rvs: 1
+    max_rvs: 3
+    platoons: [0.2, 0.4]
     seeds: [0, 1, 2]
   report:
     figures: true
