@@ -99,7 +99,7 @@ def _training(seconds: float, queue) -> None:
 
 
 def bench_rl_training(seconds: float) -> dict:
-    """PPO training env steps/s of the ring leader (issue 7), in a fresh process."""
+    """PPO training env steps/s of the ring leader, in a fresh process."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_training, args=(seconds, q))
@@ -110,7 +110,7 @@ def bench_rl_training(seconds: float) -> dict:
 
 
 def bench_csc() -> dict:
-    """µs per RV-step of the CSC at run time (zone observation + classification, SPEC §4)."""
+    """µs per RV-step of the CSC at run time (zone observation + classification, docs/method.md §4)."""
     from endurl.csc.bench import bench_csc_inference
 
     return {f"us_per_rv_step_{n}_rv": round(bench_csc_inference(n), 2) for n in (1, 4, 13)}

@@ -3,10 +3,10 @@
 
     python jobs/simulate.py --env ring --controller idm --length 260 --seed 0 --steps 6100 --out out/ring
     python jobs/simulate.py --env bottleneck --controller idm --inflow 3600 --seed 0 --steps 1300 --out out/bn
-    python jobs/simulate.py --env ring --perturb [--profile profile.yaml] ...   (SPEC §2.2 perturbations
-        over the measurement window; the applied events go to perturbations.json)
+    python jobs/simulate.py --env ring --perturb [--profile profile.yaml] ...   (real-world
+        perturbations, docs/method.md §2.2, over the measurement window; the applied events go to perturbations.json)
 
-The evaluation protocol of SPEC §7 (every metric of SPEC §6 in summary.json, the
+The evaluation protocol of docs/method.md §7 (every metric of its §6 in summary.json, the
 wave-attenuation figure in wave_attenuation.png):
 
     python jobs/simulate.py --env ring --controller fs --penetration 0.05 --protocol perturbed --out out/fs
@@ -57,11 +57,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=None, help="steps to simulate (ring 6100, bottleneck 1300)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--perturb", action="store_true",
-                   help="real-world perturbations of the HVs over the measurement window (SPEC §2.2)")
+                   help="real-world perturbations of the HVs over the measurement window (docs/method.md §2.2)")
     p.add_argument("--profile", type=Path, default=None,
-                   help="perturbation profile YAML (with --perturb; default: the SPEC profile of --env)")
+                   help="perturbation profile YAML (with --perturb; default: the paper's profile of --env)")
     p.add_argument("--protocol", default=None,
-                   help="run the evaluation protocol of SPEC §7 instead of --steps: " + " or ".join(PROTOCOLS))
+                   help="run the evaluation protocol of docs/method.md §7 instead of --steps: "
+                        + " or ".join(PROTOCOLS))
     p.add_argument("--n-rv", type=int, default=None, help="ring RV count (instead of round(22·penetration))")
     p.add_argument("--warmup-steps", type=int, default=None, help="protocol warm-up (ring 2500, bottleneck 100)")
     p.add_argument("--horizon-s", type=float, default=None, help="protocol stabilisation horizon (s, default 1200)")

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Train a Congestion Stage Classifier (SPEC §4) for one environment and log it to MLflow.
+"""Train a Congestion Stage Classifier (docs/method.md §4) for one environment and log it to MLflow.
 
 Collects data over a grid of densities (ring) or inflows (bottleneck) and seeds, each run in
 its own process, trains with a held-out test split, logs the run (tags stage=csc, env,
@@ -32,7 +32,7 @@ def _ints(text: str) -> list[int]:
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", required=True, help="ring or bottleneck")
-    p.add_argument("--preset", default="quick", help="quick (minutes) or paper (SPEC §4 budgets)")
+    p.add_argument("--preset", default="quick", help="quick (minutes) or paper (the paper's budgets, docs/csc.md)")
     p.add_argument("--conditions", type=_floats, help="densities veh/km (ring) or inflows veh/h (bottleneck), comma-separated")
     p.add_argument("--seeds", type=_ints, help="collection seeds, comma-separated")
     p.add_argument("--steps", type=int, help="steps per collection run")

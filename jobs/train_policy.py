@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Train one learned-RV policy (SPEC §5) outside a sweep, and log it to MLflow.
+"""Train one learned-RV policy (docs/method.md §5) outside a sweep, and log it to MLflow.
 
     python jobs/train_policy.py --policy endurl_safety --iterations 200
     python jobs/train_policy.py --policy endurl_efficiency --penetration 0.2 --iterations 100   # followers

@@ -1,4 +1,4 @@
-"""Classic RV controllers (SPEC §3) on hand-made inputs with worked answers; no SUMO."""
+"""Classic RV controllers (docs/method.md §3) on hand-made inputs with worked answers; no SUMO."""
 import numpy as np
 import pytest
 
@@ -129,7 +129,7 @@ def test_vehicle_memory_keeps_rows_by_id():
 
 
 def test_desired_speed_is_94_percent_of_the_idm_equilibrium():
-    # SPEC §3: ≈ 0.94 × 4.82 m/s at L = 260 m; the equilibrium speed grows with the ring
+    # docs/method.md §3: ≈ 0.94 × 4.82 m/s at L = 260 m; the equilibrium speed grows with the ring
     assert ring_desired_speed(260.0) == pytest.approx(0.94 * 4.82, abs=0.01)
     assert ring_desired_speed(22000 / 81) > ring_desired_speed(260.0)
     assert desired_speed("bottleneck", BottleneckNetwork()) == 5.0

@@ -1,4 +1,4 @@
-"""Windowing, balancing and synthetic No-vehicle samples of SPEC §4 (pure, no SUMO)."""
+"""Windowing, balancing and synthetic No-vehicle samples of docs/method.md §4 (pure, no SUMO)."""
 import numpy as np
 import pandas as pd
 import pytest

@@ -1,4 +1,4 @@
-"""The CSC on real SUMO (SPEC §4), small: collection, the quick job, and a forming wave.
+"""The CSC on real SUMO (docs/method.md §4), small: collection, the quick job, and a forming wave.
 
 Each simulation runs in its own process (libsumo: one per process).
 """

@@ -1,4 +1,4 @@
-"""SPEC §4 labels, class by class and rule by rule, on hand-built spacings (pure, no SUMO).
+"""The labels of docs/method.md §4, class by class and rule by rule, on hand-built spacings (pure, no SUMO).
 
 Ring thresholds with g = 6.8 m: Free flow all d ≥ 9.86 m, Congested all d ≤ 8.16 m;
 bottleneck: Free flow ≥ 9.52 m, Congested ≤ 8.5 m. Leaving: each spacing > 1.05 × the one

@@ -1,4 +1,4 @@
-"""The 20-number zone observation (SPEC §4) on hand-built vehicle states (pure, no SUMO)."""
+"""The 20-number zone observation (docs/method.md §4) on hand-built vehicle states (pure, no SUMO)."""
 import numpy as np
 import pytest
 

@@ -1,4 +1,4 @@
-"""The bottleneck envs of the learned RVs (SPEC §1.2, §3, §5): RL+G's cells on hand-made states
+"""The bottleneck envs of the learned RVs (docs/method.md §1.2, §3, §5): RL+G's cells on hand-made states
 (pure), and the multi-agent RV env and RL+G env on real SUMO against RLlib's and gymnasium's
 checkers (one subprocess: libsumo allows one simulation per process)."""
 

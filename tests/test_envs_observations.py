@@ -1,5 +1,5 @@
 """Observations of the learned RVs and their CSC stage sources on hand-made ring states
-(SPEC §4, §5, §3; pure, no SUMO)."""
+(docs/method.md §4, §5, §3; pure, no SUMO)."""
 import numpy as np
 import pytest
 

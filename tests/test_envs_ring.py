@@ -117,7 +117,7 @@ def test_platoon_env_passes_rllib_multi_agent_checks(checked):
 @pytest.mark.integration
 def test_training_episodes_can_be_perturbed_by_real_world_events(checked):
     p = checked["perturbed"]
-    # 2 minutes: a third of 10-30 events per 6 minutes (SPEC §2.2), each on one HV of the ring
+    # 2 minutes: a third of 10-30 events per 6 minutes (docs/method.md §2.2), each on one HV of the ring
     assert 3 <= len(p["applied"]) <= 10
     assert all(e["vehicle_id"].startswith("hv_") and -3 <= e["accel"] <= 3 and e["steps"] >= 1 for e in p["applied"])
     assert all(0 <= e["start_step"] < 1200 for e in p["applied"])
@@ -128,7 +128,7 @@ def test_training_episodes_can_be_perturbed_by_real_world_events(checked):
 @pytest.mark.integration
 def test_leader_reward_can_charge_the_realised_acceleration(checked):
     steps = checked["realised"]
-    assert all(s["ok"] for s in steps)  # the SPEC reward with SUMO's realised a_n
+    assert all(s["ok"] for s in steps)  # the paper's reward with SUMO's realised a_n
     assert steps[-1]["a"] == pytest.approx(0.0, abs=1e-6)  # standing: -3 commanded, nothing realised
     assert min(s["a"] for s in steps) < -1.0  # while it still moved it braked
 

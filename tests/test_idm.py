@@ -1,4 +1,4 @@
-"""IDM with noise (SPEC §2.1): hand-worked values, no SUMO."""
+"""IDM with noise (docs/method.md §2.1): hand-worked values, no SUMO."""
 import numpy as np
 import pytest
 
@@ -34,7 +34,7 @@ def test_gap_floor_keeps_result_finite():
 
 
 def test_equilibrium_speed_of_the_260m_ring():
-    # SPEC §3: the IDM equilibrium speed at L = 260 m (22 cars, 5 m) is 4.82 m/s
+    # docs/method.md §3: the IDM equilibrium speed at L = 260 m (22 cars, 5 m) is 4.82 m/s
     assert idm_equilibrium_speed(260 / 22 - 5) == pytest.approx(4.82, abs=0.01)
 
 

@@ -1,4 +1,5 @@
-"""launch.py end to end on real SUMO and Ray, each run in its own process (issue 5, must show 3, 4, 6).
+"""launch.py end to end on real SUMO and Ray, each run in its own process: a complete sweep,
+a failed trial, a killed sweep resumed, a sweep on an existing Ray cluster.
 
 Sweeps are tiny (ring only, ``steps_scale`` 0.05); results are under ``tmp_path`` and the tests
 share one MLflow store (one experiment each) under a module temporary directory. Each launcher
@@ -89,7 +90,7 @@ def check_complete(tmp_path: Path, name: str, n_trials: int) -> pd.DataFrame:
 
 
 def test_failed_trial_is_reported(tmp_path):
-    """Must show 4: one trial fails, the others finish, the failure is reported."""
+    """One trial fails, the others finish, the failure is reported."""
     path = write_sweep(tmp_path, "failing")
     r = launch(str(path), env_extra={"ENDURL_FAIL_TRIALS": "ring-d85-fs-p20-*"})
     assert r.returncode == 1, r.stdout + r.stderr
@@ -123,7 +124,7 @@ def _wait_for_rows(csv: Path, n: int, proc: subprocess.Popen, timeout: float) ->
 
 
 def test_killed_sweep_resumes_only_the_missing_trials(tmp_path):
-    """Must show 3: SIGKILL the launcher mid-sweep; the rerun runs only the missing trials, and
+    """SIGKILL the launcher mid-sweep; the rerun runs only the missing trials, and
     retries the one that failed (its MLflow run is reused: no duplicate)."""
     path = write_sweep(tmp_path, "killed", controllers=("idm", "fs", "bcm"), penetrations=(0.05, 0.2), seeds=(0,))
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
@@ -196,7 +197,7 @@ def _free_port() -> int:
 
 
 def test_sweep_runs_on_an_existing_ray_cluster(tmp_path):
-    """Must show 6: ``ray start --head`` (on 127.0.0.1), then ``--address``; the head is stopped after."""
+    """``ray start --head`` (on 127.0.0.1), then ``--address``; the head is stopped after."""
     port = _free_port()
     ray_bin = str(Path(PYTHON).parent / "ray")
     temp = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))  # Ray's socket paths must stay short

@@ -1,4 +1,4 @@
-"""The pinned stack: the Dockerfile installs exactly the lock the Makefile uses (issue 5, must show 7)."""
+"""The pinned stack: the Dockerfile installs exactly the lock the Makefile uses."""
 from __future__ import annotations
 
 import re

@@ -1,6 +1,6 @@
-"""Perturbation profile, sampler and perturber (SPEC §2.2): pure logic, no SUMO.
+"""Perturbation profile, sampler and perturber (docs/method.md §2.2): pure logic, no SUMO.
 
-The sampler tests are goodness-of-fit tests over many seeded draws (must show 1): a broken
+The sampler tests are goodness-of-fit tests over many seeded draws: a broken
 range, a wrong mode or a wrong rounding makes the p-value collapse far below the 1e-3 bar.
 """
 from types import SimpleNamespace
@@ -30,7 +30,7 @@ def test_defaults_are_the_spec_numbers():
     p = PerturbationProfile()
     assert (p.a_lo, p.a_hi, p.exclusion_band, p.T_min, p.T_max) == (-3.0, 3.0, 0.0, 0.1, 2.5)
     assert (p.frequency_lo, p.frequency_hi) == (10, 30)
-    assert p.abs_intensity_range == (0.0, 3.0)  # SPEC: A_lo = 0, A_hi = 3
+    assert p.abs_intensity_range == (0.0, 3.0)  # the paper's A_lo = 0, A_hi = 3
 
 
 @pytest.mark.parametrize("network,scale,per_event", [("ring", 1, 1), ("bottleneck", 3, 4)])
@@ -110,7 +110,7 @@ def test_duration_steps_round_and_keep_at_least_one():
     assert duration_steps(np.array([0.1, 0.74, 0.76]), 0.5).tolist() == [1, 1, 2]
 
 
-# -- must show 1: sampler statistics over many draws ----------------------------------------------
+# -- sampler statistics over many draws ----------------------------------------------
 def _windows(profile, n, window_steps, dt, seed=0):
     rng = np.random.default_rng(seed)
     return [sample_events(profile, window_steps, dt, rng) for _ in range(n)]
@@ -330,7 +330,7 @@ def test_perturber_rejects_negative_window_start():
         Perturber(PerturbationProfile(), -1, 10, 0.1, 0)
 
 
-# -- must show 2: the 260-m ring, IDM only against default perturbations (real SUMO) ---------------------
+# -- the 260-m ring, IDM only against default perturbations (real SUMO) ---------------------
 @pytest.mark.integration
 def test_ring_with_perturbations_against_idm_only(tmp_path):
     import json

@@ -1,4 +1,4 @@
-"""The evaluation protocol of SPEC §7 and the stabilisation study of SPEC §6.
+"""The evaluation protocol of docs/method.md §7 and the stabilisation study of docs/method.md §6.
 
 Validation, the platoon's neighbours and the RV-count search are checked without SUMO; a few
 small real runs (each in its own process) check the protocol end to end.

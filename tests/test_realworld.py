@@ -269,7 +269,7 @@ def test_histogram_streams_and_counts_shares_exactly():
     assert np.sum(h.density() * np.diff(h.edges)) == pytest.approx(1.0)
 
 
-# -- must show 3: the fit recovers what was put in ------------------------------------------------------
+# -- the fit recovers what was put in ------------------------------------------------------
 def test_filter_drops_every_non_following_vehicle(fixture_data):
     kept = fixture_data.kept_by_vehicle()
     for vid in ["alone", "slow", "slow_leader", "far", "far_leader", "L0V0", "L1V0"]:

@@ -1,4 +1,4 @@
-"""Rewards of SPEC §5 / §3 on hand-made numbers with worked answers (pure, no SUMO)."""
+"""Rewards of docs/method.md §5 / §3 on hand-made numbers with worked answers (pure, no SUMO)."""
 import numpy as np
 import pytest
 
@@ -97,7 +97,7 @@ def test_forming_penalty_always_or_only_when_not_braking():
     v_star = 4.0
     braking, holding = -0.4, 0.0
     always = R.safety_stability_ring_reward(v_star, braking, C.FORMING)
-    assert always == pytest.approx(0.6 - 1.6 - 2.0)  # SPEC §5: min(−1, −5·0.4) = −2
+    assert always == pytest.approx(0.6 - 1.6 - 2.0)  # docs/method.md §5: min(−1, −5·0.4) = −2
     accelerating = R.safety_stability_ring_reward(v_star, braking, C.FORMING, "accelerating")
     assert accelerating == pytest.approx(0.6 - 1.6)  # braking while Forming: no Forming penalty
     assert R.safety_stability_ring_reward(v_star, holding, C.FORMING, "accelerating") == pytest.approx(0.6 - 1.0)

@@ -1,4 +1,4 @@
-"""PPO configuration of SPEC §5 and the training request's validation (no Ray started)."""
+"""PPO configuration of docs/method.md §5 and the training request's validation (no Ray started)."""
 import pytest
 
 from endurl.rl.config import HIDDEN, TrainSpec, entropy_schedule, model_config, ppo_config
@@ -10,10 +10,10 @@ def test_roles_follow_controller_and_penetration():
     assert TrainSpec("endurl_safety", penetration=0.2).n_rv == 4
     assert TrainSpec("rl_local", penetration=0.4).role == "local"
     assert TrainSpec("rl_local", penetration=0.4).trained_penetration == 0.05
-    # the bottleneck: dispersed RVs sharing one policy, trained at the spec's penetration (SPEC §5)
+    # the bottleneck: dispersed RVs sharing one policy, trained at the spec's penetration (docs/method.md §5)
     b = TrainSpec("endurl_efficiency", env="bottleneck", penetration=0.4)
     assert (b.role, b.multi_agent, b.trained_penetration) == ("dispersed", True, 0.4)
-    assert (b.warmup_steps, b.horizon_steps, b.train_batch_size) == (100, 1300, 2600)  # SPEC §1.2
+    assert (b.warmup_steps, b.horizon_steps, b.train_batch_size) == (100, 1300, 2600)  # docs/method.md §1.2
     assert TrainSpec("rl_global", env="bottleneck").role == "global"
     assert TrainSpec("endurl_safety").horizon_steps == 4500  # the ring's defaults are untouched
 
@@ -146,7 +146,7 @@ def test_bottleneck_configs_one_shared_rv_policy_and_rl_global():
     assert cfg.is_multi_agent and set(cfg.policies) == {"rv"}
     assert cfg.policy_mapping_fn("rv.17", None) == "rv"  # every RV, whenever it enters, shares the policy
     spec = cfg.rl_module_spec.rl_module_specs["rv"]
-    assert spec.model_config["fcnet_hiddens"] == [32, 16, 8]  # SPEC §5
+    assert spec.model_config["fcnet_hiddens"] == [32, 16, 8]  # docs/method.md §5
     assert spec.observation_space.shape == (9,) and spec.action_space.shape == (1,)
     env = cfg.env_config
     assert (env["kind"], env["reward"], env["penetration"], env["inflow_veh_per_h"]) == ("bottleneck_rv", "safety",

@@ -54,7 +54,8 @@ def test_a_policy_of_another_controller_is_refused(tmp_path):
 def test_factory_rejects_unknown_options_and_the_wrong_environment():
     with pytest.raises(ValueError, match="colour"):
         make_learned_controller("endurl_safety", "ring", RingNetwork(), policy="x", colour="red")
-    with pytest.raises(ValueError, match="env"):  # RL+L is a ring controller, RL+G a bottleneck one (SPEC §3)
+    # RL+L is a ring controller, RL+G a bottleneck one (docs/method.md §3)
+    with pytest.raises(ValueError, match="env"):
         make_learned_controller("rl_local", "bottleneck", None, policy="x")
     with pytest.raises(ValueError, match="env"):
         make_learned_controller("rl_global", "ring", RingNetwork(), policy="x")

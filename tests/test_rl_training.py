@@ -1,5 +1,5 @@
-"""A tiny end-to-end training (SPEC §5): PPO for a few iterations on short episodes, checkpoint,
-reuse, followers behind the frozen leader, reload without Ray and evaluation in the SPEC §7
+"""A tiny end-to-end training (docs/method.md §5): PPO for a few iterations on short episodes, checkpoint,
+reuse, followers behind the frozen leader, reload without Ray and evaluation in the docs/method.md §7
 protocol. One subprocess: Ray, the sub-env processes and SUMO live and die with it."""
 import json
 

@@ -1,6 +1,6 @@
-"""A tiny end-to-end training in the bottleneck (SPEC §5, §3): the dispersed RVs' shared policy
+"""A tiny end-to-end training in the bottleneck (docs/method.md §5, §3): the dispersed RVs' shared policy
 and RL+G for a few iterations on short episodes, checkpoint, reload without Ray and evaluation
-in the SPEC §7 protocol. One subprocess: Ray, the sub-env processes and SUMO live and die with it."""
+in the docs/method.md §7 protocol. One subprocess: Ray, the sub-env processes and SUMO live and die with it."""
 
 import pytest
 from conftest import run_result_script

@@ -135,7 +135,7 @@ def test_quick_and_paper_validate_and_quick_has_every_stage():
 
 
 def test_paper_grid_has_the_papers_cells():
-    """SPEC §7: 2 envs × 7 controllers × 4 rates × 5 seeds, plus IDM, plus Table I."""
+    """docs/method.md §7: 2 envs × 7 controllers × 4 rates × 5 seeds, plus IDM, plus Table I."""
     paper = load_sweep(ROOT / "tune_configs" / "paper.yaml")
     plan = {sp.name: sp for sp in build_plan(paper, check_available=False)}
     ev = plan["evaluate"].trials
@@ -191,7 +191,7 @@ def test_stage_not_implemented_is_refused_before_anything_starts(tmp_path, monke
     ("penetration", "stages.evaluate.penetrations[0]: penetration must be in (0, 1)"),
 ])
 def test_launcher_rejects_bad_sweeps_fast_with_one_line(tmp_path, edit, field):
-    """Issue 5, must show 5: under 5 s, one line naming the field, nothing produced."""
+    """A bad sweep is rejected under 5 s with one line naming the field, nothing produced."""
     data = copy.deepcopy(BASE)
     if edit == "density":
         data["stages"]["evaluate"]["envs"]["ring"]["densities"] = [250]
@@ -213,7 +213,7 @@ def test_launcher_rejects_bad_sweeps_fast_with_one_line(tmp_path, edit, field):
 
 
 def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_grids():
-    """SPEC §7 / issue 8: CSC collection + evaluation + stabilisation (+ PPO training episodes, each a
+    """docs/method.md §7: CSC collection + evaluation + stabilisation (+ PPO training episodes, each a
     full SUMO run, counted once per distinct policy) ≥ 1500."""
     from endurl.experiments.sweep import simulation_runs
 

@@ -1,4 +1,4 @@
-"""Real SUMO through libsumo, small (SPEC §1, §2.1). Each simulation runs in its own process."""
+"""Real SUMO through libsumo, small (docs/method.md §1, §2.1). Each simulation runs in its own process."""
 import json
 
 import numpy as np

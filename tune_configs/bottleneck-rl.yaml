@@ -1,5 +1,6 @@
 # The bottleneck's EnduRL RVs with a longer PPO budget than paper-small.yaml (25 minutes per
-# policy, SPEC §5 entropy schedule), evaluated against IDM at 5 % and 40 % (SPEC §7 protocol).
+# policy, the entropy schedule of docs/method.md §5), evaluated against IDM at 5 % and 40 % (the
+# protocol of docs/method.md §7).
 #   python jobs/launch.py tune_configs/bottleneck-rl.yaml
 name: bottleneck-rl
 description: bottleneck EnduRL RVs (safety+stability, efficiency) - 25-minute PPO, evaluation against IDM

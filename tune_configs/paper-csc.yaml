@@ -1,9 +1,9 @@
-# The paper's CSC stage alone (SPEC §4, preset paper: ring 70-140 veh/km x 3 seeds x 6000 steps,
-# bottleneck 3000-4500 veh/h x 4 seeds x 1300 steps, the §4 training budgets). The same CSC
+# The paper's CSC stage alone (docs/method.md §4, preset paper: ring 70-140 veh/km x 3 seeds x 6000 steps,
+# bottleneck 3000-4500 veh/h x 4 seeds x 1300 steps, the paper's training budgets of docs/csc.md). The same CSC
 # configuration as paper.yaml and paper-small.yaml: they find and reuse these classifiers.
 #   python jobs/launch.py tune_configs/paper-csc.yaml
 name: paper-csc
-description: EnduRL paper CSC stage (SPEC §4) - data collection and training for both networks
+description: EnduRL paper CSC stage (docs/method.md §4) - data collection and training for both networks
 tracking:
   store: mlruns
 results_dir: results

@@ -1,4 +1,4 @@
-# The paper's study at laptop scale (SPEC §7): the grids of paper.yaml with 2 seeds, and PPO
+# The paper's study at laptop scale (docs/method.md §7): the grids of paper.yaml with 2 seeds, and PPO
 # budgets of 10 minutes per policy, so that the whole study finishes within 2 hours on 2 cores.
 #   python jobs/launch.py tune_configs/paper-small.yaml        # resumable: rerun after an interruption
 # The CSC is paper.yaml's (preset paper); a CSC trained by paper-csc.yaml or paper.yaml is reused.
@@ -29,7 +29,7 @@ stages:
       entropy_coeff: [0.01, 0.001]
   evaluate:
     envs:
-      ring: {densities: [84.615]}      # 22000 / 84.615 = 260 m (SPEC §1.1)
+      ring: {densities: [84.615]}      # 22000 / 84.615 = 260 m (docs/method.md §1.1)
       bottleneck: {inflows: [3600]}
     controllers: [idm, fs, piws, bcm, lacc, rl_local, rl_global, endurl_safety, endurl_efficiency]
     penetrations: [0.05, 0.2, 0.4, 0.6]

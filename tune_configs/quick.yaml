@@ -12,7 +12,7 @@ ray:
   cpus_per_trial: 1        # trials at a time = CPUs / cpus_per_trial
 stages:
   csc:
-    # Congestion Stage Classifier (SPEC §4), endurl.csc's "quick" preset (a few minutes):
+    # Congestion Stage Classifier (docs/method.md §4), endurl.csc's "quick" preset (a few minutes):
     # collection runs as trials, then one training per environment. A CSC with the same
     # configuration is reused by later sweeps.
     enabled: true

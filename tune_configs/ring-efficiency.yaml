@@ -1,5 +1,5 @@
-# Issue 7, must-show 2: the efficiency RV (SPEC §5) on the 260 m ring at 5 %: its throughput
-# against IDM's and FS's under the perturbed protocol (SPEC §7), 3 seeds. Same PPO budget as
+# The efficiency RV (docs/method.md §5) on the 260 m ring at 5 %: its throughput
+# against IDM's and FS's under the perturbed protocol (docs/method.md §7), 3 seeds. Same PPO budget as
 # tune_configs/ring-leader.yaml (a policy trained before with the same settings is reused).
 #
 #   .venv/bin/python jobs/launch.py tune_configs/ring-efficiency.yaml

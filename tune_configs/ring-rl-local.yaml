@@ -1,4 +1,4 @@
-# Issue 7, must-show 4: RL+L (Wu et al., SPEC §3) stabilises the 260 m ring with one RV. RL+L
+# RL+L (Wu et al., docs/method.md §3) stabilises the 260 m ring with one RV. RL+L
 # needs a longer budget than the EnduRL leader of ring-leader.yaml: with 540 k steps it did not
 # stabilise the ring (results/ring-rl), with up to 28 minutes (1.41 M steps here) it does.
 #

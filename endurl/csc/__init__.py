@@ -1,1 +1,1 @@
-"""Congestion Stage Classifier (SPEC §4): labels, zone observations, data, network, training."""
+"""Congestion Stage Classifier (docs/method.md §4): labels, zone observations, data, network, training."""

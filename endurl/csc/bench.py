@@ -1,4 +1,4 @@
-"""Per-step cost of the CSC at run time (SPEC §4: it runs for every RV every step)."""
+"""Per-step cost of the CSC at run time (docs/method.md §4: it runs for every RV every step)."""
 from __future__ import annotations
 
 import time

@@ -1,9 +1,9 @@
-"""CSC training data from real simulations (SPEC §4): samples, windowing, balancing.
+"""CSC training data from real simulations (docs/method.md §4): samples, windowing, balancing.
 
 One sample is what one observer vehicle sees at step ``t`` (the 20-number zone observation),
 the stage of its zone at ``t`` (``label``) and at ``t + 10`` (``label_future``, the target).
 
-Choices where SPEC is silent (written down here because later stages rely on them):
+Choices where the paper is silent (written down here because later stages rely on them):
 
 - **Observers**: every vehicle on the road is an observer (a virtual sensor), not only RVs:
   an RV's input is defined purely by the zone ahead of it, all vehicles drive IDM during
@@ -33,14 +33,14 @@ import pandas as pd
 from endurl.csc.labels import ENVS, N_STAGES, STAGE_NAMES, CongestionStage
 from endurl.csc.observation import OBS_SIZE, PAD, SPEED_SCALE_MPS, observation_labels
 
-HORIZON_STEPS = 10  # SPEC §4: predict the stage of t+10 from the input at t
+HORIZON_STEPS = 10  # docs/method.md §4: predict the stage of t+10 from the input at t
 OBS_COLUMNS = [f"obs_{i:02d}" for i in range(OBS_SIZE)]
 SAMPLE_COLUMNS = ["run_id", "env", "condition", "seed", "step", "vehicle_id", *OBS_COLUMNS, "label", "label_future"]
 SPEED_LIMIT_MPS = {"ring": 30.0, "bottleneck": 17.0}
 
 
 def make_network(env: str, density_or_inflow: float, penetration: float = 0.0):
-    """Ring from a density (veh/km) or bottleneck from an inflow (veh/h) (SPEC §1)."""
+    """Ring from a density (veh/km) or bottleneck from an inflow (veh/h) (docs/method.md §1)."""
     from endurl.sim.networks import BottleneckNetwork, RingNetwork
 
     if env == "ring":
@@ -140,7 +140,7 @@ class BalancedSet:
 
 def synthetic_no_vehicle(n: int, rng: np.random.Generator, speed_limit_mps: float) -> np.ndarray:
     """``n`` No-vehicle observations: RV row random (position in [0, 1), speed up to the
-    limit, both normalised as in the observation), the other rows −1 (SPEC §4)."""
+    limit, both normalised as in the observation), the other rows −1 (docs/method.md §4)."""
     obs = np.full((n, OBS_SIZE), PAD, dtype=np.float32)
     obs[:, 0] = rng.uniform(0.0, 1.0, n)
     obs[:, 1] = rng.uniform(0.0, speed_limit_mps / SPEED_SCALE_MPS, n)

@@ -1,4 +1,4 @@
-"""The six congestion stages of a sensing zone and their labelling rules (SPEC §4).
+"""The six congestion stages of a sensing zone and their labelling rules (docs/method.md §4).
 
 A zone is the RV and the vehicles ahead of it in the same lane within 50 m, RV first, sorted
 by distance. From the consecutive spacings ``d_i = x_{i+1} − x_i`` (normalised by 50 m) and
@@ -16,7 +16,7 @@ match in the order Leaving, Forming, Free flow, Congested. As a decision list th
 ``Free flow > Leaving > Congested > Forming > Undefined`` (Leaving and Forming exclude each
 other, and so do Free flow and Congested).
 
-Choice where SPEC is silent: Leaving and Forming compare *pairs* of consecutive spacings, so
+Choice where the paper is silent: Leaving and Forming compare *pairs* of consecutive spacings, so
 they need at least two spacings (three vehicles); a zone with one vehicle ahead is Free flow,
 Congested or Undefined (an empty "every" is not read as Leaving).
 
@@ -30,7 +30,7 @@ from enum import IntEnum
 
 import numpy as np
 
-ZONE_LENGTH_M = 50.0  # SPEC §4 sensing zone; also the position normaliser
+ZONE_LENGTH_M = 50.0  # docs/method.md §4 sensing zone; also the position normaliser
 ZONE_ROWS = 10  # the RV and at most 9 vehicles ahead
 ENVS = ("ring", "bottleneck")
 
@@ -52,7 +52,7 @@ STAGE_NAMES = tuple(s.name.lower() for s in CongestionStage)
 
 @dataclass(frozen=True)
 class LabelThresholds:
-    """Factors of SPEC §4; ``g`` is the reference spacing 6.8 m normalised by the zone length."""
+    """Factors of docs/method.md §4; ``g`` is the reference spacing 6.8 m normalised by the zone length."""
 
     free_flow: float
     congested: float
@@ -105,7 +105,7 @@ def label_zones(positions: np.ndarray, env: str) -> np.ndarray:
 
 
 def label_zone(positions_m, env: str) -> CongestionStage:
-    """Stage of one zone from the positions (m) of the RV and the vehicles ahead (SPEC §4).
+    """Stage of one zone from the positions (m) of the RV and the vehicles ahead (docs/method.md §4).
 
     ``positions_m`` must be ascending, RV first (absolute or relative positions: only the
     spacings matter).

@@ -1,4 +1,4 @@
-"""The CSC network (SPEC §4: MLP 20 → 32 → 16 → 16 → 6, ReLU) and its run-time wrapper.
+"""The CSC network (docs/method.md §4: MLP 20 → 32 → 16 → 16 → 6, ReLU) and its run-time wrapper.
 
 :class:`CSCNet` is the one definition, trained by :mod:`endurl.csc.train` and evaluated by
 :class:`CongestionStageClassifier` at run time for every RV every step (vectorised over RVs,
@@ -88,7 +88,7 @@ class CongestionStageClassifier:
         return x.argmax(axis=1)
 
     def one_hot(self, obs) -> np.ndarray:
-        """(n, 6) float32 one-hot of :meth:`predict`, the vector RL observations carry (SPEC §5)."""
+        """(n, 6) float32 one-hot of :meth:`predict`, the vector RL observations carry (docs/method.md §5)."""
         stage = self.predict(obs)
         out = np.zeros((len(stage), N_STAGES), dtype=np.float32)
         out[np.arange(len(stage)), stage] = 1.0

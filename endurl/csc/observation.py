@@ -1,4 +1,4 @@
-"""The CSC's input: what an RV sees in its 50 m sensing zone (SPEC §4), vectorised over RVs.
+"""The CSC's input: what an RV sees in its 50 m sensing zone (docs/method.md §4), vectorised over RVs.
 
 Rows ``[relative position / 50, speed / 10]`` of the RV (position 0) and of the vehicles ahead
 of it in the same lane within 50 m, nearest first, at most 10 rows, padded with −1 and
@@ -87,7 +87,7 @@ def observation_positions(obs) -> np.ndarray:
 
 
 def observation_labels(obs, env: str) -> np.ndarray:
-    """The SPEC §4 stage of the zone each observation shows (n,) — the label at that step."""
+    """The stage (docs/method.md §4) of the zone each observation shows (n,) — the label at that step."""
     return label_zones(observation_positions(obs), env)
 
 

@@ -1,4 +1,4 @@
-"""Training the CSC (SPEC §4): held-out split by run, balancing, budgets, best checkpoint.
+"""Training the CSC (docs/method.md §4): held-out split by run, balancing, budgets, best checkpoint.
 
 ``train_csc`` takes the samples of several runs (:func:`endurl.envs.csc_collection.collect_run`) and
 returns the best-validation network and its held-out test accuracy. :class:`CSCConfig`
@@ -39,7 +39,7 @@ class TrainBudget:
     lr: float
 
 
-PAPER_BUDGET = {  # SPEC §4
+PAPER_BUDGET = {  # the paper's budgets (docs/csc.md)
     "ring": TrainBudget(epochs=50, batch_size=32, lr=0.01),
     "bottleneck": TrainBudget(epochs=100, batch_size=256, lr=0.001),
 }
@@ -143,7 +143,7 @@ class CSCConfig:
 
     @classmethod
     def preset(cls, env: str, name: str, **overrides) -> CSCConfig:
-        """``paper`` (SPEC §4 budgets, the data grid of the paper's ranges) or ``quick``."""
+        """``paper`` (the paper's budgets, docs/csc.md; the data grid of the paper's ranges) or ``quick``."""
         if env not in PRESETS:
             raise ValueError(f"env: unknown environment {env!r} (choose from {', '.join(ENVS)})")
         if name not in PRESETS[env]:
@@ -224,7 +224,7 @@ def _evaluate(net: CSCNet, X: torch.Tensor, y: torch.Tensor, loss_fn) -> tuple[f
 def train_csc(samples: pd.DataFrame, env: str, *, epochs: int, batch_size: int, lr: float, seed: int = 0,
               max_per_group: int | None = None, test_fraction: float = 0.2, val_fraction: float = 0.1,
               num_threads: int = 1, progress: Callable[[dict], None] | None = None) -> CSCTrainResult:
-    """Train one CSC on ``samples`` (several runs) and test it on held-out runs (SPEC §4).
+    """Train one CSC on ``samples`` (several runs) and test it on held-out runs (docs/method.md §4).
 
     Cross-entropy, Adam, ``epochs`` passes over the balanced training set in shuffled batches;
     the checkpoint of the epoch with the best validation accuracy is kept and tested.

@@ -1,4 +1,4 @@
-"""What every robot-vehicle controller sees and returns (SPEC §3).
+"""What every robot-vehicle controller sees and returns (docs/method.md §3).
 
 A controller maps the RVs of one step to accelerations; it is vectorised over RVs and keeps
 any memory (PIwS's speed history, LACC's lag) keyed by vehicle id, because RVs enter and
@@ -13,7 +13,7 @@ import numpy as np
 
 from endurl.drivers.idm import MIN_GAP_FLOOR_M
 
-RV_ACCEL_BOUND_MPS2 = 3.0  # SPEC §3: all RV accelerations are bounded to [−3, 3] m/s²
+RV_ACCEL_BOUND_MPS2 = 3.0  # docs/method.md §3: all RV accelerations are bounded to [−3, 3] m/s²
 # controllers that run in one environment only (docs/method.md §3): the others run in both
 CONTROLLER_ENVS = {"rl_local": ("ring",), "rl_global": ("bottleneck",), "endurl_safety_shielded": ("ring",)}
 # a controller that drives another's trained policy through a hand-written filter: its own
@@ -57,7 +57,7 @@ class RVController(Protocol):
 
 
 def closing_speed_and_gap(gap_m, speed_mps, leader_speed_mps) -> tuple[np.ndarray, np.ndarray]:
-    """``(closing speed v_f − v_l, gap)`` as arrays, for TTC / DRAC (SPEC §6) and the safe-approach
+    """``(closing speed v_f − v_l, gap)`` as arrays, for TTC / DRAC (docs/method.md §6) and the safe-approach
     bound: the closing speed is 0 without a leader (gap or leader speed not finite); the gap is
     ∞ then, and floored at 1 mm like the IDM's."""
     gap = np.asarray(gap_m, dtype=float)
@@ -70,15 +70,15 @@ def bound_rv_accel(accel: np.ndarray) -> np.ndarray:
     return np.clip(accel, -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2)
 
 
-SAFE_APPROACH_MARGIN_M = 2.0  # the IDM's jam gap s0 (SPEC §2.1)
+SAFE_APPROACH_MARGIN_M = 2.0  # the IDM's jam gap s0 (docs/method.md §2.1)
 SAFE_APPROACH_ONSET_MPS2 = 0.3  # needed deceleration at which the bound starts to brake
 
 
 def safe_approach(accel, speed, gap, leader_speed, margin_m: float = SAFE_APPROACH_MARGIN_M,
                   onset_mps2: float = SAFE_APPROACH_ONSET_MPS2) -> np.ndarray:
     """An RV's acceleration bounded by a safe approach to its leader (an option of the learned
-    ring leader, not in SPEC §5; docs/rl.md). The deceleration that brings the RV down to its
-    leader's speed ``margin_m`` behind it, if the leader keeps its speed, is
+    ring leader, not in the paper's method, docs/method.md §5; docs/rl.md). The deceleration that
+    brings the RV down to its leader's speed ``margin_m`` behind it, if the leader keeps its speed, is
     ``(v − v_l)²/(2·(gap − margin))``; once it reaches ``onset_mps2`` the RV brakes at least that
     hard. Braking at the needed rate keeps the need constant, so closing in on a stopped leader
     bottoms out at a TTC of ``√(2·margin/onset)`` (3.7 s with the defaults) where the IDM, which

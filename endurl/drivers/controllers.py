@@ -1,4 +1,4 @@
-"""The classic robot-vehicle controllers of SPEC §3: FollowerStopper, PI with saturation,
+"""The classic robot-vehicle controllers of docs/method.md §3: FollowerStopper, PI with saturation,
 Bilateral Control Module and Linear ACC.
 
 Every controller implements :class:`endurl.drivers.base.RVController`: it is vectorised over
@@ -7,7 +7,7 @@ acceleration) in rows keyed by vehicle id (:class:`VehicleMemory`), because RVs 
 leave the bottleneck. A vehicle seen for the first time starts from a fresh row.
 
 Missing neighbours (gap ``inf``, speed ``nan`` in :class:`RVInputs`) are handled per law and
-written down in each class; the SPEC is silent on them.
+written down in each class; the paper is silent on them.
 """
 from __future__ import annotations
 
@@ -18,16 +18,16 @@ import numpy as np
 from endurl.drivers.base import RV_ACCEL_BOUND_MPS2, RVInputs, bound_rv_accel
 from endurl.drivers.idm import IDMParams, idm_equilibrium_speed
 
-DESIRED_SPEED_FRACTION = 0.94  # SPEC §3: FS/BCM desired speed = 0.94 · IDM equilibrium speed (ring)
-BOTTLENECK_DESIRED_SPEED_MPS = 5.0  # SPEC §3: FS/BCM desired speed in the bottleneck
+DESIRED_SPEED_FRACTION = 0.94  # docs/method.md §3: FS/BCM desired speed = 0.94 · IDM equilibrium speed (ring)
+BOTTLENECK_DESIRED_SPEED_MPS = 5.0  # docs/method.md §3: FS/BCM desired speed in the bottleneck
 
 
 def ring_desired_speed(length_m: float, n_vehicles: int = 22, vehicle_length_m: float = 5.0,
                        idm: IDMParams = IDMParams()) -> float:
-    """FS's U and BCM's v_des in the ring: ``0.94 · v_eq(L)`` (SPEC §3; 4.53 m/s at 260 m).
+    """FS's U and BCM's v_des in the ring: ``0.94 · v_eq(L)`` (docs/method.md §3; 4.53 m/s at 260 m).
 
     ``v_eq`` is the IDM equilibrium speed at the uniform bumper-to-bumper gap
-    ``L/n − vehicle length`` (HV minGap 0 in the ring, SPEC §1.1).
+    ``L/n − vehicle length`` (HV minGap 0 in the ring, docs/method.md §1.1).
     """
     gap = length_m / n_vehicles - vehicle_length_m
     if gap <= 0:
@@ -79,7 +79,7 @@ def _leader_view(rv: RVInputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 @dataclass
 class FollowerStopper:
-    """FollowerStopper (Stern et al. 2018), SPEC §3.
+    """FollowerStopper (Stern et al. 2018), docs/method.md §3.
 
     Command speed ``0 / v·(Δx−Δx1)/(Δx2−Δx1) / v + (U−v)·(Δx−Δx2)/(Δx3−Δx2) / U`` over the
     bands of the gap Δx, ``v = min(max(v_l, 0), U)``, ``Δx_k = Δx_k⁰ + Δv₋²/(2 d_k)``;
@@ -114,7 +114,7 @@ class FollowerStopper:
 
 @dataclass
 class PIWithSaturation:
-    """PI with saturation (Stern et al. 2018), SPEC §3.
+    """PI with saturation (Stern et al. 2018), docs/method.md §3.
 
     ``U`` = mean own speed over the last 38 s (the history starts when the controller takes
     over, as FLOW's controller does at its creation); ``v_target = U + v_catch·clip((Δx−g_l)/(g_u−g_l), 0, 1)``;
@@ -168,7 +168,7 @@ class PIWithSaturation:
 
 @dataclass
 class BilateralControl:
-    """Bilateral Control Module (Horn & Wang 2013), SPEC §3.
+    """Bilateral Control Module (Horn & Wang 2013), docs/method.md §3.
 
     ``a = k_d·(s − h_f) + k_v·((v_l − v) − (v − v_f)) + k_c·(v_des − v)``. A missing
     neighbour drops the terms that need it: without a follower (or leader) the spacing term and
@@ -196,10 +196,10 @@ class BilateralControl:
 
 @dataclass
 class LinearACC:
-    """Linear ACC with constant time headway (Rajamani), SPEC §3.
+    """Linear ACC with constant time headway (Rajamani), docs/method.md §3.
 
     ``a_t = (1 − r)·a_{t−1} + r·a_cmd`` with ``a_cmd = k1·(s − h·v) + k2·(v_l − v)`` and the lag
-    ratio ``r = min(dt/τ, 1)``: the SPEC's forward-Euler lag ``r = dt/τ`` is 1 in the ring
+    ratio ``r = min(dt/τ, 1)``: the paper's forward-Euler lag ``r = dt/τ`` is 1 in the ring
     (dt = τ = 0.1 s) and is capped at 1 in the bottleneck (dt = 0.5 s), where ``dt/τ = 5``
     would make the lag diverge. A fresh vehicle's previous acceleration is 0. Without a leader
     the command is the acceleration bound (free road, as FLOW's controller does).
@@ -229,5 +229,5 @@ class LinearACC:
         return bound_rv_accel(a)
 
 
-LACC_RING_GAINS = {"k1": 0.4, "k2": 0.7, "headway_s": 1.4}  # SPEC §3 (reference code's ring values)
-LACC_BOTTLENECK_GAINS = {"k1": 0.3, "k2": 0.4, "headway_s": 1.0}  # SPEC §3 (paper appendix)
+LACC_RING_GAINS = {"k1": 0.4, "k2": 0.7, "headway_s": 1.4}  # docs/method.md §3 (reference code's ring values)
+LACC_BOTTLENECK_GAINS = {"k1": 0.3, "k2": 0.4, "headway_s": 1.0}  # docs/method.md §3 (paper appendix)

@@ -1,4 +1,4 @@
-"""The Intelligent Driver Model with noise (SPEC §2.1), vectorised over vehicles.
+"""The Intelligent Driver Model with noise (docs/method.md §2.1), vectorised over vehicles.
 
 This is the one IDM of the platform: HVs, RVs during warm-up and every benchmark use it.
 """
@@ -13,7 +13,7 @@ MIN_GAP_FLOOR_M = 1e-3
 
 @dataclass(frozen=True)
 class IDMParams:
-    """IDM parameters of SPEC §2.1 (a, b in m/s², T in s, s0 in m, v0 in m/s)."""
+    """IDM parameters of docs/method.md §2.1 (a, b in m/s², T in s, s0 in m, v0 in m/s)."""
 
     a: float = 1.0
     b: float = 1.5
@@ -56,7 +56,7 @@ def idm_acceleration(speed: np.ndarray, gap: np.ndarray, leader_speed: np.ndarra
 
 
 def idm_noise(rng: np.random.Generator, n: int, dt: float, p: IDMParams = IDMParams()) -> np.ndarray:
-    """Per-step noise ``√dt · N(0, σ²)`` added to every IDM acceleration (SPEC §2.1)."""
+    """Per-step noise ``√dt · N(0, σ²)`` added to every IDM acceleration (docs/method.md §2.1)."""
     return rng.standard_normal(n) * (np.sqrt(dt) * p.noise_std)
 
 

@@ -1,4 +1,4 @@
-"""Real-world perturbations of human drivers (SPEC §2.2): the profile, the sampler, the perturber.
+"""Real-world perturbations of human drivers (docs/method.md §2.2): the profile, the sampler, the perturber.
 
 A :class:`PerturbationProfile` holds the numbers of §2.2 (intensity range, exclusion band,
 T_min/T_max, events per 6 minutes, network scale, vehicles per event). :func:`sample_events`
@@ -7,13 +7,14 @@ schedule in a running scenario (``rollout(..., override=perturber)``): at an eve
 picks the event's HVs, and while the event lasts it replaces their IDM term by the event's
 acceleration A (the scenario still adds the IDM noise).
 
-Choices where SPEC §2.2 is silent (written down here, tested in tests/test_perturbation.py):
+Choices where the paper, as docs/method.md §2.2 gives it, is silent (written down here, tested
+in tests/test_perturbation.py):
 
 - The exclusion band is the open interval (−e, e) of intensities an event never has
-  (``exclusion_band`` = e, default 0: the SPEC default A ~ U[−3, 3]). A is uniform on
+  (``exclusion_band`` = e, default 0: the paper's default A ~ U[−3, 3]). A is uniform on
   ``[a_lo, a_hi]`` minus the band. The most common duration maps |A| linearly from
   ``[A_lo, A_hi] = [e, max(|a_lo|, |a_hi|)]`` onto [T_min, T_max]; with the defaults that is
-  the SPEC's A_lo = 0, A_hi = 3.
+  the paper's A_lo = 0, A_hi = 3.
 - The event count is drawn per whole 6-minute part of the window (uniform on the integers
   ``frequency_lo..frequency_hi``, times ``network_scale``); a trailing part shorter than
   6 minutes gets that count scaled by its share of 6 minutes and rounded. Start steps are
@@ -35,22 +36,22 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from endurl.sim.session import HV, VehicleState
 
-FREQUENCY_WINDOW_S = 360.0  # "for each 6-minute window" (SPEC §2.2)
-BOTTLENECK_MIN_SPEED_MPS = 3.0  # eligible HVs in the bottleneck drive faster than this (SPEC §2.2)
+FREQUENCY_WINDOW_S = 360.0  # "for each 6-minute window" (docs/method.md §2.2)
+BOTTLENECK_MIN_SPEED_MPS = 3.0  # eligible HVs in the bottleneck drive faster than this (docs/method.md §2.2)
 NETWORK_SCALE = {"ring": 1, "bottleneck": 3}
 VEHICLES_PER_EVENT = {"ring": 1, "bottleneck": 4}
 
 
 @dataclass
 class StepOverride:
-    """HV accelerations that replace the IDM term this step (perturbation events, SPEC §2.2)."""
+    """HV accelerations that replace the IDM term this step (perturbation events, docs/method.md §2.2)."""
 
     vehicle_ids: list[str]
     accel_mps2: np.ndarray
 
 
 class PerturbationProfile(BaseModel):
-    """The numbers of SPEC §2.2, with its defaults (data profile of the paper, ring network).
+    """The numbers of docs/method.md §2.2, with its defaults (data profile of the paper, ring network).
 
     Accelerations in m/s², durations in s, frequencies in events per 6 minutes.
     """
@@ -99,13 +100,13 @@ class PerturbationProfile(BaseModel):
 
     @property
     def abs_intensity_range(self) -> tuple[float, float]:
-        """``[A_lo, A_hi]``, the |A| range the most common duration is mapped from (SPEC §2.2)."""
+        """``[A_lo, A_hi]``, the |A| range the most common duration is mapped from (docs/method.md §2.2)."""
         return self.exclusion_band, max(abs(self.a_lo), abs(self.a_hi))
 
     # -- construction ----------------------------------------------------------------------------
     @classmethod
     def for_network(cls, network: Literal["ring", "bottleneck"], **overrides) -> PerturbationProfile:
-        """SPEC defaults with the network's scale and vehicles per event (ring 1/1, bottleneck 3/4)."""
+        """The paper's defaults with the network's scale and vehicles per event (ring 1/1, bottleneck 3/4)."""
         if network not in NETWORK_SCALE:
             raise ValueError(f"network: unknown network {network!r} (ring or bottleneck)")
         values = {"network_scale": NETWORK_SCALE[network], "vehicles_per_event": VEHICLES_PER_EVENT[network]}
@@ -155,7 +156,7 @@ def _first_error(e: ValidationError) -> str:
     return f"{loc}: {msg} (got {err.get('input')!r})"
 
 
-# -- sampling (SPEC §2.2) ------------------------------------------------------------------------
+# -- sampling (docs/method.md §2.2) --------------------------------------------------------------
 @dataclass(frozen=True)
 class PerturbationEvent:
     """One scheduled event: ``start_step`` relative to the window, ``steps`` ≥ 1, intensity A."""
@@ -172,7 +173,7 @@ def sample_event_count(profile: PerturbationProfile, rng: np.random.Generator) -
 
 
 def sample_intensities(profile: PerturbationProfile, rng: np.random.Generator, n: int) -> np.ndarray:
-    """A uniform on ``[a_lo, a_hi]`` outside the exclusion band (SPEC §2.2, intensity)."""
+    """A uniform on ``[a_lo, a_hi]`` outside the exclusion band (docs/method.md §2.2, intensity)."""
     pieces = profile.intensity_pieces()
     u = rng.uniform(0.0, profile.intensity_measure(), n)
     out = np.empty(n)
@@ -193,7 +194,7 @@ def duration_mode_s(profile: PerturbationProfile, abs_accel: np.ndarray | float)
 
 
 def sample_durations_s(profile: PerturbationProfile, accel: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Durations from the triangular density on [T_min, T_max] with mode T̂(|A|) (SPEC §2.2)."""
+    """Durations from the triangular density on [T_min, T_max] with mode T̂(|A|) (docs/method.md §2.2)."""
     accel = np.asarray(accel, dtype=float)
     if profile.T_min == profile.T_max:
         return np.full(accel.shape, profile.T_min)
@@ -207,7 +208,7 @@ def duration_steps(duration_s: np.ndarray, dt: float) -> np.ndarray:
 
 def sample_events(profile: PerturbationProfile, window_steps: int, dt: float,
                   rng: np.random.Generator) -> list[PerturbationEvent]:
-    """The seeded schedule of one window (SPEC §2.2): count, start, intensity, duration per event."""
+    """The seeded schedule of one window (docs/method.md §2.2): count, start, intensity, duration per event."""
     if window_steps < 0:
         raise ValueError(f"window_steps: must not be negative, got {window_steps}")
     if not dt > 0:

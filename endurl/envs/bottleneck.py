@@ -1,13 +1,13 @@
-"""Bottleneck environments of the learned RVs (SPEC §1.2, §3, §5) on the one simulation core
+"""Bottleneck environments of the learned RVs (docs/method.md §1.2, §3, §5) on the one simulation core
 (:class:`endurl.envs.scenario.Scenario`).
 
 - :class:`BottleneckRun`: one simulation with its warm-up, horizon and outflow, shared by both
   envs; the dispersed EnduRL RVs' multi-agent env is :mod:`endurl.envs.bottleneck_agents`.
 - :class:`BottleneckGlobalEnv`: RL+G (Vinitsky et al., FLOW ``BottleneckDesiredVelocityEnv``,
-  SPEC §3), one agent that sees the whole road by cells and sets a desired speed per controlled
+  docs/method.md §3), one agent that sees the whole road by cells and sets a desired speed per controlled
   cell (:class:`DesiredSpeedCells`); reward = outflow.
 
-An episode (SPEC §1.2): ``reset`` restarts SUMO (``libsumo.load``) with an empty road, runs the
+An episode (docs/method.md §1.2): ``reset`` restarts SUMO (``libsumo.load``) with an empty road, runs the
 100-step warm-up with every vehicle (RVs too) on IDM + noise, then ``horizon_steps`` = 1300
 steps of 0.5 s under the policy, after which the episode is truncated. The inflow is 3600 veh/h
 with the RVs an evenly spaced flow of ``3600·p`` veh/h. One env per process (libsumo); SUMO
@@ -26,12 +26,12 @@ from endurl.envs.scenario import BOTTLENECK_INFLOW_VEH_PER_H, BOTTLENECK_WARMUP_
 from endurl.sim.networks import BottleneckNetwork
 from endurl.sim.session import RV, VehicleState
 
-BOTTLENECK_HORIZON_STEPS = 1300  # SPEC §1.2: RL horizon
+BOTTLENECK_HORIZON_STEPS = 1300  # RL horizon (docs/rl.md)
 BOTTLENECK_TRAIN_PENETRATION = 0.05
 
 
 class BottleneckRun:
-    """One bottleneck simulation: lazy start, warm-up, step counting, outflow (SPEC §1.2)."""
+    """One bottleneck simulation: lazy start, warm-up, step counting, outflow (docs/method.md §1.2)."""
 
     def __init__(self, inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H,
                  penetration: float = BOTTLENECK_TRAIN_PENETRATION, warmup_steps: int = BOTTLENECK_WARMUP_STEPS,
@@ -85,7 +85,7 @@ class BottleneckRun:
 
 # -- RL+G ------------------------------------------------------------------------------------------
 class DesiredSpeedCells:
-    """RL+G's view and action of the bottleneck by cells (segment × lane; SPEC §3).
+    """RL+G's view and action of the bottleneck by cells (segment × lane; docs/method.md §3).
 
     Segments: the 100 m start edge, the 310 m approach in 2, the 140 m pre-merge edge, the
     280 m middle section in 2 and the 155 m narrow section (7 segments, 42 cells). Observation per
@@ -178,7 +178,7 @@ class DesiredSpeedCells:
 
 
 class BottleneckGlobalEnv(gym.Env):
-    """RL+G (SPEC §3): global cell observation → desired-speed changes; reward = vehicles that
+    """RL+G (docs/method.md §3): global cell observation → desired-speed changes; reward = vehicles that
     left the road in the step (the outflow)."""
 
     metadata: ClassVar[dict] = {"render_modes": []}

@@ -1,4 +1,4 @@
-"""The dispersed EnduRL RVs of the bottleneck as an RLlib multi-agent env (SPEC §1.2, §5).
+"""The dispersed EnduRL RVs of the bottleneck as an RLlib multi-agent env (docs/method.md §1.2, §5).
 
 One agent per RV on the road, all mapped to one shared policy. Agents appear when their RV
 enters at the inflow and leave (``terminated``) when it drives off the end of the road.
@@ -30,7 +30,7 @@ from endurl.sim.session import VehicleState
 
 
 class BottleneckRVEnv(MultiAgentEnv):
-    """The dispersed EnduRL RVs of the bottleneck, one agent per RV, one shared policy (SPEC §5).
+    """The dispersed EnduRL RVs of the bottleneck, one agent per RV, one shared policy (docs/method.md §5).
 
     Agent ids are SUMO's vehicle ids (``rv.<k>``). An RV that leaves the road gets its last
     reward, ``terminated`` and its last observation again (RLlib needs one to close its

@@ -1,4 +1,4 @@
-"""CSC training data from a real simulation (SPEC §4): every vehicle observes its zone.
+"""CSC training data from a real simulation (docs/method.md §4): every vehicle observes its zone.
 
 This sits in ``envs`` because it steps the simulation core (:class:`Scenario`); the labelling,
 windowing and balancing it relies on are pure functions of ``endurl.csc.dataset``.
@@ -17,7 +17,7 @@ def collect_run(env: str, density_or_inflow: float, seed: int, steps: int, *, re
                 observer_stride: int = 1, horizon: int = HORIZON_STEPS, run_id: str | None = None) -> pd.DataFrame:
     """Samples of one real simulation in this process (libsumo: one per process).
 
-    All vehicles drive IDM + noise (SPEC §2.1) for ``steps`` steps from SUMO's start (the ring
+    All vehicles drive IDM + noise (docs/method.md §2.1) for ``steps`` steps from SUMO's start (the ring
     from rest, uniformly spread: the start-up, the free flow and the waves are all in the data);
     every vehicle is an observer from step ``record_from`` on. Only every ``observer_stride``-th
     step becomes a sample (the labels still use every step). Columns: :data:`SAMPLE_COLUMNS`.

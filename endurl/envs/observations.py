@@ -1,4 +1,4 @@
-"""What the learned RVs observe (SPEC §5, §3), vectorised over RVs, and where their CSC stage
+"""What the learned RVs observe (docs/method.md §5, §3), vectorised over RVs, and where their CSC stage
 comes from.
 
 - **Leader / dispersed EnduRL RV** (9 numbers): ``[v/10, Δx/50, (v_l − v)/10]`` ⊕ one-hot CSC
@@ -41,7 +41,7 @@ CSC_SOURCES = ("classifier", "ground_truth_label")
 
 
 class StageSource(Protocol):
-    """The congestion stage of each RV's sensing zone (SPEC §4)."""
+    """The congestion stage of each RV's sensing zone (docs/method.md §4)."""
 
     name: str  # one of CSC_SOURCES
 
@@ -62,7 +62,7 @@ class ClassifierStages:
 
 
 class LabelStages:
-    """Fallback without a trained CSC: the SPEC §4 label of each RV's zone at this step."""
+    """Fallback without a trained CSC: the label (docs/method.md §4) of each RV's zone at this step."""
 
     name = "ground_truth_label"
 
@@ -131,7 +131,7 @@ def leader_view(state: VehicleState, rv_indices: np.ndarray) -> tuple[np.ndarray
 
 
 def leader_observations(state: VehicleState, rv_indices: np.ndarray, stages: np.ndarray) -> np.ndarray:
-    """(n, 9) float32: ``[v/10, Δx/50, (v_l − v)/10, one-hot(stage)]`` (SPEC §5)."""
+    """(n, 9) float32: ``[v/10, Δx/50, (v_l − v)/10, one-hot(stage)]`` (docs/method.md §5)."""
     v, dx, v_l = leader_view(state, rv_indices)
     obs = np.empty((len(rv_indices), LEADER_OBS_SIZE), dtype=np.float32)
     obs[:, 0] = v / SPEED_SCALE_MPS
@@ -142,7 +142,7 @@ def leader_observations(state: VehicleState, rv_indices: np.ndarray, stages: np.
 
 
 def rl_local_observations(state: VehicleState, rv_indices: np.ndarray) -> np.ndarray:
-    """(n, 3) float32: ``[v/15, (v_l − v)/15, headway/270]`` (SPEC §3, RL+L)."""
+    """(n, 3) float32: ``[v/15, (v_l − v)/15, headway/270]`` (docs/method.md §3, RL+L)."""
     v, dx, v_l = leader_view(state, rv_indices)
     gap = dx - VEHICLE_LENGTH_M
     obs = np.empty((len(rv_indices), RL_LOCAL_OBS_SIZE), dtype=np.float32)

@@ -4,10 +4,10 @@
     import endurl.envs.registration  # noqa: F401  (registers the ids below)
 
     env = gym.make("endurl/RingLeader-v0", reward="safety", csc="path/to/csc_state.pt")
-    env = gym.make("endurl/RingLocal-v0")                       # RL+L (SPEC §3)
+    env = gym.make("endurl/RingLocal-v0")                       # RL+L (docs/method.md §3)
     env = gym.make("endurl/RingPlatoon-v0", leader_policy=f, penetration=0.2)  # RLlib MultiAgentEnv
     env = gym.make("endurl/BottleneckRV-v0", reward="efficiency", penetration=0.05)  # RLlib MultiAgentEnv
-    env = gym.make("endurl/BottleneckGlobal-v0", penetration=0.05)   # RL+G (SPEC §3)
+    env = gym.make("endurl/BottleneckGlobal-v0", penetration=0.05)   # RL+G (docs/method.md §3)
 
 ``gym.make`` keyword arguments are the env constructors' (see :mod:`endurl.envs.ring`,
 :mod:`endurl.envs.ring_platoon`, :mod:`endurl.envs.bottleneck`,

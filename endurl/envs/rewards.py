@@ -1,9 +1,9 @@
-"""Rewards of the EnduRL robot vehicles (SPEC §5) and of the RL+L baseline (SPEC §3).
+"""Rewards of the EnduRL robot vehicles (docs/method.md §5) and of the RL+L baseline (docs/method.md §3).
 
 Pure numpy, vectorised over RVs: ``accel`` and ``stage`` may be scalars or arrays of the same
 shape (one entry per RV), ``stage`` holds :class:`endurl.csc.labels.CongestionStage` values.
 
-Choices where SPEC is silent (written down once, here):
+Choices where the paper is silent (written down once, here):
 
 - ``a_n`` is the acceleration the RV commanded this step (the policy's action bounded to
   ±3 m/s²): the agent is rewarded for what it chose. (Tried and measured: SUMO's *realised*
@@ -25,7 +25,7 @@ import numpy as np
 from endurl.csc.labels import CongestionStage
 from endurl.metrics.safety import CRITICAL_TTC_S, ttc_s
 
-# SPEC §5
+# docs/method.md §5
 LAMBDA_1 = -10.0  # efficiency: accelerating while Congested
 LAMBDA_2 = -10.0  # efficiency: decelerating while Leaving
 LAMBDA_3 = -5.0  # safety+stability (ring): any acceleration while Forming
@@ -35,7 +35,7 @@ LAMBDA_6 = -2.0  # follower: gap to the platoon
 LAMBDA_7 = 4.0  # follower: (negative) speed mismatch with the platoon
 LAMBDA_8 = -4.0  # follower: |acceleration|
 LAMBDA_9 = 10.0  # follower: constant offset
-# SPEC §3 (Wu et al.)
+# docs/method.md §3 (Wu et al.)
 RL_LOCAL_SPEED_WEIGHT = 0.2
 RL_LOCAL_ACCEL_WEIGHT = 4.0
 
@@ -50,7 +50,7 @@ FOLLOWER_REWARDS = ("paper", "headway")
 
 REWARD_KINDS = ("safety", "efficiency")
 REWARD_ACCELS = ("commanded", "realised", "larger")
-# ring safety+stability: when the Forming penalty applies (SPEC §5: always; the reference code:
+# ring safety+stability: when the Forming penalty applies (docs/method.md §5: always; the reference code:
 # only while the RV does not brake, ``a_n ≥ 0``, "if congestion is forming, penalize acceleration")
 FORMING_PENALTIES = ("always", "accelerating")
 
@@ -87,9 +87,10 @@ def charged_accel(which: str, commanded, realised):
 
 def ttc_penalty(gap_m, speed_mps, leader_speed_mps, below_s: float = CRITICAL_TTC_S):
     """``−max(0, below_s − TTC)``: 1 per second of time to collision below ``below_s`` (default
-    SPEC §6's critical 4 s; an option of the ring leader's reward, not in SPEC §5). The SPEC
-    reward charges ``|a|`` whatever the braking profile, so braking late for a slowing leader (or
-    letting SUMO brake) costs no more than braking early; this term is what makes early braking pay."""
+    the critical 4 s of docs/method.md §6.1; an option of the ring leader's reward, not in the paper's
+    method, docs/method.md §5). The paper's reward charges ``|a|`` whatever the braking profile, so
+    braking late for a slowing leader (or letting SUMO brake) costs no more than braking early; this
+    term is what makes early braking pay."""
     return -np.maximum(0.0, below_s - ttc_s(gap_m, speed_mps, leader_speed_mps))
 
 
@@ -100,7 +101,7 @@ def check_ttc_penalty_below(below_s) -> float:
 
 
 def ring_target_speed(speeds_mps) -> float:
-    """``v* = (4/(3n))·Σ v_i`` over all n vehicles of the ring (SPEC §5)."""
+    """``v* = (4/(3n))·Σ v_i`` over all n vehicles of the ring (docs/method.md §5)."""
     v = np.asarray(speeds_mps, dtype=float)
     if v.size == 0:
         raise ValueError("speeds_mps: the ring needs at least one vehicle")
@@ -109,7 +110,7 @@ def ring_target_speed(speeds_mps) -> float:
 
 def efficiency_reward(v_star, accel, stage):
     """``0.75·v* − 2|a|``; Congested and ``a > 0``: ``+ min(−1, λ1|a|)``; Leaving and ``a < 0``:
-    ``+ λ2|a|`` (SPEC §5, ring and bottleneck)."""
+    ``+ λ2|a|`` (docs/method.md §5, ring and bottleneck)."""
     a, c = np.asarray(accel, dtype=float), np.asarray(stage)
     mag = np.abs(a)
     r = 0.75 * np.asarray(v_star, dtype=float) - 2.0 * mag
@@ -118,7 +119,7 @@ def efficiency_reward(v_star, accel, stage):
 
 
 def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "always"):
-    """``0.15·v* − 4|a|``; Forming: ``+ min(−1, λ3|a|)`` (SPEC §5, ring). ``forming_penalty``
+    """``0.15·v* − 4|a|``; Forming: ``+ min(−1, λ3|a|)`` (docs/method.md §5, ring). ``forming_penalty``
     "accelerating" applies that term only when ``a ≥ 0`` (the reference code's rule)."""
     a = np.asarray(accel, dtype=float)
     mag = np.abs(a)
@@ -131,7 +132,7 @@ def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "a
 
 def safety_stability_bottleneck_reward(v_star, speed, accel, stage):
     """``0.5·v* − 4|a|``; Forming/Congested/Undefined: ``+ λ4·v_n``, and if also ``a ≥ 0``
-    ``+ min(−2, λ5|a|)`` (SPEC §5, bottleneck, where ``v* = v_n``)."""
+    ``+ min(−2, λ5|a|)`` (docs/method.md §5, bottleneck, where ``v* = v_n``)."""
     a, c = np.asarray(accel, dtype=float), np.asarray(stage)
     mag = np.abs(a)
     r = 0.5 * np.asarray(v_star, dtype=float) - 4.0 * mag
@@ -149,7 +150,7 @@ def ring_leader_reward(kind: str, speeds_mps, accel, stage, forming_penalty: str
 
 
 def bottleneck_rv_reward(kind: str, speed, accel, stage):
-    """SPEC §5 in the bottleneck (``v* = v_n``): efficiency or safety+stability, per RV."""
+    """The rewards of docs/method.md §5 in the bottleneck (``v* = v_n``): efficiency or safety+stability, per RV."""
     if check_reward_kind(kind) == "safety":
         return safety_stability_bottleneck_reward(speed, speed, accel, stage)
     return efficiency_reward(speed, accel, stage)
@@ -177,14 +178,14 @@ def headway_follower_reward(gap_m, speed_mps, speed_mismatch_mps, accel):
 
 def platoon_follower_reward(gap_m, speed_mismatch_mps, accel):
     """``λ6·r_p + λ7·r_v + λ8·|a| + λ9`` with ``r_p`` the gap (m) to the vehicle ahead in the
-    platoon and ``r_v = −|Δv|`` (SPEC §5; signs: a tight, speed-matched platoon is best)."""
+    platoon and ``r_v = −|Δv|`` (docs/method.md §5; signs: a tight, speed-matched platoon is best)."""
     r_p = np.asarray(gap_m, dtype=float)
     r_v = -np.abs(np.asarray(speed_mismatch_mps, dtype=float))
     return LAMBDA_6 * r_p + LAMBDA_7 * r_v + LAMBDA_8 * np.abs(np.asarray(accel, dtype=float)) + LAMBDA_9
 
 
 def rl_local_reward(speeds_mps, rv_accel) -> float:
-    """RL+L (Wu et al., SPEC §3): ``0.2·mean(v_all) − 4·mean|a_RV|``."""
+    """RL+L (Wu et al., docs/method.md §3): ``0.2·mean(v_all) − 4·mean|a_RV|``."""
     v = np.asarray(speeds_mps, dtype=float)
     a = np.abs(np.asarray(rv_accel, dtype=float))
     if v.size == 0 or a.size == 0:

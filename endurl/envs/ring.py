@@ -1,4 +1,4 @@
-"""Ring environments of the learned RVs (SPEC §1.1, §3, §5) on the one simulation core
+"""Ring environments of the learned RVs (docs/method.md §1.1, §3, §5) on the one simulation core
 (:class:`endurl.envs.scenario.Scenario`).
 
 - :class:`RingLeaderEnv`: the single EnduRL RV of the ring at 5 % (the platoon leader of higher
@@ -6,17 +6,17 @@
 - :class:`RingLocalEnv`: RL+L (Wu et al., FLOW ``WaveAttenuationPOEnv``), one RV at 5 %.
 - The platoon followers' multi-agent env is :mod:`endurl.envs.ring_platoon`.
 
-An episode (SPEC §1.1): ``reset`` restarts SUMO with ``libsumo.load`` (no new process), spreads
+An episode (docs/method.md §1.1): ``reset`` restarts SUMO with ``libsumo.load`` (no new process), spreads
 the 22 cars at speed 0 and runs the 2500-step warm-up with every car (RVs too) driving IDM +
 noise; then ``horizon_steps`` = 4500 steps of 0.1 s under the policy, after which the episode is
 truncated (never terminated: SUMO's safe-speed check prevents crashes; collisions and
 overrides are counted in ``info`` at the end). Each episode's SUMO/IDM seed is drawn from the
 env's seeded ``np_random``, so ``reset(seed=s)`` reproduces a whole sequence of episodes.
-``perturb=True`` trains under the SPEC §2.2 real-world perturbations the evaluation applies:
+``perturb=True`` trains under the real-world perturbations the evaluation applies (docs/method.md §2.2):
 the HVs get events drawn from the ring's default profile over the whole horizon (4500 steps:
 one 6-minute part and a 1.5-minute part, 10–30 events per 6 minutes), seeded by the episode.
 
-Actions are accelerations in m/s², ``Box(−3, 3)`` (SPEC §5); RLlib maps its normalised
+Actions are accelerations in m/s², ``Box(−3, 3)`` (docs/method.md §5); RLlib maps its normalised
 [−1, 1] outputs onto that box. SUMO starts at the first ``reset``, not in the constructor, so
 building an env (e.g. to read its spaces) is free. One env per process (libsumo).
 """
@@ -49,8 +49,8 @@ from endurl.metrics.safety import CRITICAL_TTC_S
 from endurl.sim.networks import RingNetwork
 from endurl.sim.session import RV
 
-RING_HORIZON_STEPS = 4500  # SPEC §1.1: RL training horizon after the warm-up
-RING_LENGTH_M = 260.0  # SPEC §1.1: the main ring (85 veh/km)
+RING_HORIZON_STEPS = 4500  # RL training horizon after the warm-up (docs/rl.md)
+RING_LENGTH_M = 260.0  # docs/method.md §1.1: the main ring (85 veh/km)
 SEED_BOUND = 2**31 - 1
 
 
@@ -61,12 +61,12 @@ def _check_steps(name: str, value, minimum: int) -> int:
 
 
 def action_space() -> gym.spaces.Box:
-    """One acceleration in m/s², bounded to ±3 (SPEC §3, §5)."""
+    """One acceleration in m/s², bounded to ±3 (docs/method.md §3, §5)."""
     return gym.spaces.Box(-RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2, shape=(1,), dtype=np.float32)
 
 
 class RingRun:
-    """One ring simulation with ``n_rv`` RVs: lazy start, warm-up, step counting (SPEC §1.1)."""
+    """One ring simulation with ``n_rv`` RVs: lazy start, warm-up, step counting (docs/method.md §1.1)."""
 
     def __init__(self, ring_length_m: float = RING_LENGTH_M, n_rv: int = 1,
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
@@ -129,7 +129,7 @@ class RingRun:
 
 
 class RingLeaderEnv(gym.Env):
-    """The EnduRL RV alone in the ring (5 %; SPEC §5): obs 9 = ``[v, Δx, Δv]`` ⊕ one-hot CSC.
+    """The EnduRL RV alone in the ring (5 %; docs/method.md §5): obs 9 = ``[v, Δx, Δv]`` ⊕ one-hot CSC.
 
     ``reward``: "safety" (safety+stability) or "efficiency". ``csc``: a trained classifier, its
     path or MLflow URI; None falls back to the ground-truth label of the zone now (flagged:
@@ -187,7 +187,7 @@ class RingLeaderEnv(gym.Env):
 
 
 class RingLocalEnv(gym.Env):
-    """RL+L (Wu et al., SPEC §3): one RV at 5 %, obs ``[v/15, Δv/15, headway/270]``, reward
+    """RL+L (Wu et al., docs/method.md §3): one RV at 5 %, obs ``[v/15, Δv/15, headway/270]``, reward
     ``0.2·mean(v_all) − 4·|a_RV|``."""
 
     metadata = {"render_modes": []}

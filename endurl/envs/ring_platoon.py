@@ -1,4 +1,4 @@
-"""The ring platoon of SPEC §1.1/§5 as an RLlib multi-agent env: a frozen leader policy and
+"""The ring platoon of docs/method.md §1.1/§5 as an RLlib multi-agent env: a frozen leader policy and
 trained followers sharing one policy.
 
 At penetration p the ring holds one contiguous platoon of ``round(22·p)`` RVs (20 % → 4,
@@ -8,7 +8,7 @@ accelerations, e.g. :func:`endurl.rl.policy.load_policy`), frozen; each follower
 ``follower_j`` (j = 1 … k−1, its place behind the leader), all mapped to one shared follower
 policy. Follower observations have the same size at every p
 (:func:`endurl.envs.observations.follower_observations`), so a follower policy trained at 20 %
-runs at 40 % and 60 %. Reward of follower j (SPEC §5):
+runs at 40 % and 60 %. Reward of follower j (docs/method.md §5):
 ``−2·gap_j − 4·|v_{j−1} − v_j| − 4·|a_j| + 10`` (:func:`endurl.envs.rewards.platoon_follower_reward`);
 ``follower_reward="headway"`` charges ``|gap_j − (2 m + 1.2 s·v_j)|`` instead of ``gap_j`` and the
 larger of the commanded and realised ``|a_j|`` (:func:`endurl.envs.rewards.headway_follower_reward`).
@@ -54,7 +54,7 @@ def follower_agent_ids(n_rv: int) -> list[str]:
 
 
 class RingPlatoonEnv(MultiAgentEnv):
-    """Followers of a ring platoon (p > 5 %) behind a frozen leader policy (SPEC §5)."""
+    """Followers of a ring platoon (p > 5 %) behind a frozen leader policy (docs/method.md §5)."""
 
     def __init__(self, leader_policy: LeaderPolicy | None = None, penetration: float = 0.2, csc=None,
                  ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,

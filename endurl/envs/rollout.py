@@ -31,8 +31,8 @@ def rollout(
 ) -> RolloutResult:
     """Step an already reset ``scenario`` ``steps`` times.
 
-    RVs drive as IDM HVs before ``takeover_step`` and by ``controller`` after (SPEC §1.1);
-    ``override(step, scenario)`` may replace HV accelerations (perturbations, SPEC §2.2).
+    RVs drive as IDM HVs before ``takeover_step`` and by ``controller`` after (docs/method.md §1.1);
+    ``override(step, scenario)`` may replace HV accelerations (perturbations, docs/method.md §2.2).
     Steps before ``record_from`` are not recorded. ``stop(step, scenario)``, called after each
     step, ends the rollout early when it returns True.
     """

@@ -1,8 +1,8 @@
 """A network with its vehicles and human drivers: the simulation every job and env steps.
 
-``Scenario.step`` computes the IDM + noise acceleration of every HV (SPEC §2.1), takes the
+``Scenario.step`` computes the IDM + noise acceleration of every HV (docs/method.md §2.1), takes the
 RVs' accelerations from the caller (IDM during warm-up when none are given), and commands
-``max(0, v + a·dt)`` to SUMO (SPEC §1.3).
+``max(0, v + a·dt)`` to SUMO (docs/method.md §1.3).
 """
 from __future__ import annotations
 
@@ -17,14 +17,14 @@ from endurl.sim.session import HV, RV, SumoSession, VehicleState
 Network = RingNetwork | BottleneckNetwork
 
 # the episode of each network, shared by the RL envs and the evaluation protocol
-RING_WARMUP_STEPS = 2500  # SPEC §1.1: all IDM before the RVs take over
-BOTTLENECK_WARMUP_STEPS = 100  # SPEC §1.2: RVs take over here
-BOTTLENECK_INFLOW_VEH_PER_H = 3600.0  # SPEC §1.2
+RING_WARMUP_STEPS = 2500  # docs/method.md §1.1: all IDM before the RVs take over
+BOTTLENECK_WARMUP_STEPS = 100  # docs/method.md §1.2: RVs take over here
+BOTTLENECK_INFLOW_VEH_PER_H = 3600.0  # docs/method.md §1.2
 BOTTLENECK_LEADER_LOOKAHEAD_M = 200.0  # how far SUMO looks for each vehicle's leader
 
 
 def ring_rv_count(penetration: float, n_vehicles: int = 22) -> int:
-    """RVs in the ring platoon: ``round(22·p)``, one at 5 % (SPEC §1.1); 0 for p = 0."""
+    """RVs in the ring platoon: ``round(22·p)``, one at 5 % (docs/method.md §1.1); 0 for p = 0."""
     if penetration <= 0:
         return 0
     return max(1, round(n_vehicles * penetration))
@@ -113,7 +113,7 @@ class Scenario:
 
     def _place_ring_vehicles(self) -> None:
         """22 cars spread uniformly, speed 0; the RVs in ``rv_slots`` (one contiguous platoon
-        by default, SPEC §1.1)."""
+        by default, docs/method.md §1.1)."""
         net: RingNetwork = self.network
         spacing = net.length_m / net.n_vehicles
         for i in range(net.n_vehicles):

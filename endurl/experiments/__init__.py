@@ -1,1 +1,1 @@
-"""Experiments: the controller registry, the evaluation protocol (SPEC §7), sweeps and reports."""
+"""Experiments: the controller registry, the evaluation protocol (docs/method.md §7), sweeps and reports."""

@@ -1,6 +1,6 @@
 """Controller registry: a name → a factory ``(env_name, network, **options) -> RVController | None``.
 
-``None`` means no RV controller: the RV slots drive by IDM all run long ("idm", SPEC §3).
+``None`` means no RV controller: the RV slots drive by IDM all run long ("idm", docs/method.md §3).
 Classic controllers take no options; learned ones ("endurl_safety", "endurl_efficiency",
 "rl_local", "rl_global", and "endurl_safety_shielded": the safety policy under the safe-approach
 bound) receive theirs, e.g. a policy checkpoint path,
@@ -63,7 +63,7 @@ def _no_options(name: str, options: dict) -> None:
 
 
 def desired_speed(env_name: str, network: Network) -> float:
-    """FS's U / BCM's v_des: 0.94·v_eq(L) in the ring, 5 m/s in the bottleneck (SPEC §3)."""
+    """FS's U / BCM's v_des: 0.94·v_eq(L) in the ring, 5 m/s in the bottleneck (docs/method.md §3)."""
     if env_name == "ring":
         return ring_desired_speed(network.length_m, network.n_vehicles, VEHICLE_LENGTH_M)
     return BOTTLENECK_DESIRED_SPEED_MPS

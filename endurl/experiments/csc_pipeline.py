@@ -1,4 +1,4 @@
-"""A CSC from its configuration: collect (one process per run), train, log — or reuse (SPEC §4).
+"""A CSC from its configuration: collect (one process per run), train, log — or reuse (docs/method.md §4).
 
 These are the pieces the sweep's ``csc`` stage and ``jobs/train_csc.py`` share:
 :func:`collect_to_parquet` is one collection run (a Tune trial, or a pool task here),

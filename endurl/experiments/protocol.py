@@ -1,18 +1,18 @@
-"""The evaluation protocol of SPEC §7 as one function, :func:`evaluate`, and the
-stabilisation study of SPEC §6 (Table I), :func:`min_stabilizing_rvs`.
+"""The evaluation protocol of docs/method.md §7 as one function, :func:`evaluate`, and the
+stabilisation study of docs/method.md §6 (Table I), :func:`min_stabilizing_rvs`.
 
-Ring (dt 0.1 s): warm-up 2500 steps, all IDM (RVs drive as IDM HVs, SPEC §1.1); the RVs take
+Ring (dt 0.1 s): warm-up 2500 steps, all IDM (RVs drive as IDM HVs, docs/method.md §1.1); the RVs take
 over and get up to the stabilisation horizon (1200 s) to stabilise traffic, watched online
 with the same rule the metric uses (:func:`endurl.metrics.stability.first_stable_index`). Once
 stable (plus a short hold, for the average speed once stable) the standard perturbation hits
-the HV just ahead of the RV platoon (SPEC §6, WAR) and the response window follows. Then,
-with ``protocol="perturbed"``, 3600 steps (6 minutes) of real-world perturbations (SPEC §2.2)
+the HV just ahead of the RV platoon (docs/method.md §6, WAR) and the response window follows. Then,
+with ``protocol="perturbed"``, 3600 steps (6 minutes) of real-world perturbations (docs/method.md §2.2)
 over which the safety and efficiency metrics are measured. If traffic never stabilises, WAR is
 "Unstable" (``war = None``, ``stable = False``) and the perturbed window starts at the end of
 the horizon. ``protocol="stability"`` stops after the response window (or the horizon); its
 safety/efficiency metrics are measured from the take-over to the end.
 
-Bottleneck (dt 0.5 s): the RVs take over at the end of the 100-step warm-up (SPEC §1.2), the
+Bottleneck (dt 0.5 s): the RVs take over at the end of the 100-step warm-up (docs/method.md §1.2), the
 road fills until step 500, then 720 steps (6 minutes) are measured, with perturbations under
 ``protocol="perturbed"`` and without under ``"stability"``. The bottleneck never meets the
 ring's stabilisation rule (vehicles enter at 6 m/s and merge twice), so stabilisation is not
@@ -20,14 +20,14 @@ assessed there (``stable = None``); WAR uses the standard perturbation at step 4
 ahead of one RV in the 8-lane section (:func:`bottleneck_wave_vehicles`), so its response
 window ends where the measured window starts.
 
-Choices where the SPEC is silent (all overridable through ``**options``):
+Choices where the paper is silent (all overridable through ``**options``):
 
 - The standard perturbation "forces the HV to 3 m/s for 2 s": its acceleration is replaced by
-  ``(3 − v)/dt`` bounded to ±3 m/s² (the perturbation range of SPEC §2.2) for 2 s; the response
+  ``(3 − v)/dt`` bounded to ±3 m/s² (the perturbation range of docs/method.md §2.2) for 2 s; the response
   window is 30 s from its start (``response_s``).
 - The IDM baseline at penetration p keeps the RV slots (``kind == "rv"``) but drives them by
   IDM + noise all run long, so the per-vehicle metrics have "the vehicle that sits in the RV's
-  slot" (SPEC §3). The perturbation sampler never picks RV slots. At p = 0 there is no slot:
+  slot" (docs/method.md §3). The perturbation sampler never picks RV slots. At p = 0 there is no slot:
   per-vehicle metrics use every vehicle and WAR the vehicle ``hv_00`` (ring) / any HV (bottleneck).
 - Collisions and SUMO safe-speed overrides are counted over the whole run.
 """
@@ -77,15 +77,15 @@ from endurl.sim.session import HV, RV, VehicleState
 
 ENVS = ("ring", "bottleneck")
 PROTOCOLS = ("perturbed", "stability")
-BOTTLENECK_FILL_STEPS = 500  # SPEC §7: the measured window starts here
-WINDOW_S = 360.0  # SPEC §7: 6 minutes of perturbations
-STABILIZATION_HORIZON_S = 1200.0  # SPEC §6
-STANDARD_PERTURBATION_SPEED_MPS = 3.0  # SPEC §6 (WAR)
+BOTTLENECK_FILL_STEPS = 500  # docs/method.md §7: the measured window starts here
+WINDOW_S = 360.0  # docs/method.md §7: 6 minutes of perturbations
+STABILIZATION_HORIZON_S = 1200.0  # docs/method.md §6
+STANDARD_PERTURBATION_SPEED_MPS = 3.0  # docs/method.md §6 (WAR)
 STANDARD_PERTURBATION_S = 2.0
 RESPONSE_S = 30.0
 STABLE_HOLD_S = 10.0
 STABILITY_CHECK_EVERY_STEPS = 10
-RING_DEFAULT_LENGTH_M = 260.0  # SPEC §1.1: the main ring (85 veh/km)
+RING_DEFAULT_LENGTH_M = 260.0  # docs/method.md §1.1: the main ring (85 veh/km)
 # bottleneck WAR: an RV in the 8-lane section before the 8→4 merge at 550 m, behind an HV
 # faster than the forced 3 m/s (so the standard perturbation is a real drop)
 BOTTLENECK_WAR_SECTION_M = (50.0, 520.0)
@@ -97,7 +97,7 @@ PROTOCOL_OPTIONS = ("n_rv", "ring_length_m", "profile", "warmup_steps", "fill_st
 
 @dataclass
 class EvalResult:
-    """One evaluation run: ``metrics`` is the flat record of SPEC §6 (+ run facts); ``flags``
+    """One evaluation run: ``metrics`` is the flat record of docs/method.md §6 (+ run facts); ``flags``
     say why a metric is None or infinite; ``phases`` are rollout step indices."""
 
     config: dict[str, Any]
@@ -452,11 +452,11 @@ def check_inputs(env: str, controller: str, penetration: float, seed: int, densi
 def evaluate(env: str, controller: str, penetration: float, seed: int, density: float | None = None,
              inflow: float | None = None, protocol: str = "perturbed", out_dir: Path | None = None,
              sumo_args: tuple[str, ...] = (), **options) -> EvalResult:
-    """Run one cell of the paper's tables under the SPEC §7 protocol and measure SPEC §6.
+    """Run one cell of the paper's tables under the protocol of docs/method.md §7 and measure its §6.
 
     Options of the protocol: ``n_rv`` (ring: the RV count, overriding ``round(22·p)``),
     ``ring_length_m`` (instead of ``density``; default 260 m), ``profile`` (a
-    ``PerturbationProfile`` or YAML path; default the SPEC profile of ``env``),
+    ``PerturbationProfile`` or YAML path; default the paper's profile of ``env``),
     ``warmup_steps``, ``fill_steps`` (bottleneck), ``window_s``, ``stabilization_horizon_s``,
     ``response_s``, ``hold_s``, ``record_from_step`` (default: the take-over). Any other option
     goes to the controller's factory (e.g. a learned policy's checkpoint) and is an error there
@@ -494,7 +494,7 @@ def evaluate(env: str, controller: str, penetration: float, seed: int, density: 
     else:
         metrics.update(stable=None, time_to_stabilize_s=None, stable_mean_speed=None)
         for name in ("stable", "time_to_stabilize_s", "stable_mean_speed"):
-            flags[name] = "not assessed: stabilisation is a ring study (SPEC §6, Table I)"
+            flags[name] = "not assessed: stabilisation is a ring study (docs/method.md §6, Table I)"
     war = None
     if phases.pert_start is not None and phases.wave_ids:
         war = wave_attenuation_ratio(traj, phases.wave_ids["lead"], phases.wave_ids["follow"], phases.pert_start,
@@ -549,7 +549,7 @@ def _fmt(v) -> str:
     return "n/a" if v is None else f"{v:.2f}"
 
 
-# -- the stabilisation study (SPEC §6, Table I) --------------------------------------------------
+# -- the stabilisation study (docs/method.md §6, Table I) --------------------------------------------------
 @dataclass
 class StabilizationStudy:
     """Minimum number of RVs that stabilises the ring, with the runs tried (fewest RVs first)."""
@@ -570,7 +570,7 @@ class StabilizationStudy:
 def min_stabilizing_rvs(controller: str, density: float | None = 81.0, seed: int = 0, max_rvs: int = 13,
                         min_rvs: int = 1, out_dir: Path | None = None, **options) -> StabilizationStudy:
     """Search the ring's RV count upwards from ``min_rvs`` to ``max_rvs`` for the fewest RVs
-    that stabilise traffic within the horizon (``protocol="stability"``, SPEC §6 Table I).
+    that stabilise traffic within the horizon (``protocol="stability"``, docs/method.md §6 Table I).
 
     A controller without RVs of its own ("idm") is run once: its RV count changes nothing.
     ``options`` go to :func:`evaluate` (e.g. ``stabilization_horizon_s``, a policy checkpoint).

@@ -5,7 +5,7 @@ A sweep names the study, where it is tracked, the Ray resources, and the stages 
 It is data: it is read with ``yaml.safe_load`` semantics (plus a duplicate-key check) and
 validated by the pydantic models below before anything starts. Every model forbids unknown
 keys, types are strict (no "0.5" for 0.5, no ``true`` for 1), and impossible values (density at
-or above the jam density, SPEC §1.1; a penetration outside (0, 1); a learned controller without
+or above the jam density, docs/method.md §1.1; a penetration outside (0, 1); a learned controller without
 a policy) are errors. :func:`load_sweep` turns every problem into one line naming the field.
 
 This module imports only pydantic, PyYAML, the network constants and the training options
@@ -40,8 +40,8 @@ ENVS = ("ring", "bottleneck")
 CLASSIC_CONTROLLERS = ("idm", "fs", "piws", "bcm", "lacc")
 LEARNED_CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded")
 CONTROLLERS = CLASSIC_CONTROLLERS + LEARNED_CONTROLLERS
-# RL+L is the ring baseline and RL+G the bottleneck one (SPEC §3); the others run on both.
-RING_VEHICLES = 22  # SPEC §1.1
+# RL+L is the ring baseline and RL+G the bottleneck one (docs/method.md §3); the others run on both.
+RING_VEHICLES = 22  # docs/method.md §1.1
 
 EnvName = Literal["ring", "bottleneck"]
 ControllerName = Literal["idm", "fs", "piws", "bcm", "lacc",
@@ -75,7 +75,7 @@ def _density(value: float) -> float:
         raise ValueError(f"density must be positive, got {value}")
     if value >= JAM_DENSITY_VEH_PER_KM:
         raise ValueError(f"density {value:g} veh/km is at or above the jam density "
-                         f"{JAM_DENSITY_VEH_PER_KM:g} veh/km (SPEC §1.1)")
+                         f"{JAM_DENSITY_VEH_PER_KM:g} veh/km (docs/method.md §1.1)")
     return float(value)
 
 
@@ -161,9 +161,9 @@ class Stage(Strict):
 
 # -- stages ------------------------------------------------------------------------------------
 class CSCStage(Stage):
-    """Congestion Stage Classifier (SPEC §4), one per environment: collection runs as trials,
+    """Congestion Stage Classifier (docs/method.md §4), one per environment: collection runs as trials,
     then one training trial per environment. ``preset`` (``endurl.csc`` presets: ``paper`` the
-    SPEC §4 data grid and budgets, ``quick`` minutes) gives everything not set here."""
+    paper's data grid and budgets of docs/csc.md, ``quick`` minutes) gives everything not set here."""
 
     preset: Literal["quick", "paper"] = "paper"
     envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = ["ring", "bottleneck"]
@@ -265,7 +265,7 @@ TrainStage = create_model("TrainStage", __base__=_TrainStage, __module__=__name_
 
 
 class EvaluateStage(Stage):
-    """The main table (SPEC §7): envs × controllers × penetrations × seeds, one trial each."""
+    """The main table (docs/method.md §7): envs × controllers × penetrations × seeds, one trial each."""
 
     protocol: Literal["perturbed", "stability"] = "perturbed"
     envs: EnvGrid = EnvGrid(ring=RingLevels(), bottleneck=BottleneckLevels())
@@ -293,7 +293,7 @@ class EvaluateStage(Stage):
 
 
 class StabilityStage(Stage):
-    """Paper Table I (SPEC §6): per controller and seed, the fewest RVs (searched upwards from
+    """Paper Table I (docs/method.md §6): per controller and seed, the fewest RVs (searched upwards from
     ``min_rvs`` to ``max_rvs``) that stabilise the ring at ``density`` within ``horizon_s``."""
 
     density: Density = 81.0

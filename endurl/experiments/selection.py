@@ -2,8 +2,8 @@
 
 PPO's checkpoints of one run differ a lot in what the study measures (docs/rl.md: WAR swings
 between 0.3 and 0.95 from one snapshot to the next). Like the CSC keeps its best validation
-checkpoint (SPEC §4), a ring leader trained with ``select_seeds`` keeps the checkpoint that does
-best under the evaluation's own perturbed protocol (SPEC §7) on **validation seeds**, which the
+checkpoint (docs/csc.md), a ring leader trained with ``select_seeds`` keeps the checkpoint that does
+best under the evaluation's own perturbed protocol (docs/method.md §7) on **validation seeds**, which the
 sweep schema keeps apart from the evaluation's seeds (selecting on the test seeds would report
 the selection, not the policy).
 
@@ -12,7 +12,7 @@ of the final run were looked at:
 
 - a checkpoint is **eligible** when, on every validation seed, one RV stabilises the ring, WAR is
   defined and the ring still moves (mean speed in the window ≥ 1 m/s: a halted ring is "stable"
-  with WAR ≈ 1 and TTC ∞, the degenerate pass the SPEC reward can lead to), and when the RV's
+  with WAR ≈ 1 and TTC ∞, the degenerate pass the paper's reward can lead to), and when the RV's
   worst TTC in the perturbed window, averaged over the seeds as the results table averages a
   cell (finite values; all ∞ passes), is above the IDM baseline's on the same seeds (the study's
   safety bar; the IDM runs are made once per validator). A per-seed TTC bar was tried first: on

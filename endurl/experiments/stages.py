@@ -1,4 +1,4 @@
-"""The stages of a sweep and their trials (PLATFORM.md, Sweep files; SPEC §4, §5, §6, §7).
+"""The stages of a sweep and their trials (PLATFORM.md, Sweep files; docs/method.md §4, §5, §6, §7).
 
 Each stage is registered by name in :data:`STAGES` as a :class:`StageSpec`:
 
@@ -167,7 +167,7 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
     for env, level, value in cfg.envs.levels():
         for controller in cfg.controllers:
             if env not in CONTROLLER_ENVS.get(controller, ENVS):
-                continue  # RL+L is a ring controller, RL+G a bottleneck one (SPEC §3)
+                continue  # RL+L is a ring controller, RL+G a bottleneck one (docs/method.md §3)
             if not _trained_for(sweep, cfg, controller, env):
                 continue  # this sweep trains the controller's policy for other environments only
             for p in cfg.controller_penetrations.get(controller, cfg.penetrations):
@@ -450,7 +450,7 @@ def check_metrics(metrics: dict) -> None:
 
 def budget_options(env: str, steps_scale: float, horizon_s: float) -> dict:
     """``protocol.evaluate`` budget options for a stage: its horizon, and every step budget of
-    SPEC §7 (warm-up, bottleneck fill, window, horizon) times ``steps_scale``.
+    the protocol of docs/method.md §7 (warm-up, bottleneck fill, window, horizon) times ``steps_scale``.
 
     The bottleneck's fill is kept long enough for the WAR response window after the warm-up.
     ``steps_scale`` < 1 is for smoke runs and tests; it changes the physics of the protocol.
@@ -505,7 +505,7 @@ def models_used(params: dict, context: dict | None = None) -> dict:
 
 
 def evaluate_trial(params: dict, out_dir: Path, context: dict) -> dict:
-    """One evaluation run of SPEC §7 (``protocol.evaluate``), figures into ``out_dir``."""
+    """One evaluation run of docs/method.md §7 (``protocol.evaluate``), figures into ``out_dir``."""
     from endurl.experiments.protocol import evaluate
 
     options = {**budget_options(params["env"], params["steps_scale"], params["horizon_s"]),
@@ -521,7 +521,7 @@ def evaluate_trial(params: dict, out_dir: Path, context: dict) -> dict:
 
 
 def stability_trial(params: dict, out_dir: Path, context: dict) -> dict:
-    """The minimum-RV search of SPEC §6 Table I for one controller and seed.
+    """The minimum-RV search of docs/method.md §6 Table I for one controller and seed.
 
     The figures in ``out_dir`` are those of the last run tried: the stabilising one when found.
     (While ``min_stabilizing_rvs`` takes no ``out_dir``, that run is repeated once, seeded, with
@@ -552,7 +552,7 @@ def stability_trial(params: dict, out_dir: Path, context: dict) -> dict:
 
 
 def csc_collect_trial(params: dict, out_dir: Path, context: dict) -> dict:
-    """One CSC collection run (SPEC §4) written to ``out_dir`` as parquet."""
+    """One CSC collection run (docs/method.md §4) written to ``out_dir`` as parquet."""
     import pyarrow.parquet as pq
 
     from endurl.csc.train import CSCConfig
@@ -594,7 +594,7 @@ def csc_train_trial(params: dict, out_dir: Path, context: dict) -> dict:
 
 
 def train_policy_trial(params: dict, out_dir: Path, context: dict) -> dict:
-    """One PPO policy (SPEC §5) through ``endurl.rl.train.train_policy``: reused from the policy
+    """One PPO policy (docs/method.md §5) through ``endurl.rl.train.train_policy``: reused from the policy
     cache or trained, and logged as its own MLflow run (checkpoint, progress, curves; tags
     stage=train, env, policy)."""
     from endurl.rl.train import train_policy

@@ -102,7 +102,7 @@ def _breakdown(trials: list[Trial]) -> list[str]:
 
 
 def simulation_runs(plan: list[StagePlan]) -> dict[str, int]:
-    """SUMO runs the plan makes, by kind (the paper's "1500+ simulation runs", SPEC §7):
+    """SUMO runs the plan makes, by kind (the paper's "1500+ simulation runs", docs/method.md §7):
     one per CSC collection and evaluation trial; per stabilisation trial up to one per RV count
     searched (one for IDM); per trained policy up to ``iterations × batch / horizon`` PPO training
     episodes (each a full SUMO run; fewer when a time budget stops the training), counted once

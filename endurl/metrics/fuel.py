@@ -1,4 +1,4 @@
-"""Fuel economy of SPEC §6, from the trajectory table's ``fuel_mg`` column.
+"""Fuel economy of docs/method.md §6, from the trajectory table's ``fuel_mg`` column.
 
 SUMO reports fuel in mg/s (≥ 1.14) with the emission class of the vType, here set explicitly
 to HBEFA3 ``PC_G_EU4`` (``endurl.sim.networks.EMISSION_CLASS``); the recorder stores mg per

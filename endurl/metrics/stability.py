@@ -1,4 +1,4 @@
-"""Stability metrics of SPEC §6: stabilisation (Table I), controller acceleration variation
+"""Stability metrics of docs/method.md §6: stabilisation (Table I), controller acceleration variation
 (CAV) and the wave attenuation ratio (WAR), from the trajectory table.
 
 Standard deviations follow the reference evaluation code: across vehicles with Bessel's
@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-STABLE_SPEED_STD_MPS = 0.2  # SPEC §6: the IDM noise level
-STABLE_RUN_STEPS = 100  # SPEC §6: consecutive steps at or below the threshold
+STABLE_SPEED_STD_MPS = 0.2  # docs/method.md §6: the IDM noise level
+STABLE_RUN_STEPS = 100  # docs/method.md §6: consecutive steps at or below the threshold
 
 
 def speed_std_per_step(traj: pd.DataFrame) -> pd.Series:
@@ -48,7 +48,7 @@ def stabilization(traj: pd.DataFrame, takeover_step: int, dt: float, horizon_ste
                   run_steps: int = STABLE_RUN_STEPS) -> Stabilization:
     """Traffic is stable from the first step of the first run of ``run_steps`` steps whose
     speed spread across vehicles is ``≤ threshold``, searched from ``takeover_step`` over
-    ``horizon_steps`` (SPEC §6). The mean speed once stable is the mean over steps (of the mean
+    ``horizon_steps`` (docs/method.md §6). The mean speed once stable is the mean over steps (of the mean
     across vehicles) from that step up to ``until_step`` (exclusive; default: the table's end).
     The time to stabilise is ``(stable_step − takeover_step)·dt``.
     """
@@ -99,7 +99,7 @@ def speed_drop(traj: pd.DataFrame, vehicle_id: str, start_step: int, end_step: i
 def wave_attenuation_ratio(traj: pd.DataFrame, lead_hv: str | None, follow_hv: str | None,
                            start_step: int, end_step: int) -> float | None:
     """WAR ``1 − Δv_follow / Δv_lead`` over the response window ``[start_step, end_step)``
-    of the standard perturbation (SPEC §6): ``lead_hv`` is the HV just ahead of the RV(s) that
+    of the standard perturbation (docs/method.md §6): ``lead_hv`` is the HV just ahead of the RV(s) that
     was perturbed, ``follow_hv`` the HV just behind them. None when either is missing (e.g. an
     RV without a follower) or the lead HV's speed did not drop.
     """

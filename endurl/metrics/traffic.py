@@ -1,4 +1,4 @@
-"""Traffic-level measures of a trajectory table (SPEC §6): speeds and throughput."""
+"""Traffic-level measures of a trajectory table (docs/method.md §6): speeds and throughput."""
 from __future__ import annotations
 
 import pandas as pd
@@ -21,7 +21,7 @@ def speed_std_across_vehicles(traj: pd.DataFrame) -> float:
 
 
 def ring_throughput_veh_per_h(traj: pd.DataFrame, ring_length_m: float, dt: float, point_m: float = 0.0) -> float:
-    """Vehicles passing the fixed point ``point_m`` per hour (SPEC §6, ring)."""
+    """Vehicles passing the fixed point ``point_m`` per hour (docs/method.md §6, ring)."""
     t = traj.sort_values(["vehicle_id", "step"])
     rel = (t["x_m"] - point_m) % ring_length_m
     prev = rel.groupby(t["vehicle_id"]).shift()
@@ -32,7 +32,7 @@ def ring_throughput_veh_per_h(traj: pd.DataFrame, ring_length_m: float, dt: floa
 
 
 def exit_throughput_veh_per_h(traj: pd.DataFrame, dt: float) -> float:
-    """Vehicles leaving the road per hour (SPEC §6, bottleneck).
+    """Vehicles leaving the road per hour (docs/method.md §6, bottleneck).
 
     A vehicle has left within the table when its last row is before the table's last step
     (the road has one exit, so disappearing means leaving at its end).

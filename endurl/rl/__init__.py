@@ -1,4 +1,4 @@
-"""RLlib PPO training and inference of the learned RVs (SPEC §5). Light to import: the names
+"""RLlib PPO training and inference of the learned RVs (docs/method.md §5). Light to import: the names
 below load their modules (and Ray) on first use."""
 from __future__ import annotations
 

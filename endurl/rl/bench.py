@@ -1,7 +1,7 @@
-"""Training throughput of the ring leader (issue 7): environment steps per second of PPO
+"""Training throughput of the ring leader: environment steps per second of PPO
 training on this machine, and where the time goes.
 
-:func:`bench_training` trains the ring safety+stability leader (SPEC §5 configuration, full
+:func:`bench_training` trains the ring safety+stability leader (the configuration of docs/method.md §5, full
 2500-step warm-up and 4500-step horizon) for about ``seconds`` and reports env steps/s over
 whole training iterations (sampling + learning, the warm-up inside ``reset`` included in the
 wall time but not counted as steps) and the learner's time per iteration, against the

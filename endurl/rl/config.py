@@ -1,9 +1,9 @@
-"""What to train and the RLlib PPO configuration of SPEC §5.
+"""What to train and the RLlib PPO configuration of docs/method.md §5.
 
 :class:`TrainSpec` names one policy (controller × env × penetration) and its budget, and holds the
 options of what it learns (:class:`endurl.rl.options.TrainOptions`, with the table of which role
 uses which); it is validated on construction (``ValueError`` naming the field). :func:`ppo_config` turns it into
-RLlib's ``PPOConfig`` (new API stack) with SPEC §5's hyperparameters: lr 5e-5, γ 0.999, GAE λ
+RLlib's ``PPOConfig`` (new API stack) with the hyperparameters of docs/method.md §5: lr 5e-5, γ 0.999, GAE λ
 0.97, KL target 0.02, entropy coefficient 0.1 → 0.01 (linear over the budget), value-function
 2 SGD epochs per batch, tanh MLPs (ring leader and follower [64, 32, 16], RL+L
 [32, 32, 32]), separate policy and value networks (``model_config`` as a plain dict:
@@ -16,7 +16,7 @@ the frozen 5 % leader), ``local`` (RL+L: one RV; above 5 % every RV runs the 5 %
 trained at the spec's penetration), ``global`` (RL+G: one agent setting desired speeds by
 cell, [256, 256]).
 
-Choices where SPEC is silent: train batch 9000 steps (two 4500-step episodes) per iteration,
+Choices where the paper is silent: train batch 9000 steps (two 4500-step episodes) per iteration,
 minibatch 128 (RLlib 0.8's default, which the reference ran: at lr 5e-5 the number of updates
 per batch sets how fast the policy moves), PPO clip 0.3 (RLlib's default), sub-envs in their own processes
 (:mod:`endurl.rl.envs`, 16 per env runner: measured fastest on 2 cores), one env runner in the
@@ -71,7 +71,7 @@ SELECTION_FORMAT = 3
 # follower 3: selects its own checkpoints (driving the platoon) where select_seeds chose the leader's only
 FORMAT = {"leader": 2, "follower": 3, "local": 2, "dispersed": 2, "global": 2}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
-LEADER_PENETRATION = 0.05  # SPEC §1.1: one RV; the leader policy of every platoon
+LEADER_PENETRATION = 0.05  # docs/method.md §1.1: one RV; the leader policy of every platoon
 MULTI_AGENT_ROLES = ("follower", "dispersed")
 
 # docs/method.md §5. No value clip: RLlib 2.x's vf_clip_param clamps the *squared* value error
@@ -101,7 +101,7 @@ MODULE_ID = {"leader": "default_policy", "local": "default_policy", "follower": 
              "global": "default_policy"}
 ENV_KIND = {"leader": "ring_leader", "follower": "ring_platoon", "local": "ring_local", "dispersed": "bottleneck_rv",
             "global": "bottleneck_global"}
-# per-env defaults of the episode (SPEC §1.1, §1.2) and of the batch (two episodes)
+# per-env defaults of the episode (docs/method.md §1.1, §1.2) and of the batch (two episodes)
 EPISODE_DEFAULTS = {"ring": (RING_WARMUP_STEPS, RING_HORIZON_STEPS), "bottleneck": (BOTTLENECK_WARMUP_STEPS,
                                                                                   BOTTLENECK_HORIZON_STEPS)}
 BATCH_DEFAULT = {"ring": 9000, "bottleneck": 2600}
@@ -260,7 +260,7 @@ def _to_module(module_id: str, agent_id, episode=None, **kwargs) -> str:
 
 
 def model_config(role: str) -> dict:
-    """Plain-dict RLModule config: tanh MLPs of SPEC §5, separate value network."""
+    """Plain-dict RLModule config: tanh MLPs of docs/method.md §5, separate value network."""
     hidden = list(HIDDEN[role])
     return {"fcnet_hiddens": hidden, "fcnet_activation": "tanh", "head_fcnet_hiddens": [],
             "vf_share_layers": False, "free_log_std": False}
@@ -290,7 +290,7 @@ def set_initial_action_std(algo, module_id: str, std_mps2: float) -> None:
 
 
 def entropy_schedule(total_env_steps: int, start: float = ENTROPY_START, end: float = ENTROPY_END) -> list[list[float]]:
-    """``start`` → ``end`` (SPEC §5: 0.1 → 0.01) linearly over the training budget."""
+    """``start`` → ``end`` (docs/method.md §5: 0.1 → 0.01) linearly over the training budget."""
     return [[0, start], [max(1, int(total_env_steps)), end]]
 
 

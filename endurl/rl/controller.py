@@ -1,12 +1,12 @@
 """Learned policies as :class:`endurl.drivers.base.RVController` s, so the evaluation protocol
 (``endurl.experiments.protocol.evaluate``) runs them like the classic controllers.
 
-- ``endurl_safety`` / ``endurl_efficiency`` in the ring: the RVs form one platoon (SPEC §1.1);
+- ``endurl_safety`` / ``endurl_efficiency`` in the ring: the RVs form one platoon (docs/method.md §1.1);
   its leader acts with the 5 % leader policy on its 9-number observation (CSC included), the
-  followers with the shared follower policy (SPEC §5). With one RV (5 %) only the leader
+  followers with the shared follower policy (docs/method.md §5). With one RV (5 %) only the leader
   policy is needed. RVs outside the platoon (none in the ring) act with the leader policy on
-  their own observation, which is how dispersed RVs (the bottleneck, issue 8) will run.
-- ``rl_local`` (RL+L): every RV acts with the one-RV policy on its local observation (SPEC §3;
+  their own observation, as the dispersed RVs of the bottleneck do with theirs.
+- ``rl_local`` (RL+L): every RV acts with the one-RV policy on its local observation (docs/method.md §3;
   the ring spreads RL+L's RVs evenly, ``endurl.experiments.controllers.ring_rv_layout``).
 - ``endurl_*`` in the bottleneck: every (dispersed) RV acts with the shared bottleneck policy on
   its own 9-number observation, the CSC with the bottleneck's thresholds.
@@ -244,7 +244,7 @@ class LearnedRVController:
 
 
 class GlobalSpeedController:
-    """RL+G at run time (SPEC §3): the global policy's desired-speed changes per cell, applied
+    """RL+G at run time (docs/method.md §3): the global policy's desired-speed changes per cell, applied
     each step; RVs in controlled cells drive the IDM at their cell's desired speed."""
 
     name = "rl_global"
@@ -287,7 +287,7 @@ def make_learned_controller(name: str, env_name: str, network, **options) -> Lea
         raise ValueError(f"{unknown[0]}: unknown option for controller {name!r} (choose from {', '.join(OPTIONS)})")
     allowed = CONTROLLER_ENVS.get(name, ("ring", "bottleneck"))
     if env_name not in allowed:
-        raise ValueError(f"env: {name} runs in the {' / '.join(allowed)} only (SPEC §3), got {env_name!r}")
+        raise ValueError(f"env: {name} runs in the {' / '.join(allowed)} only (docs/method.md §3), got {env_name!r}")
     policies = resolve_policies(POLICY_OF.get(name, name), env_name, options.get("policy"), options.get("trials_dir"),
                                 options.get("tracking_uri"), getattr(network, "penetration", None))
     if name == "rl_global":

@@ -1,4 +1,4 @@
-"""Trained policies on disk and their inference without a training process (SPEC §5).
+"""Trained policies on disk and their inference without a training process (docs/method.md §5).
 
 A **policy directory** is what :func:`endurl.rl.train.train_policy` writes::
 

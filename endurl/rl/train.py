@@ -1,4 +1,4 @@
-"""PPO training of one learned-RV policy (SPEC §5): the sweep's ``train`` stage and
+"""PPO training of one learned-RV policy (docs/method.md §5): the sweep's ``train`` stage and
 ``jobs/train_policy.py`` both call :func:`train_policy`.
 
 What it does, in order:
@@ -41,7 +41,7 @@ from endurl.rl.config import HIDDEN, LEADER_PENETRATION, MODULE_ID, OBS_SIZE, PP
 from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
 
 # the TrainSpec fields train_policy takes as keyword options (the others are its arguments)
-SPEC_OPTIONS = tuple(n for n in TrainSpec.model_fields
+TRAINING_OPTIONS = tuple(n for n in TrainSpec.model_fields
                      if n not in ("controller", "env", "penetration", "iterations", "seed", "num_env_runners"))
 STATE_FILE = "train_state.json"
 SELECTION_FILE = "selection.csv"  # one row per validated checkpoint
@@ -533,7 +533,7 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
                  mlflow_experiment: str = "train", mlflow_artifact_root=None, mlflow_tags: dict | None = None,
                  echo=print, validator=None, **options) -> TrainResult:
     """Train (or reuse) the policy of learned controller ``policy`` for ``env`` at
-    ``penetration`` (SPEC §5) into ``out_dir/policy``. ``options``: the other
+    ``penetration`` (docs/method.md §5) into ``out_dir/policy``. ``options``: the other
     :class:`TrainSpec` fields (``num_envs_per_env_runner``, ``train_batch_size``,
     ``minibatch_size``, ``csc``, ``ring_length_m``, ``warmup_steps``, ``horizon_steps``,
     ``checkpoint_every``, ...); ``csc="auto"`` takes the newest ring CSC of ``mlflow_experiment``.
@@ -542,9 +542,9 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
     and the best checkpoint is kept (:class:`Selection`)."""
     if options.get("csc") == "auto":  # the sweep's own CSC, else the ground-truth-label fallback
         options["csc"] = find_csc(mlflow_tracking_uri, mlflow_experiment, env)
-    unknown = [k for k in options if k not in SPEC_OPTIONS]
+    unknown = [k for k in options if k not in TRAINING_OPTIONS]
     if unknown:
-        raise ValueError(f"{unknown[0]}: unknown training option (choose from {', '.join(SPEC_OPTIONS)})")
+        raise ValueError(f"{unknown[0]}: unknown training option (choose from {', '.join(TRAINING_OPTIONS)})")
     if time_budget_s is not None and not (isinstance(time_budget_s, (int, float)) and time_budget_s > 0):
         raise ValueError(f"time_budget_s: must be a positive number of seconds, got {time_budget_s!r}")
     spec = TrainSpec(controller=policy, env=env, penetration=penetration, iterations=iterations, seed=seed,

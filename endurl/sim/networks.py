@@ -1,4 +1,4 @@
-"""SUMO networks of SPEC §1: the single-lane Ring (§1.1) and the 8→4→2-lane Bottleneck (§1.2).
+"""SUMO networks of docs/method.md §1: the single-lane Ring (§1.1) and the 8→4→2-lane Bottleneck (§1.2).
 
 Each network is a small frozen description; ``build()`` writes the SUMO files with
 ``netconvert`` once into a cache keyed by the geometry and returns their paths.
@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 VEHICLE_LENGTH_M = 5.0
-JAM_DENSITY_VEH_PER_KM = 1000.0 / VEHICLE_LENGTH_M  # 200 veh/km for 5 m cars (SPEC §1.1)
-EMISSION_CLASS = "HBEFA3/PC_G_EU4"  # SPEC §6: the paper's class, set on every vType
+JAM_DENSITY_VEH_PER_KM = 1000.0 / VEHICLE_LENGTH_M  # 200 veh/km for 5 m cars (docs/method.md §1.1)
+EMISSION_CLASS = "HBEFA3/PC_G_EU4"  # docs/method.md §6: the paper's class, set on every vType
 CAR_FOLLOW_MODEL = "IDM"  # SUMO's model behind its safe-speed check (see _vtype)
 
 
@@ -39,7 +39,7 @@ def _vtype(type_id: str, min_gap: float, color: str) -> str:
     # Speed mode 25 turns SUMO's acceleration limits off but keeps its safe-speed check, which
     # uses this vType's car-following model. carFollowModel="IDM" mirrors FLOW's vTypes, the
     # stack the paper's numbers come from (the bottleneck then reproduces the all-IDM outflow
-    # of ~1700 veh/h, SPEC §1.2); every reduction SUMO makes is counted as an override.
+    # of ~1700 veh/h, docs/method.md §1.2); every reduction SUMO makes is counted as an override.
     # sigma=0: all noise comes from our IDM.
     return (
         f'  <vType id="{type_id}" length="{VEHICLE_LENGTH_M}" minGap="{min_gap}" accel="3" '
@@ -88,7 +88,7 @@ def _cached_routes(key: str, text: str) -> Path:
 
 @dataclass(frozen=True)
 class RingNetwork:
-    """Single-lane ring of SPEC §1.1: four quarter-arc edges, ``n_vehicles`` cars, 30 m/s limit."""
+    """Single-lane ring of docs/method.md §1.1: four quarter-arc edges, ``n_vehicles`` cars, 30 m/s limit."""
 
     length_m: float = 260.0
     n_vehicles: int = 22
@@ -178,7 +178,7 @@ RV_FLOW_ID = "rv"  # the bottleneck's RV flow: SUMO names its vehicles rv.0, rv.
 
 @dataclass(frozen=True)
 class BottleneckNetwork:
-    """Straight 8→4→2-lane road of SPEC §1.2 with zipper merges at 550 m and 830 m.
+    """Straight 8→4→2-lane road of docs/method.md §1.2 with zipper merges at 550 m and 830 m.
 
     ``penetration`` is the RV share of the inflow; RVs form their own evenly spaced flow.
     """
@@ -228,7 +228,7 @@ class BottleneckNetwork:
         def write_inputs(d: Path) -> list[str]:
             nod = ""
             for i, x in enumerate(xs):
-                # the two lane drops are zipper merges (SPEC §1.2)
+                # the two lane drops are zipper merges (docs/method.md §1.2)
                 kind = "zipper" if x in (550.0, 830.0) else "priority"
                 nod += f'  <node id="x{int(x)}" x="{x}" y="0" type="{kind}"/>\n'
             (d / "b.nod.xml").write_text(f"<nodes>\n{nod}</nodes>\n")

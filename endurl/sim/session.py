@@ -1,4 +1,4 @@
-"""One SUMO simulation per process, read as numpy arrays each step (SPEC §1.3, PITFALLS).
+"""One SUMO simulation per process, read as numpy arrays each step (docs/method.md §1.3, PITFALLS).
 
 libsumo keeps one global simulation per process: a second ``libsumo.start`` silently
 replaces the first. :class:`SumoSession` therefore refuses to open while another session of
@@ -273,11 +273,11 @@ class SumoSession:
         self._get.register(vehicle_id, self.leader_lookahead_m)
         if self.controlled:
             v.setSpeedMode(vehicle_id, SPEED_MODE_SAFE)
-            v.setLaneChangeMode(vehicle_id, 0)  # no voluntary lane changes (SPEC §1.2)
+            v.setLaneChangeMode(vehicle_id, 0)  # no voluntary lane changes (docs/method.md §1.2)
 
     # -- stepping ----------------------------------------------------------------------------
     def command_speeds(self, state: VehicleState, speeds_mps: np.ndarray) -> None:
-        """Command the next speed of every vehicle of ``state`` (SPEC §1.3)."""
+        """Command the next speed of every vehicle of ``state`` (docs/method.md §1.3)."""
         list(map(self._get.set_speed, state.ids, speeds_mps.tolist()))
         self._commanded = (state.ids, speeds_mps)
 

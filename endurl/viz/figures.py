@@ -31,7 +31,7 @@ def time_space_diagram(traj: pd.DataFrame, path: Path, title: str, max_points: i
 
 def wave_attenuation_figure(traj: pd.DataFrame, path: Path, lead_id: str, rv_ids: list[str], behind_ids: list[str],
                             start_step: int, end_step: int, perturbation_step: int, title: str) -> Path:
-    """Speed traces around the standard perturbation (SPEC §6, WAR; the paper's
+    """Speed traces around the standard perturbation (docs/method.md §6, WAR; the paper's
     wave-attenuation figure): the perturbed HV just ahead of the RVs, the RVs (front first)
     and the HVs just behind them."""
     df = traj[(traj["step"] >= start_step) & (traj["step"] < end_step)]
@@ -67,7 +67,7 @@ def approach_figure(runs: dict[str, pd.DataFrame], path: Path, title: str, idm_w
                     before_s: float = 20.0, after_s: float = 10.0) -> Path:
     """Gap, speed and TTC of the RV around the worst moment (lowest TTC) of the first run in
     ``runs`` (label → the RV's rows of a trajectory, with a ``ttc_s`` column), every run on the
-    same clock; the IDM's worst TTC and SPEC §6's critical 4 s as lines."""
+    same clock; the IDM's worst TTC and the critical 4 s of docs/method.md §6.1 as lines."""
     import numpy as np
 
     first = next(iter(runs.values()))
@@ -84,7 +84,7 @@ def approach_figure(runs: dict[str, pd.DataFrame], path: Path, title: str, idm_w
             axes[1].plot(x, near["leader_speed_mps"], color="0.5", ls=":", label=f"RV's leader ({label})")
     if idm_worst_ttc_s is not None:
         axes[2].axhline(idm_worst_ttc_s, color="0.3", ls="--", lw=1, label=f"IDM's worst TTC ({idm_worst_ttc_s:.2f} s)")
-    axes[2].axhline(4.0, color="0.6", ls=":", lw=1, label="critical 4 s (SPEC §6)")
+    axes[2].axhline(4.0, color="0.6", ls=":", lw=1, label="critical 4 s (docs/method.md §6)")
     for ax, name in zip(axes, ("gap (m)", "speed (m/s)", "TTC (s, capped at 20)")):
         ax.set_ylabel(name)
         ax.legend(fontsize=7)
