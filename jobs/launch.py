@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Run a sweep file: the one entry point of every study (PLATFORM.md).
+"""Run a sweep file: the one entry point of every study (docs/sweeps.md).
 
     python jobs/launch.py tune_configs/quick.yaml              # run (resumes an interrupted sweep)
     python jobs/launch.py tune_configs/paper.yaml --dry-run    # print stages, trial counts, resources

@@ -1,4 +1,4 @@
-"""MLflow tracking of CSCs (docs/method.md §4, PLATFORM.md Outputs) and finding one by configuration.
+"""MLflow tracking of CSCs (docs/method.md §4; docs/sweeps.md) and finding one by configuration.
 
 One MLflow run per CSC, tagged ``stage=csc``, ``env`` and ``config_key`` (:meth:`CSCConfig.key`);
 params = the configuration; the collected samples as an MLflow dataset input (digest over

@@ -1,4 +1,4 @@
-"""Terminal progress of a sweep phase: done / running / failed and an ETA (PLATFORM.md, Outputs).
+"""Terminal progress of a sweep phase: done / running / failed and an ETA (docs/sweeps.md).
 
 Pure bookkeeping (the clock is passed in), so it is unit-tested without Ray. The ETA assumes
 the remaining trials take as long as the finished ones did on average and run

@@ -1,4 +1,4 @@
-"""The sweep file: one YAML document that describes a whole study (PLATFORM.md, Sweep files).
+"""The sweep file: one YAML document that describes a whole study (docs/sweeps.md).
 
 A sweep names the study, where it is tracked, the Ray resources, and the stages to run
 (``csc``, ``train``, ``evaluate``, ``stability``, ``report``) with their grids and budgets.

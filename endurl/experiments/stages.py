@@ -1,4 +1,4 @@
-"""The stages of a sweep and their trials (PLATFORM.md, Sweep files; docs/method.md §4, §5, §6, §7).
+"""The stages of a sweep and their trials (docs/sweeps.md; docs/method.md §4–§7).
 
 Each stage is registered by name in :data:`STAGES` as a :class:`StageSpec`:
 

@@ -1,4 +1,4 @@
-"""Run a sweep: plan, resume, Ray Tune trials, MLflow tracking and the report (PLATFORM.md).
+"""Run a sweep: plan, resume, Ray Tune trials, MLflow tracking and the report (docs/sweeps.md).
 
 The driver (this module, in the launcher's process) is the only writer of the records, of
 ``runs.csv`` and of the MLflow store. For each stage, in order, and each of its phases:
@@ -14,7 +14,7 @@ The driver (this module, in the launcher's process) is the only writer of the re
 In MLflow the sweep is one run, each stage a run under it and each trial a run under its stage
 (docs/sweeps.md, "Finding things in MLflow"); every run carries :func:`lineage_tags`.
 
-**One process per trial.** libsumo holds one simulation per process (PITFALLS), so every
+**One process per trial.** libsumo holds one simulation per process (a second `libsumo.start` in a process fails), so every
 trial runs in a fresh Ray actor: Tune's ``reuse_actors=False`` starts a new worker process
 per trial and ends it afterwards, and the protocol closes its simulation in ``finally``
 (``with Scenario``). This costs about 2 s of process start and imports per trial, and buys

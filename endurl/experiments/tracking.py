@@ -1,4 +1,4 @@
-"""Where a sweep's results live: per-trial records on disk and the MLflow store (PLATFORM.md, Outputs).
+"""Where a sweep's results live: per-trial records on disk and the MLflow store (docs/sweeps.md).
 
 Two stores, one writer (the driver):
 

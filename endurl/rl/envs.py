@@ -1,6 +1,6 @@
 """The learned-RV envs as RLlib sees them: one creator, sub-envs in their own processes.
 
-libsumo runs one simulation per process (PITFALLS), so RLlib's default SYNC vectorisation
+libsumo runs one simulation per process (a second `libsumo.start` in a process fails), so RLlib's default SYNC vectorisation
 (several envs in the env runner's process) would silently share one SUMO. The creator below
 is registered with RLlib's ``gym_env_vectorize_mode="vector_entry_point"``: when RLlib asks for
 ``num_envs`` sub-envs it gets a gymnasium ``AsyncVectorEnv`` (a process per sub-env) whose

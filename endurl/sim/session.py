@@ -1,4 +1,4 @@
-"""One SUMO simulation per process, read as numpy arrays each step (docs/method.md §1.3, PITFALLS).
+"""One SUMO simulation per process, read as numpy arrays each step (docs/method.md §1.3; libsumo allows one per process).
 
 libsumo keeps one global simulation per process: a second ``libsumo.start`` silently
 replaces the first. :class:`SumoSession` therefore refuses to open while another session of

@@ -1,4 +1,4 @@
-"""Figures a researcher looks at: time–space diagrams (PLATFORM.md, Outputs)."""
+"""Figures a researcher looks at: time–space diagrams (docs/sweeps.md)."""
 from __future__ import annotations
 
 from pathlib import Path
