@@ -145,15 +145,39 @@ def checkpoint_validator(spec) -> Callable[[Path], dict]:
     return ring_leader_validator(spec.controller, spec.select_seeds, spec.ring_length_m, spec.trained_penetration)
 
 
+def _metrics_of_runs(jobs: list[dict]) -> list[dict]:
+    """``evaluate(**job).metrics`` of each job, in this process."""
+    from endurl.experiments.protocol import evaluate
+
+    return [evaluate(**job).metrics for job in jobs]
+
+
+def _run_elsewhere(jobs: list[dict]) -> list[dict]:
+    """:func:`_metrics_of_runs` in a fresh Python process (its own libsumo), JSON in and out."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys; from endurl.experiments.selection import _metrics_of_runs; "
+            "print(json.dumps(_metrics_of_runs(json.load(sys.stdin))))")
+    done = subprocess.run([sys.executable, "-c", code], input=json.dumps(jobs), capture_output=True, text=True,
+                          check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"validation runs failed: {done.stderr.strip()[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: float,
                           penetration: float = 0.05, **protocol_options) -> Callable[[Path], dict]:
     """``validator(policy_dir)`` for :func:`endurl.rl.train.train_policy`: the perturbed protocol
     on each of ``seeds`` with the checkpoint as the RVs' policy at ``penetration``, scored by
     :func:`selection_score` (one RV), :func:`platoon_selection_score` (a platoon) or, for the
     efficiency controller, :func:`efficiency_selection_score`. ``protocol_options`` (e.g. a
-    shorter ``window_s`` in tests) go to ``evaluate``."""
-    from endurl.experiments.protocol import evaluate
+    shorter ``window_s`` in tests) go to ``evaluate``.
 
+    The runs are made in a child process (one per validation; ``protocol_options`` must be JSON
+    values): libsumo holds one simulation per process, and a follower's training env runs its
+    SUMO in the training process."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("select_seeds: give at least one validation seed")
@@ -161,12 +185,14 @@ def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: 
     idm: list[dict] = []  # the baseline on the validation seeds, run at the first call
 
     def validate(policy_dir: Path) -> dict:
+        def run(name: str, options: dict) -> list[dict]:
+            return _run_elsewhere([{"env": "ring", "controller": name, "penetration": penetration, "seed": seed,
+                                    "protocol": "perturbed", "ring_length_m": ring_length_m, **options}
+                                   for seed in seeds])
+
         if not idm:
-            idm.extend(evaluate("ring", "idm", penetration, seed, protocol="perturbed", ring_length_m=ring_length_m,
-                                **protocol_options).metrics for seed in seeds)
-        runs = [evaluate("ring", controller, penetration, seed, protocol="perturbed", ring_length_m=ring_length_m,
-                         policy=str(policy_dir), **protocol_options).metrics for seed in seeds]
-        return score(runs, idm)
+            idm.extend(run("idm", protocol_options))
+        return score(run(controller, {**protocol_options, "policy": str(policy_dir)}), idm)
 
     from endurl.envs.scenario import ring_rv_count
 
