@@ -101,3 +101,15 @@ def test_rl_local_checkpoints_must_also_stabilise_the_ring():
     assert efficiency_selection_score(runs, [idm, idm])["score"] == pytest.approx(1.05)
     out = efficiency_selection_score(runs, [idm, idm], stable=True)
     assert out["score"] is None and out["note"].startswith("not stable on 1 of 2")
+
+
+def test_the_selection_figure_draws_whatever_criterion_ran(tmp_path):
+    import pandas as pd
+
+    from endurl.rl.train import selection_figure
+
+    for rows in ([{"iteration": 10, "score": None, "throughput_ratio": 1.3, "override_share_max": 0.14}],
+                 [{"iteration": 5, "score": 1.0}]):
+        csv = tmp_path / "selection.csv"
+        pd.DataFrame(rows).to_csv(csv, index=False)
+        assert selection_figure(csv, tmp_path / "s.png", None).stat().st_size > 0

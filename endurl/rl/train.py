@@ -453,10 +453,13 @@ def selection_figure(selection_csv: Path, path: Path, selected: int | None) -> P
     import pandas as pd
 
     df = pd.read_csv(selection_csv)
-    panels = [c for c in ("war_mean", "ttc_worst_mean_s", "mean_speed_min_mps") if c in df]
-    fig, axes = plt.subplots(len(panels), 1, figsize=(6.5, 2.2 * len(panels)), sharex=True, squeeze=False)
+    # the criterion's metrics present in this run's rows (docs/rl.md, "Checkpoint selection")
     labels = {"war_mean": "WAR (mean)", "ttc_worst_mean_s": "worst TTC, mean (s)",
-              "mean_speed_min_mps": "ring speed, min (m/s)"}
+              "mean_speed_min_mps": "ring speed, min (m/s)", "throughput_ratio": "throughput / IDM's",
+              "min_gap_rv_behind_rv_m": "gap RV→RV, min (m)", "override_share_max": "SUMO override share, max"}
+    panels = [c for c in labels if c in df and df[c].notna().any()] or ["score"]
+    labels["score"] = "score"
+    fig, axes = plt.subplots(len(panels), 1, figsize=(6.5, 2.2 * len(panels)), sharex=True, squeeze=False)
     for ax, col in zip(axes[:, 0], panels):
         y = df[col].replace([float("inf")], float("nan"))
         ax.plot(df["iteration"], y, "o-", ms=3)
