@@ -283,7 +283,8 @@ def test_each_policy_can_have_its_own_recipe():
     data["stages"]["train"] = {
         "policies": ["endurl_safety", "endurl_efficiency", "rl_local"], "envs": ["ring"], "penetrations": [0.05, 0.2],
         "iterations": 50, "reward_accel": "larger", "ppo": {"initial_action_std": 0.3},
-        "recipes": {"endurl_efficiency": {"iterations": 150, "ppo": {"entropy_coeff": [0.01, 0.001]}},
+        "recipes": {"endurl_efficiency": {"iterations": 150, "ppo": {"entropy_coeff": [0.01, 0.001]},
+                                          "penetrations": [0.05]},
                     "endurl_safety": {"follower_reward": "headway", "select_seeds": [1000, 1001],
                                       "follower_iterations": 30},
                     "rl_local": {"perturb": True, "ppo": {"train_batch_size": 4500}}}}
@@ -292,6 +293,7 @@ def test_each_policy_can_have_its_own_recipe():
     eff = trials[("endurl_efficiency", 0.05)]
     assert eff["iterations"] == 150 and eff["entropy_coeff"] == [0.01, 0.001] and eff["initial_action_std"] == 0.3
     assert "follower_reward" not in eff and "select_seeds" not in eff  # endurl_safety's own
+    assert ("endurl_efficiency", 0.2) not in trials  # its recipe trains the leader only
     assert trials[("endurl_safety", 0.05)]["iterations"] == 50
     assert trials[("endurl_safety", 0.05)]["select_seeds"] == [1000, 1001]
     assert "follower_reward" not in trials[("endurl_safety", 0.05)]  # a follower's option, not its leader's

@@ -1,5 +1,5 @@
-# Every learned RV of the 260 m ring (docs/method.md §5): the EnduRL safety+stability and
-# efficiency leaders (5 %) and their platoon followers (trained at 20 %, driving 20, 40 and 60 %),
+# The learned RVs of the 260 m ring (docs/method.md §5): the EnduRL safety+stability leader (5 %)
+# and its platoon followers (trained at 20 %, driving 20, 40 and 60 %), the efficiency leader (5 %),
 # and RL+L with its RVs spread evenly; each policy keeps its best checkpoint on the validation
 # seeds 1000-1005 (never the evaluation's 0-2), then the perturbed protocol at 5-60 % against
 # IDM and FS, and paper Table I with EnduRL's platoons. Results: results/ring-rl/ (a copy of one
@@ -44,8 +44,8 @@ stages:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3
     recipes:
-      endurl_safety: {follower_iterations: 30}
-      endurl_efficiency: {iterations: 80, checkpoint_every: 10, follower_iterations: 30,
+      endurl_safety: {follower_iterations: 10}
+      endurl_efficiency: {iterations: 80, checkpoint_every: 10, penetrations: [0.05],
                           select_seeds: [1000, 1001, 1002, 1003]}
       rl_local: {iterations: 100, select_seeds: []}
   evaluate:
@@ -54,6 +54,7 @@ stages:
       ring: {densities: [84.615]}      # 22000 / 84.615 = the 260 m ring
     controllers: [idm, fs, rl_local, endurl_safety, endurl_safety_shielded, endurl_efficiency]
     penetrations: [0.05, 0.2, 0.4, 0.6]
+    controller_penetrations: {endurl_efficiency: [0.05]}   # no efficiency followers in this recipe yet
     seeds: [0, 1, 2]
   stability:
     density: 81

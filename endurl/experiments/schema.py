@@ -212,6 +212,8 @@ class _TrainRecipe(Strict):
     its budget and any training option, e.g. ``endurl_efficiency: {iterations: 150}``."""
 
     iterations: Annotated[int, Field(ge=1)] | None = None
+    # the penetrations this policy trains at (default: the stage's)
+    penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] | None = None
     # its platoon followers' budget (default: iterations); their leader keeps ``iterations``
     follower_iterations: Annotated[int, Field(ge=1)] | None = None
     ppo: PPOOptions | None = None

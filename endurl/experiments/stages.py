@@ -289,6 +289,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
             if env not in CONTROLLER_ENVS.get(policy, ENVS):
                 continue
             rates = cfg.bottleneck_penetrations if env == "bottleneck" and cfg.bottleneck_penetrations else cfg.penetrations
+            if recipe is not None and recipe.penetrations:
+                rates = recipe.penetrations
             for p in rates:
                 params = {"policy": policy, "env": env, "penetration": p, "iterations": iterations,
                           "num_env_runners": cfg.num_env_runners, "seed": cfg.seed, "reuse": cfg.reuse}
