@@ -168,6 +168,21 @@ def test_stabilization_table_has_endurl_platoon_rows():
     assert t.iloc[2]["Time to stabilise (s)"].startswith("185.0")
 
 
+
+def test_a_ring_brought_to_a_halt_is_not_stabilised():
+    df = pd.DataFrame([
+        {"controller": "rl_local", "seed": s, "min_rvs": 1, "time_to_stabilize_s": 35.0, "stable_mean_speed": 0.01,
+         "rvs_from": 1, "rvs_to": 3} for s in (0, 1)] + [
+        {"controller": "fs", "seed": 0, "min_rvs": 1, "time_to_stabilize_s": 55.0, "stable_mean_speed": 5.0,
+         "rvs_from": 1, "rvs_to": 3},
+        {"controller": "fs", "seed": 1, "min_rvs": 2, "time_to_stabilize_s": 40.0, "stable_mean_speed": 0.2,
+         "rvs_from": 1, "rvs_to": 3}])
+    t = stabilization_table(df).set_index("Controller")
+    assert t.loc["RL+L", "Min. RVs"] == "stops the ring" and t.loc["RL+L", "Seeds stable"] == "0/2"
+    assert t.loc["FS", "Min. RVs"] == "1" and t.loc["FS", "Seeds stable"] == "1/2"
+    assert "stops the ring on 1 of 2 seeds" in t.loc["FS", "RV counts searched"]
+
+
 def test_write_report_lists_failures(tmp_path):
     ok = _record("ring-a", fuel_mpg=10.0, ttc_worst_s=5.0, drac_worst=0.1, throughput_veh_per_h=1.0, cav=0.1,
                  war=0.2, stable=True)

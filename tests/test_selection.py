@@ -101,6 +101,8 @@ def test_rl_local_checkpoints_must_also_stabilise_the_ring():
     assert efficiency_selection_score(runs, [idm, idm])["score"] == pytest.approx(1.05)
     out = efficiency_selection_score(runs, [idm, idm], stable=True)
     assert out["score"] is None and out["note"].startswith("not stable on 1 of 2")
+    halted = [clean({"throughput_veh_per_h": 0.0}, speed=0.01)]
+    assert "(stopped)" in efficiency_selection_score(halted, [idm], stable=True)["note"]
 
 
 def test_the_selection_figure_draws_whatever_criterion_ran(tmp_path):

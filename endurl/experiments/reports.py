@@ -195,6 +195,9 @@ def markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+HALTED_RING_MPS = 1.0  # a ring whose mean speed once "stable" is below this has been stopped
+
+
 def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
     """Paper Table I: per controller the minimum stabilising RV count (over seeds), the time to
     stabilise and the average speed once stable at that count (mean ± std over stable seeds)."""
@@ -214,14 +217,20 @@ def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
         name = CONTROLLER_NAMES.get(controller, controller)
         if not pd.isna(platoon):  # EnduRL's platoon rows (paper Table I "Ours 20 %")
             name = f"{name}, {round(float(platoon) * 100):g} % platoon"
-        mins = [int(m) for m in _to_float(g["min_rvs"]) if np.isfinite(m)]
-        stable = g[np.isfinite(_to_float(g["min_rvs"]))]
+        # a ring brought to a halt has no speed spread: "stable", but it is stopped, not stabilised
+        halted = np.isfinite(_to_float(g["min_rvs"])) & (_to_float(g["stable_mean_speed"]) < HALTED_RING_MPS)
+        ok = np.isfinite(_to_float(g["min_rvs"])) & ~halted
+        mins = [int(m) for m in _to_float(g["min_rvs"][ok])]
+        stable = g[ok]
         tried = f"{int(g['rvs_from'].min())}–{int(g['rvs_to'].max())}"
         if controller == "idm":
             tried = "no RVs (all IDM)"
+        if halted.any():
+            tried += f"; stops the ring on {int(halted.sum())} of {n} seeds"
         if not mins:
             rows.append({"Controller": name,
                          "Min. RVs": "never stable" if controller == "idm"
+                         else "stops the ring" if halted.all()
                          else f"not stable with ≤ {int(g['rvs_to'].max())}",
                          "Time to stabilise (s)": "—", "Avg. speed once stable (m/s)": "—",
                          "Seeds stable": f"0/{n}", "RV counts searched": tried})

@@ -118,6 +118,9 @@ def efficiency_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict], s
     why = _clean(runs)
     if stable and not all(r.get("stable") for r in runs):
         why.insert(0, f"not stable on {sum(not r.get('stable') for r in runs)} of {len(runs)} seeds")
+    speeds = _values(runs, "mean_speed")
+    if stable and not all(v >= MIN_MOVING_SPEED_MPS for v in speeds):
+        why.append(f"ring speed {min(speeds):.2f} m/s < {MIN_MOVING_SPEED_MPS:g} m/s (stopped)")
     return {"score": None if why or not math.isfinite(ratio) else ratio, "throughput_ratio": ratio,
             "throughput_mean": sum(flow) / len(flow), "idm_throughput_mean": sum(idm_flow) / len(idm_flow),
             "override_share_max": max(_values(runs, "override_share_rv")),
