@@ -33,8 +33,8 @@ RL+L's, which must also stabilise the ring.
 from __future__ import annotations
 
 import math
-from functools import partial
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 
 MIN_MOVING_SPEED_MPS = 1.0  # a ring below this mean speed in the window has been stopped by the RV
