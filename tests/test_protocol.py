@@ -208,7 +208,7 @@ def test_simulate_perturbed_protocol_is_complete_and_reproducible(tmp_path):
     assert s["phases"]["window_end_step"] - s["phases"]["window_start_step"] == 600
     for name in ("trajectory.parquet", "perturbations.json", "wave_attenuation.png", "time_space.png"):
         assert (tmp_path / "r0" / name).exists()
-    strip = lambda d: {k: v for k, v in d.items() if k not in ("wall_s", "figures")}  # noqa: E731
+    strip = lambda d: {k: v for k, v in d.items() if k not in ("wall_s", "figures")}
     assert strip(outs[0]) == strip(outs[1])
 
 

@@ -71,10 +71,10 @@ def main(tmp):
             return m.forward_inference({"obs": probe})["action_dist_inputs"].numpy()
     out["selection_observes_only"] = bool(np.array_equal(last_actions("selected"), last_actions("leader")))
     # the protocol's validator runs SUMO in the training process, beside the live algorithm
-    from endurl.experiments.selection import ring_leader_validator
+    from endurl.experiments.selection import ring_checkpoint_validator
     short = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
     real = train_policy("endurl_safety", iterations=1, out_dir=tmp / "validated", select_seeds=[3],
-                        validator=lambda spec: ring_leader_validator("endurl_safety", [3], 260.0, **short), **tiny)
+                        validator=lambda spec: ring_checkpoint_validator("endurl_safety", [3], 260.0, **short), **tiny)
     out["validated"] = real.metrics
     out["validated_rows"] = (tmp / "validated" / "policy" / "selection.csv").read_text()
     ray.shutdown()

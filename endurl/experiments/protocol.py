@@ -33,6 +33,7 @@ Choices where the paper is silent (all overridable through ``**options``):
 """
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
@@ -277,17 +278,12 @@ def ring_wave_vehicles(state: VehicleState) -> dict[str, Any]:
     if not members.any():
         members = np.zeros(state.n, dtype=bool)
         members[state.index.get("hv_00", 0)] = True
-    front, _, _ = platoon_neighbours(state, members)
-    if front is not None:  # keep the one run of RVs that starts at the front member
-        run = followers_chain(state, front, int(members.sum()))
-        cut = next((k for k, i in enumerate(run) if not members[i]), len(run))
-        members = np.zeros(state.n, dtype=bool)
-        members[run[:cut]] = True
-    front, lead, follow = platoon_neighbours(state, members)
-    # members in road order, front first
-    rv = followers_chain(state, front, int(members.sum())) if front is not None else []
-    return {"lead": lead, "rvs": [i for i in rv if members[i]], "follow": follow,
-            "behind": followers_chain(state, follow, 3)}
+    front, lead, _ = platoon_neighbours(state, members)
+    # the run of consecutive members from the front one, in road order
+    chain = followers_chain(state, front, int(members.sum())) if front is not None else []
+    rvs = list(itertools.takewhile(lambda i: members[i], chain))
+    follow = int(state.follower[rvs[-1]]) if rvs and state.follower[rvs[-1]] >= 0 else None
+    return {"lead": lead, "rvs": rvs, "follow": follow, "behind": followers_chain(state, follow, 3)}
 
 
 def bottleneck_wave_vehicles(state: VehicleState, any_rv: bool) -> dict[str, Any]:

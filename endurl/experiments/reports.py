@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 from endurl.experiments.tracking import atomic_write_text
+from endurl.metrics.stability import HALTED_RING_SPEED_MPS
 
 CONTROLLER_ORDER = ("idm", "fs", "piws", "bcm", "lacc", "rl", "endurl", "endurl_shielded")
 ROW_NAMES = {"idm": "IDM", "fs": "FS", "piws": "PIwS", "bcm": "BCM", "lacc": "LACC", "rl": "RL+L / RL+G",
@@ -195,9 +196,6 @@ def markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-HALTED_RING_MPS = 1.0  # a ring whose mean speed once "stable" is below this has been stopped
-
-
 def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
     """Paper Table I: per controller the minimum stabilising RV count (over seeds), the time to
     stabilise and the average speed once stable at that count (mean ± std over stable seeds)."""
@@ -218,7 +216,7 @@ def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
         if not pd.isna(platoon):  # EnduRL's platoon rows (paper Table I "Ours 20 %")
             name = f"{name}, {round(float(platoon) * 100):g} % platoon"
         # a ring brought to a halt has no speed spread: "stable", but it is stopped, not stabilised
-        halted = np.isfinite(_to_float(g["min_rvs"])) & (_to_float(g["stable_mean_speed"]) < HALTED_RING_MPS)
+        halted = np.isfinite(_to_float(g["min_rvs"])) & (_to_float(g["stable_mean_speed"]) < HALTED_RING_SPEED_MPS)
         ok = np.isfinite(_to_float(g["min_rvs"])) & ~halted
         mins = [int(m) for m in _to_float(g["min_rvs"][ok])]
         stable = g[ok]

@@ -37,7 +37,8 @@ from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 
-MIN_MOVING_SPEED_MPS = 1.0  # a ring below this mean speed in the window has been stopped by the RV
+from endurl.metrics.stability import HALTED_RING_SPEED_MPS
+
 TARGET_WAR = 0.8  # the wave-attenuation bar of the ring leader (docs/rl.md)
 
 
@@ -62,8 +63,7 @@ def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
     ttc_mean, idm_mean = _table_mean(ttcs), _table_mean(idm_ttcs)
     if not ttc_mean > idm_mean:
         why.append(f"mean worst TTC {ttc_mean:.2f} s not above IDM's {idm_mean:.2f} s")
-    if not all(v >= MIN_MOVING_SPEED_MPS for v in speeds):
-        why.append(f"ring speed {min(speeds):.2f} m/s < {MIN_MOVING_SPEED_MPS:g} m/s (stopped)")
+    why += _stopped(runs)
     defined = [float(w) for w in wars if w is not None and math.isfinite(float(w))]
     war_mean = sum(defined) / len(defined) if defined else math.nan
     safe_every_seed = all(t > i for t, i in zip(ttcs, idm_ttcs))  # NaN compares False
@@ -77,6 +77,14 @@ def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
 
 MAX_OVERRIDE_SHARE = 0.01  # of the RVs' steps on which SUMO's safe-speed check may correct them
 MIN_PLATOON_GAP_M = 1.0  # the closest a follower may come to the RV ahead of it
+
+
+def _stopped(runs: Sequence[dict]) -> list[str]:
+    """Why ``runs`` do not count: the RVs brought the ring to a halt (window mean speed < 1 m/s)."""
+    speeds = _values(runs, "mean_speed")
+    if all(v >= HALTED_RING_SPEED_MPS for v in speeds):
+        return []
+    return [f"ring speed {min(speeds):.2f} m/s < {HALTED_RING_SPEED_MPS:g} m/s (stopped)"]
 
 
 def _clean(runs: Sequence[dict]) -> list[str]:
@@ -118,14 +126,12 @@ def efficiency_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict], s
     why = _clean(runs)
     if stable and not all(r.get("stable") for r in runs):
         why.insert(0, f"not stable on {sum(not r.get('stable') for r in runs)} of {len(runs)} seeds")
-    speeds = _values(runs, "mean_speed")
-    if stable and not all(v >= MIN_MOVING_SPEED_MPS for v in speeds):
-        why.append(f"ring speed {min(speeds):.2f} m/s < {MIN_MOVING_SPEED_MPS:g} m/s (stopped)")
+    if stable:
+        why += _stopped(runs)
     return {"score": None if why or not math.isfinite(ratio) else ratio, "throughput_ratio": ratio,
             "throughput_mean": sum(flow) / len(flow), "idm_throughput_mean": sum(idm_flow) / len(idm_flow),
             "override_share_max": max(_values(runs, "override_share_rv")),
             "note": "; ".join(why) if why else "eligible"}
-
 
 
 def _values(runs: Sequence[dict], key: str) -> list[float]:
@@ -143,9 +149,9 @@ def _table_mean(values: Sequence[float]) -> float:
 
 def checkpoint_validator(spec) -> Callable[[Path], dict]:
     """The scorer of ``spec``'s checkpoints (a :class:`endurl.rl.config.TrainSpec` with
-    ``select_seeds``): :func:`ring_leader_validator` on its validation seeds at the penetration it
+    ``select_seeds``): :func:`ring_checkpoint_validator` on its validation seeds at the penetration it
     trains for. ``endurl.rl.train.train_policy(validator=checkpoint_validator)``."""
-    return ring_leader_validator(spec.controller, spec.select_seeds, spec.ring_length_m, spec.trained_penetration)
+    return ring_checkpoint_validator(spec.controller, spec.select_seeds, spec.ring_length_m, spec.trained_penetration)
 
 
 def _metrics_of_runs(jobs: list[dict]) -> list[dict]:
@@ -170,7 +176,7 @@ def _run_elsewhere(jobs: list[dict]) -> list[dict]:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def ring_leader_validator(controller: str, seeds: Sequence[int], ring_length_m: float,
+def ring_checkpoint_validator(controller: str, seeds: Sequence[int], ring_length_m: float,
                           penetration: float = 0.05, **protocol_options) -> Callable[[Path], dict]:
     """``validator(policy_dir)`` for :func:`endurl.rl.train.train_policy`: the perturbed protocol
     on each of ``seeds`` with the checkpoint as the RVs' policy at ``penetration``, scored by

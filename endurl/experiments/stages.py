@@ -201,11 +201,12 @@ def plan_stability(sweep: Sweep) -> list[Phase]:
                           "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller, digests)}
                 tags = {"stage": "stability", "env": "ring", "density": _num(cfg.density), "controller": controller,
                         "seed": str(seed), "protocol": "stability"}
-                readable = f"stability-{_level_code('density', cfg.density)}-{controller}-s{seed}"
+                name = controller
                 if platoon is not None:  # absent otherwise: the keys of the search trials stay as they were
                     params["platoon"] = platoon
                     tags["platoon"] = _num(platoon)
-                    readable = f"stability-{_level_code('density', cfg.density)}-{controller}-{penetration_code(platoon)}-s{seed}"
+                    name = f"{controller}-{penetration_code(platoon)}"
+                readable = f"stability-{_level_code('density', cfg.density)}-{name}-s{seed}"
                 trials.append(Trial("stability", "stability", "stability", trial_key(readable, params), params, tags))
     return [Phase("stability", "stability", trials)]
 

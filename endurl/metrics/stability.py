@@ -13,6 +13,9 @@ import pandas as pd
 
 STABLE_SPEED_STD_MPS = 0.2  # docs/method.md §6: the IDM noise level
 STABLE_RUN_STEPS = 100  # docs/method.md §6: consecutive steps at or below the threshold
+# docs/method.md §6.3: a ring whose mean speed is below this has been stopped, not stabilised
+# (a halted ring has no speed spread and would pass the rule above)
+HALTED_RING_SPEED_MPS = 1.0
 
 
 def speed_std_per_step(traj: pd.DataFrame) -> pd.Series:
