@@ -7,7 +7,7 @@ import math
 import pandas as pd
 import pytest
 
-from endurl.experiments.progress import Progress, format_duration
+from endurl.experiments.progress import Progress, format_duration, training_work
 from endurl.experiments.reports import format_cell, main_table, stabilization_table, summarize, write_report
 from endurl.experiments.schema import parse_sweep
 from endurl.experiments.stages import budget_options, build_plan, check_metrics
@@ -36,6 +36,27 @@ def test_progress_counts_and_eta():
     # ceil(6/2) = 3 waves · 15 s = 45 s, minus (5 + 5)/2 = 5 s already spent by c and d → 40 s
     assert p.eta_s(25.0) == pytest.approx(40.0)
     assert p.line(25.0) == "[evaluate] 3/10 done (2 from an earlier run), 2 running, 1 failed, ETA 40s"
+    p.rate = True  # 2 runs ended (one failed) in the 25 s since the first start: 4.8 per minute
+    assert p.line(25.0).endswith(", ETA 40s, 4.8 runs/min")
+
+
+def test_progress_of_long_trials_from_their_reports():
+    p = Progress("train", total=3, concurrency=2)
+    p.start("leader", 0.0)
+    p.start("rl_local", 0.0)
+    assert p.eta_s(60.0) is None
+    fraction, what = training_work({"iterations_done": 10, "iterations": 50, "env_steps": 90_000,
+                                    "env_steps_budget": 450_000, "policy_key": "ring-leader"})
+    assert fraction == pytest.approx(0.2) and what == "iteration 10/50, 90k/450k env steps (ring-leader)"
+    p.advance("leader", fraction, what)
+    # 20 % in 60 s: 240 s left for the leader; its projected 300 s stand in for the mean duration
+    assert p.trial_eta_s("leader", 60.0) == pytest.approx(240.0)
+    assert p.trial_eta_s("rl_local", 60.0) is None  # no report yet
+    # 1 trial not started + 2 running: ceil(3/2) = 2 waves · 300 s − (60 + 60)/2 s spent = 540 s
+    assert p.eta_s(60.0) == pytest.approx(540.0)
+    assert p.line(60.0).splitlines()[1] == "  leader: iteration 10/50, 90k/450k env steps (ring-leader), ETA 4m00s"
+    p.finish("leader", 300.0, ok=True)
+    assert "leader" not in p.line(300.0)
 
 
 # -- records and runs.csv -----------------------------------------------------------------------

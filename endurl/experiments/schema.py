@@ -240,7 +240,10 @@ class _TrainStage(Stage):
     # the bottleneck's policies train at these (default: penetrations); evaluation takes the nearest
     bottleneck_penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] | None = None
     iterations: Annotated[int, Field(ge=1)] = 100  # PPO training iterations per policy
-    num_env_runners: Annotated[int, Field(ge=0)] = 1
+    # remote env runners per policy, Ray actors in the trial's placement group on any node with
+    # room (0: sample in the trial's process, the fastest on one small machine)
+    num_env_runners: Annotated[int, Field(ge=0)] = 0
+    cpus_per_env_runner: Annotated[float, Field(gt=0)] = 1.0
     seed: Seed = 0
     reuse: bool = True  # reuse a policy trained earlier with the same configuration
     time_budget_s: Annotated[float, Field(gt=0)] | None = None  # stop a policy's training after this wall time

@@ -295,6 +295,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
             for p in rates:
                 params = {"policy": policy, "env": env, "penetration": p, "iterations": iterations,
                           "num_env_runners": cfg.num_env_runners, "seed": cfg.seed, "reuse": cfg.reuse}
+                if cfg.num_env_runners:  # only then: other sweeps keep their trial keys
+                    params["cpus_per_env_runner"] = cfg.cpus_per_env_runner
                 if recipe is not None and recipe.follower_iterations and role_of(policy, env, p) == "follower":
                     params.update(iterations=recipe.follower_iterations, leader_iterations=iterations)
                 if cfg.time_budget_s is not None:  # only when given: other sweeps keep their trial keys
@@ -611,7 +613,7 @@ def train_policy_trial(params: dict, out_dir: Path, context: dict) -> dict:
     out = train_policy(out_dir=out_dir, mlflow_tracking_uri=context.get("tracking_uri"),
                        mlflow_experiment=context.get("experiment", "train"),
                        mlflow_artifact_root=context.get("artifact_root"), mlflow_tags=tags, csc="auto",
-                       validator=validator, **params)
+                       validator=validator, on_iteration=context.get("report"), **params)
     return {"metrics": {k: _plain(v) for k, v in out.metrics.items()},
             "figures": {k: str(v) for k, v in out.figures.items()}, "run_id": out.metrics.get("mlflow_run_id")}
 
@@ -629,6 +631,16 @@ class InjectedFailure(RuntimeError):
     """Raised by a trial the driver marked to fail (``ENDURL_FAIL_TRIALS``, for testing the platform)."""
 
 
+def trial_resources(config: dict, cpus_per_trial: float):
+    """The Tune resources of a trial: ``cpus_per_trial``, and for a training trial with remote env
+    runners one placement-group bundle per runner (``endurl.rl.train.trial_resources``)."""
+    from endurl.rl.train import trial_resources as training_resources
+
+    spec = config["trial"]
+    runners = spec["params"].get("num_env_runners", 0) if spec["function"] == "train_policy" else 0
+    return training_resources(runners, spec["params"].get("cpus_per_env_runner", 1.0), cpus_per_trial)
+
+
 def run_trial(config: dict) -> dict:
     """The Tune trainable: run one trial in this (fresh) worker process and return its outputs."""
     spec = config["trial"]
@@ -640,6 +652,11 @@ def run_trial(config: dict) -> dict:
     import time
 
     t0 = time.perf_counter()
-    out = fn(spec["params"], out_dir, {**spec.get("context", {}), "key": spec["key"]})
+    from ray import tune
+
+    def report(progress: dict) -> None:  # how far a long trial is, for the driver's progress line
+        tune.report({"progress": progress})
+
+    out = fn(spec["params"], out_dir, {**spec.get("context", {}), "key": spec["key"], "report": report})
     return {"endurl": {**out, "metrics": out.get("metrics", {}), "figures": out.get("figures", {}),
                        "wall_s": time.perf_counter() - t0}}

@@ -38,6 +38,7 @@ import time
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 from endurl.experiments.progress import Progress, format_duration
@@ -373,7 +374,7 @@ class Driver:
                   self_tracked: bool = False) -> None:
         from ray import tune
 
-        from endurl.experiments.stages import run_trial
+        from endurl.experiments.stages import run_trial, trial_resources
 
         self.ensure_ray()
         by_key = {t.key: t for t in trials}
@@ -457,7 +458,7 @@ class Driver:
         tune_dir = self.store.dir / ".tune"
         shutil.rmtree(tune_dir, ignore_errors=True)
         tuner = tune.Tuner(
-            tune.with_resources(run_trial, {"cpu": self.sweep.ray.cpus_per_trial}),
+            tune.with_resources(run_trial, partial(trial_resources, cpus_per_trial=self.sweep.ray.cpus_per_trial)),
             param_space={"trial": tune.grid_search(payload)},
             tune_config=tune.TuneConfig(max_concurrent_trials=self.concurrency, reuse_actors=False,
                                         trial_name_creator=lambda tr: tr.config["trial"]["key"],

@@ -109,6 +109,9 @@ BATCH_DEFAULT = {"ring": 9000, "bottleneck": 2600}
 # workers at nice 15, so on a busy machine they starve: 80-126 steps/s with 4 remote runners
 # against ~300 with the local one, measured)
 MULTI_AGENT_ENV_RUNNERS = 0
+# TrainSpec fields outside the policy key: the follower's leader budget (in the leader's key) and
+# the resources of the remote env runners
+KEYLESS_FIELDS = ("leader_iterations", "cpus_per_env_runner")
 
 
 Count = Annotated[int, Field(ge=1)]
@@ -127,6 +130,9 @@ class TrainSpec(TrainOptions):
     iterations: Count = 100
     seed: Annotated[int, Field(ge=0)] = 0
     num_env_runners: Annotated[int, Field(ge=0)] = 0
+    # CPUs Ray reserves for each remote env runner inside a Tune trial's placement group (where it
+    # runs, not what it samples: not in the key)
+    cpus_per_env_runner: Annotated[float, Field(gt=0)] = 1.0
     num_envs_per_env_runner: Count = 16
     train_batch_size: Count | None = None  # None: two episodes of the env (ring 9000, bottleneck 2600)
     minibatch_size: Count = 128
@@ -218,8 +224,8 @@ class TrainSpec(TrainOptions):
         """Readable name + hash of everything that changes the trained policy (the reuse key): the
         structure, the options as :func:`endurl.rl.options.key_options` gives them (a new option at
         its default leaves every key alone), the hyperparameters, the role's network and format."""
-        # leader_iterations reaches the key through the leader's key
-        data = {**self.model_dump(exclude={*TrainOptions.model_fields, "leader_iterations"}), **key_options(self),
+        # leader_iterations reaches the key through the leader's key; resources change where it trains only
+        data = {**self.model_dump(exclude={*TrainOptions.model_fields, *KEYLESS_FIELDS}), **key_options(self),
                 "penetration": self.trained_penetration, "hyper": {**PPO_HYPERPARAMETERS, "lr": self.lr},
                 "hidden": HIDDEN[self.role], "format": FORMAT[self.role]}
         if self.role == "follower":
@@ -295,9 +301,12 @@ def entropy_schedule(total_env_steps: int, start: float = ENTROPY_START, end: fl
 
 
 def ppo_config(spec: TrainSpec, leader_policy_dir: str | None = None, csc_path: str | None = None,
-               remote_runners: bool = True):
+               remote_runners: bool = True, cpus_per_env_runner: float = 0.0):
     """RLlib ``PPOConfig`` for ``spec`` (new API stack). ``remote_runners=False`` samples in this
-    process only (inside a Tune trial's placement group RLlib cannot place remote env runners)."""
+    process only (a Tune trial whose placement group has no bundles for env runners);
+    ``cpus_per_env_runner`` is what each remote runner asks Ray for (0 outside a placement group:
+    the sub-envs are processes of their own, so a runner never waits on CPU bookkeeping; inside
+    one, the size of its bundle, so that Ray places it in that bundle, on whichever node holds it)."""
     from ray.rllib.algorithms.ppo import PPOConfig
 
     from endurl.rl.envs import RLLIB_ENV_NAME, register_rllib_env
@@ -313,7 +322,7 @@ def ppo_config(spec: TrainSpec, leader_policy_dir: str | None = None, csc_path: 
         .env_runners(
             num_env_runners=(spec.num_env_runners or (MULTI_AGENT_ENV_RUNNERS if multi else 0)) if remote_runners else 0,
             num_envs_per_env_runner=1 if multi else spec.num_envs_per_env_runner,
-            num_cpus_per_env_runner=0,  # sub-envs are processes of their own; never block on CPU bookkeeping
+            num_cpus_per_env_runner=cpus_per_env_runner,
             gym_env_vectorize_mode="sync" if multi else "vector_entry_point",
             rollout_fragment_length="auto",
             batch_mode="truncate_episodes",

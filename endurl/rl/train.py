@@ -278,9 +278,10 @@ class Selection:
 
 
 def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget_s: float | None,
-         echo, tracking_uri: str | None = None, validator=None) -> dict:
+         echo, tracking_uri: str | None = None, validator=None, on_iteration=None) -> dict:
     """Train (or resume) ``spec`` into ``policy_dir``; returns the summary of the run. With
-    ``spec.select_seeds``, every checkpoint goes through ``validator(spec)`` (:class:`Selection`)."""
+    ``spec.select_seeds``, every checkpoint goes through ``validator(spec)`` (:class:`Selection`);
+    ``on_iteration(progress)`` hears of each iteration (:func:`iteration_progress`)."""
     select = bool(spec.select_seeds)
     if select and validator is None:
         raise ValueError("select_seeds: checkpoint selection needs a validator (the sweep's train stage and "
@@ -297,12 +298,12 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
     csc_path = _local_csc(spec.csc, policy_dir, tracking_uri)
     import ray
 
-    # a Tune trial runs in a one-bundle placement group, where RLlib cannot place remote env
-    # runners: sample in this process there (the leader's sub-envs are processes anyway)
-    remote = ray.util.get_current_placement_group() is None
-    if not remote and (spec.num_env_runners or spec.role == "follower"):
-        echo("inside a Tune trial: sampling with the local env runner only")
-    algo = ppo_config(spec, str(leader_dir) if leader_dir else None, csc_path, remote_runners=remote).build_algo()
+    remote, runner_cpus = _env_runner_placement(spec, echo)
+    algo = ppo_config(spec, str(leader_dir) if leader_dir else None, csc_path, remote_runners=remote,
+                      cpus_per_env_runner=runner_cpus).build_algo()
+    nodes = _nodes(algo, remote)
+    echo(f"learner on node {nodes['learner_node']}" + (f", env runners on {', '.join(nodes['env_runner_nodes'])}"
+                                                       if nodes["env_runner_nodes"] else ", sampling in this process"))
     rows: list[dict] = []
     done, elapsed_before = 0, 0.0
     selection = Selection(spec, policy_dir, validator(spec), echo, leader_dir) if select else None
@@ -342,6 +343,8 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
                 state_path.write_text(json.dumps({"key": spec.key(), "iterations_done": done,
                                                   "train_time_s": elapsed_before + time.perf_counter() - t0}))
             r = rows[-1]
+            if on_iteration is not None:
+                on_iteration(iteration_progress(spec, done, r["env_steps"]))
             echo(f"  iter {done}/{spec.iterations}: steps {r['env_steps']:.0f}, return {r['return_mean_unscaled']:.1f}, "
                  f"vf explained var {r['vf_explained_var']:.2f}, action std {r['action_std_mps2']:.2f} m/s², "
                  f"kl {r['mean_kl']:.4f}, {r['steps_per_s']:.0f} steps/s")
@@ -363,7 +366,53 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
                                                if math.isfinite(r["return_mean_unscaled"])), float("nan")),
             # the critic's fit over the last 10 iterations (explained variance of the value targets)
             "vf_explained_var_last10": _mean_finite(r["vf_explained_var"] for r in rows[-10:]),
-            "stopped_by_time_budget": stopped_early, **(selection.summary() if selection else {})}
+            "stopped_by_time_budget": stopped_early, **nodes, **(selection.summary() if selection else {})}
+
+
+def iteration_progress(spec: TrainSpec, iterations_done: int, env_steps: float) -> dict:
+    """How far the training of ``spec`` is: iterations and env steps done of its budget."""
+    return {"policy_key": spec.key(), "iterations_done": iterations_done, "iterations": spec.iterations,
+            "env_steps": float(env_steps), "env_steps_budget": float(spec.iterations * spec.train_batch_size)}
+
+
+def trial_resources(num_env_runners: int, cpus_per_env_runner: float, cpus_per_trial: float):
+    """The Tune resources of one training trial: a bundle for the trial's process (the learner and
+    the local env runner) and, with ``num_env_runners``, one bundle per remote env runner, packed
+    on as few nodes as hold them (so on one machine nothing moves; on a cluster the runners go to
+    any node with room)."""
+    from ray.tune import PlacementGroupFactory
+
+    return PlacementGroupFactory([{"CPU": cpus_per_trial}] + [{"CPU": cpus_per_env_runner}] * num_env_runners,
+                                 strategy="PACK")
+
+
+def _env_runner_placement(spec: TrainSpec, echo) -> tuple[bool, float]:
+    """``(remote runners?, CPUs each asks for)``. Outside Tune, RLlib places its remote runners
+    itself (asking for no CPU: their sub-envs are processes of their own). Inside a Tune trial,
+    the runners go into the trial's placement group (:func:`trial_resources`), one per bundle after
+    the first; a group of one bundle has no room, so the trial samples in its own process."""
+    import ray
+
+    group = ray.util.get_current_placement_group()
+    if group is None:
+        return True, 0.0
+    room = len(group.bundle_specs) - 1
+    if spec.num_env_runners and room < spec.num_env_runners:
+        raise ValueError(f"num_env_runners: {spec.num_env_runners} env runners need as many bundles in the "
+                         f"trial's placement group, which has {room} (endurl.rl.train.trial_resources)")
+    if not spec.num_env_runners and spec.role == "follower":
+        echo("inside a Tune trial without env runner bundles: sampling with the local env runner only")
+    return bool(spec.num_env_runners), float(spec.cpus_per_env_runner)
+
+
+def _nodes(algo, remote: bool) -> dict:
+    """The Ray node ids of the learner (this process) and of each remote env runner."""
+    import ray
+
+    runners = algo.env_runner_group
+    remote_ids = (runners.foreach_env_runner(lambda _: ray.get_runtime_context().get_node_id(),
+                                             local_env_runner=False) if remote and runners.num_remote_env_runners() else [])
+    return {"learner_node": ray.get_runtime_context().get_node_id(), "env_runner_nodes": list(remote_ids)}
 
 
 def _mean_finite(values) -> float:
@@ -390,7 +439,7 @@ def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Pa
 
 def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = True,
                   time_budget_s: float | None = None, echo=print, tracking_uri: str | None = None,
-                  validator=None) -> tuple[dict, bool]:
+                  validator=None, on_iteration=None) -> tuple[dict, bool]:
     """``target`` holds the policy of ``spec`` afterwards: copied from the cache (reused) or
     trained (resuming a partial run in ``target``) and published to the cache. Returns the
     policy's metadata and whether it was reused."""
@@ -405,11 +454,12 @@ def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = 
         leader_dir = None
         if spec.role == "follower":
             ensure_policy(spec.leader_spec(), cache_dir, cache_dir / spec.leader_spec().key(),
-                          reuse=True, echo=echo, tracking_uri=tracking_uri, validator=validator)
+                          reuse=True, echo=echo, tracking_uri=tracking_uri, validator=validator,
+                          on_iteration=on_iteration)
             leader_dir = target / "leader"
             target.mkdir(parents=True, exist_ok=True)
             _copy_dir(cache_dir / spec.leader_spec().key(), leader_dir)
-        summary = _fit(spec, target, leader_dir, time_budget_s, echo, tracking_uri, validator)
+        summary = _fit(spec, target, leader_dir, time_budget_s, echo, tracking_uri, validator, on_iteration)
         meta = _write_meta(spec, target, summary, leader_dir)
         if target.resolve() != cached.resolve():
             _copy_dir(target, cached)
@@ -502,6 +552,8 @@ def log_to_mlflow(result: TrainResult, spec: TrainSpec, tracking_uri: str, exper
     rid = run.info.run_id
     for k, v in spec.fields().items():
         client.log_param(rid, k, str(v))
+    for k in ("learner_node", "env_runner_nodes"):
+        client.log_param(rid, k, json.dumps(result.metrics.get(k)))
     for k, v in result.metrics.items():
         if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
             client.log_metric(rid, k, float(v))
@@ -534,7 +586,7 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
                  num_env_runners: int = 0, seed: int = 0, reuse: bool = True, out_dir=None, cache_dir=None,
                  time_budget_s: float | None = None, mlflow_tracking_uri: str | None = None,
                  mlflow_experiment: str = "train", mlflow_artifact_root=None, mlflow_tags: dict | None = None,
-                 echo=print, validator=None, **options) -> TrainResult:
+                 echo=print, validator=None, on_iteration=None, **options) -> TrainResult:
     """Train (or reuse) the policy of learned controller ``policy`` for ``env`` at
     ``penetration`` (docs/method.md §5) into ``out_dir/policy``. ``options``: the other
     :class:`TrainSpec` fields (``num_envs_per_env_runner``, ``train_batch_size``,
@@ -542,7 +594,9 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
     ``checkpoint_every``, ...); ``csc="auto"`` takes the newest ring CSC of ``mlflow_experiment``.
     With ``select_seeds``, ``validator(spec)`` gives the scorer of the checkpoints of ``spec`` (the
     policy's, and a follower's leader's): ``scorer(policy_dir) -> {"score": float | None, ...}``,
-    and the best checkpoint is kept (:class:`Selection`)."""
+    and the best checkpoint is kept (:class:`Selection`). ``on_iteration(progress)`` is called
+    after each PPO iteration (:func:`iteration_progress`; a follower's leader, trained first when
+    not cached, reports too)."""
     if options.get("csc") == "auto":  # the sweep's own CSC, else the ground-truth-label fallback
         options["csc"] = find_csc(mlflow_tracking_uri, mlflow_experiment, env)
     unknown = [k for k in options if k not in TRAINING_OPTIONS]
@@ -560,7 +614,7 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
     policy_dir = out / "policy"
     t0 = time.perf_counter()
     meta, reused = ensure_policy(spec, cache, policy_dir, reuse=reuse, time_budget_s=time_budget_s, echo=echo,
-                                 tracking_uri=mlflow_tracking_uri, validator=validator)
+                                 tracking_uri=mlflow_tracking_uri, validator=validator, on_iteration=on_iteration)
     figures = {}
     if (policy_dir / PROGRESS_FILE).is_file():
         figures["training_curve"] = training_curve_figure(  # kept beside training.csv in the policy
@@ -574,6 +628,8 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
         "vf_explained_var_last10": meta.get("vf_explained_var_last10"),
         "role": spec.role, "csc_source": meta.get("csc_source"), "policy_dir": str(policy_dir),
         "policy_key": spec.key(), "trained_penetration": spec.trained_penetration,
+        # where it trained (Ray node ids; a reused policy keeps those of its training)
+        "learner_node": meta.get("learner_node"), "env_runner_nodes": meta.get("env_runner_nodes"),
     }
     if spec.select_seeds:
         metrics.update(selected_iteration=meta.get("selected_iteration"), selected_score=meta.get("selected_score"),
