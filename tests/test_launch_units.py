@@ -272,3 +272,21 @@ def test_evaluations_of_a_trained_policy_follow_its_training_configuration():
     # another training configuration is another policy: its results must not be reused
     assert a["endurl_safety/evaluate"] != b["endurl_safety/evaluate"]
     assert a["endurl_safety/stability"] != b["endurl_safety/stability"]
+
+
+def test_robustness_figures_draw_each_metric_against_density_per_penetration(tmp_path):
+    from endurl.experiments.reports import robustness_figures
+
+    rows = [{"env": "ring", "density": d, "inflow": None, "controller": c, "penetration": p, "seed": s,
+             "ttc_worst_s": d / 10 + s, "war": 0.5} for d in (70, 85, 100) for c in ("idm", "fs")
+            for p in (0.05, 0.2) for s in (0, 1)]
+    rows += [{"env": "bottleneck", "density": None, "inflow": 3600, "controller": "idm", "penetration": 0.05,
+              "seed": 0, "ttc_worst_s": 1.0, "war": 0.5}]  # one inflow only: no figure
+    metrics = {"ttc_worst_s": ("TTC (s)", 2), "war": ("WAR", 3)}
+    [path] = robustness_figures(pd.DataFrame(rows), tmp_path, metrics)
+    assert path.name == "robustness_ring.png"
+    import matplotlib.image
+
+    height, width = matplotlib.image.imread(path).shape[:2]
+    assert (width, height) == (680, 480)  # 2 penetrations x 340 px, 2 metrics x 240 px
+    assert robustness_figures(pd.DataFrame(rows[:8]), tmp_path, metrics) == []  # ring at one density

@@ -281,6 +281,50 @@ def metric_figures(long: pd.DataFrame, out_dir: Path) -> list[Path]:
     return paths
 
 
+LEVEL_OF = {"ring": ("density", "density (veh/km)"), "bottleneck": ("inflow", "inflow (veh/h)")}
+
+
+def robustness_figures(df: pd.DataFrame, out_dir: Path, metrics: dict = TABLE_METRICS) -> list[Path]:
+    """Per network evaluated at more than one density (ring) or inflow (bottleneck): each metric
+    (rows) against that level, one panel per penetration (columns), one line per controller alone
+    (mean over seeds, the band ± one std)."""
+    plt = _plt()
+    paths = []
+    for env, (level, xlabel) in LEVEL_OF.items():
+        g = df[df["env"] == env] if len(df) and "env" in df else df.iloc[0:0]
+        if g.empty or level not in g or g[level].nunique() < 2:
+            continue
+        pens = sorted(g["penetration"].unique())
+        fig, axes = plt.subplots(len(metrics), len(pens), figsize=(3.4 * len(pens), 2.4 * len(metrics)),
+                                 dpi=100, sharex=True, squeeze=False)
+        for j, p in enumerate(pens):
+            gp = g[g["penetration"] == p]
+            for i, (metric, (col, _)) in enumerate(metrics.items()):
+                ax = axes[i, j]
+                for controller in [c for c in CONTROLLER_NAMES if c in set(gp["controller"])]:
+                    gc = gp[gp["controller"] == controller]
+                    stats = pd.Series(_to_float(gc[metric]), index=gc[level]).groupby(level=0).agg(["mean", "std"])
+                    x = stats.index.to_numpy(dtype=float)
+                    line, = ax.plot(x, stats["mean"], marker="o", ms=3, label=CONTROLLER_NAMES[controller])
+                    ax.fill_between(x, stats["mean"] - stats["std"].fillna(0), stats["mean"] + stats["std"].fillna(0),
+                                    color=line.get_color(), alpha=0.15, lw=0)
+                if i == 0:
+                    ax.set_title(f"{p * 100:g} % RVs")
+                if j == 0:
+                    ax.set_ylabel(col)
+                if i == len(metrics) - 1:
+                    ax.set_xlabel(xlabel)
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=min(5, len(labels)), fontsize=8)
+        fig.suptitle(f"{env}: metrics against {level}, mean ± std over seeds")
+        fig.tight_layout(rect=(0, 0.04, 1, 0.97))
+        path = out_dir / f"robustness_{env}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
 def stabilization_figure(df: pd.DataFrame, out_dir: Path) -> list[Path]:
     """Time to stabilise against the minimum stabilising RV count, one point per controller and seed."""
     if df.empty or "min_rvs" not in df:
@@ -378,6 +422,7 @@ def write_report(sweep_name: str, records: list[dict], results_dir: Path, trials
         fig_dir = results_dir / "figures"
         fig_dir.mkdir(parents=True, exist_ok=True)
         files += metric_figures(long, fig_dir)
+        files += robustness_figures(frame(ev, "evaluate"), fig_dir)
         files += stabilization_figure(sdf, fig_dir)
         files += copy_run_figures(ev + st, trials_dir, fig_dir / "runs")
     summary = {"evaluate_finished": sum(r["status"] == "finished" for r in ev),
