@@ -33,7 +33,7 @@ SCENARIOS = {
 def _network(name: str):
     from endurl.sim.networks import BottleneckNetwork, RingNetwork
 
-    return RingNetwork(length_m=260.0) if name == "ring" else BottleneckNetwork(inflow_veh_per_h=3600.0)
+    return RingNetwork() if name == "ring" else BottleneckNetwork()  # the paper's (docs/method.md §1)
 
 
 def _measure(name: str, mode: str, queue) -> None:

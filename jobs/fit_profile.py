@@ -37,6 +37,7 @@ from endurl.realworld import (
     fit_profile,
 )
 from endurl.realworld.i24 import FEET_M
+from endurl.sim.networks import NETWORKS, RING_LENGTH_M
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -46,7 +47,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--figure", type=Path, required=True, help="acceleration histogram PNG to write")
     p.add_argument("--idm-trajectory", type=Path, default=None, help="trajectory.parquet of an IDM run")
     p.add_argument("--idm-window-steps", type=int, default=3600, help="last steps of the IDM run to use")
-    p.add_argument("--network", default="ring", help="network the profile is for: ring or bottleneck")
+    p.add_argument("--network", default="ring", help="network the profile is for: " + " or ".join(NETWORKS))
     p.add_argument("--speed-limit", type=float, default=31.0, help="speed limit of the data, m/s")
     p.add_argument("--threshold", type=float, default=0.5, help="event threshold, m/s²")
     p.add_argument("--smoothing", type=float, default=1.0, help="Savitzky–Golay window (speeds, accelerations), s")
@@ -70,8 +71,8 @@ def _validate(args: argparse.Namespace) -> FilterConfig:
     for path in args.trajectories:
         if not path.is_file():
             raise ValueError(f"trajectories: no such file {path}")
-    if args.network not in ("ring", "bottleneck"):
-        raise ValueError(f"network: unknown network {args.network!r} (ring or bottleneck)")
+    if args.network not in NETWORKS:
+        raise ValueError(f"network: unknown network {args.network!r} ({' or '.join(NETWORKS)})")
     if not 0 <= args.tail < 0.5:
         raise ValueError(f"tail: must be in [0, 0.5), got {args.tail}")
     if args.idm_window_steps <= 0:
@@ -94,10 +95,10 @@ def idm_accelerations(traj: pd.DataFrame, window_steps: int, where: str) -> pd.S
 
 
 def simulate_idm_ring(seed: int, workdir: Path) -> Path:
-    """A 260-m IDM ring run (docs/method.md §1.1, 6100 steps) in its own process (libsumo: one per process)."""
+    """An IDM run of the main ring (docs/method.md §1.1, 6100 steps) in its own process (libsumo: one per process)."""
     out = workdir / "idm_ring"
     cmd = [sys.executable, str(ROOT / "jobs" / "simulate.py"), "--env", "ring", "--controller", "idm",
-           "--length", "260", "--seed", str(seed), "--steps", "6100", "--out", str(out)]
+           "--length", f"{RING_LENGTH_M:g}", "--seed", str(seed), "--steps", "6100", "--out", str(out)]
     print("simulating the IDM ring:", " ".join(cmd[1:]), flush=True)
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
@@ -121,7 +122,7 @@ def _fit(args: argparse.Namespace) -> tuple[CarFollowingData, PerturbationProfil
         with tempfile.TemporaryDirectory(prefix="endurl-fit-") as tmp:
             traj = simulate_idm_ring(args.seed, Path(tmp))
             idm = idm_accelerations(pd.read_parquet(traj), args.idm_window_steps, "the ring run")
-        idm_label = f"IDM in simulation (ring 260 m, seed {args.seed}, HVs, last {args.idm_window_steps} steps)"
+        idm_label = f"IDM in simulation (ring {RING_LENGTH_M:g} m, seed {args.seed}, HVs, last {args.idm_window_steps} steps)"
     return data, profile, AccelHistogram.of(idm.to_numpy()), idm_label
 
 

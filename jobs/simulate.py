@@ -35,10 +35,16 @@ from endurl.experiments.controllers import check_controller, controller_names, m
 from endurl.experiments.protocol import PROTOCOLS, check_inputs, evaluate, window_flags, window_metrics
 from endurl.metrics.safety import paper_basis
 from endurl.metrics.traffic import window
-from endurl.sim.networks import BottleneckNetwork, RingNetwork
+from endurl.sim.networks import (
+    BOTTLENECK_INFLOW_VEH_PER_H,
+    NETWORKS,
+    RING_LENGTH_M,
+    BottleneckNetwork,
+    RingNetwork,
+    check_network,
+)
 from endurl.sim.ssm import SSM_FILE, cross_check, read_ssm, ssm_sumo_args
 
-ENVS = ("ring", "bottleneck")
 CONTROLLERS = controller_names()
 SUMMARY_WINDOW_STEPS = {"ring": 3600, "bottleneck": 720}
 WARMUP_STEPS = {"ring": RING_WARMUP_STEPS, "bottleneck": BOTTLENECK_WARMUP_STEPS}
@@ -46,12 +52,12 @@ WARMUP_STEPS = {"ring": RING_WARMUP_STEPS, "bottleneck": BOTTLENECK_WARMUP_STEPS
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", required=True, help="ring or bottleneck")
+    p.add_argument("--env", required=True, help=" or ".join(NETWORKS))
     p.add_argument("--controller", default="idm", help="RV controller: " + ", ".join(CONTROLLERS))
     g = p.add_mutually_exclusive_group()
     g.add_argument("--density", type=float, help="ring density in veh/km (ring length 22000/ρ)")
-    g.add_argument("--length", type=float, help="ring length in m (default 260)")
-    g.add_argument("--inflow", type=float, help="bottleneck inflow in veh/h (default 3600)")
+    g.add_argument("--length", type=float, help=f"ring length in m (default {RING_LENGTH_M:g})")
+    g.add_argument("--inflow", type=float, help=f"bottleneck inflow in veh/h (default {BOTTLENECK_INFLOW_VEH_PER_H:g})")
     p.add_argument("--penetration", type=float, default=0.0, help="RV share in [0, 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="steps to simulate (ring 6100, bottleneck 1300)")
@@ -74,8 +80,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 def build_network(args: argparse.Namespace) -> RingNetwork | BottleneckNetwork:
     """Validate the command line into a network, before SUMO starts (raises ValueError)."""
-    if args.env not in ENVS:
-        raise ValueError(f"env: unknown environment {args.env!r} (choose from {', '.join(ENVS)})")
+    check_network(args.env)
     check_controller(args.controller)
     validate_penetration(args.penetration)
     if args.steps is not None and args.steps <= 0:
@@ -85,17 +90,16 @@ def build_network(args: argparse.Namespace) -> RingNetwork | BottleneckNetwork:
             raise ValueError("inflow: only the bottleneck takes an inflow (use --density or --length)")
         if args.density is not None:
             return RingNetwork.from_density(args.density)
-        return RingNetwork(length_m=260.0 if args.length is None else args.length)
+        return RingNetwork(length_m=RING_LENGTH_M if args.length is None else args.length)
     if args.density is not None or args.length is not None:
         raise ValueError("density: the bottleneck takes --inflow, not --density/--length")
-    return BottleneckNetwork(inflow_veh_per_h=3600.0 if args.inflow is None else args.inflow,
+    return BottleneckNetwork(inflow_veh_per_h=BOTTLENECK_INFLOW_VEH_PER_H if args.inflow is None else args.inflow,
                              penetration=args.penetration)
 
 
 def protocol_call(args: argparse.Namespace) -> dict:
     """The keyword arguments of ``evaluate`` for ``--protocol`` (raises ValueError)."""
-    if args.env not in ENVS:
-        raise ValueError(f"env: unknown environment {args.env!r} (choose from {', '.join(ENVS)})")
+    check_network(args.env)
     if args.steps is not None:
         raise ValueError("steps: the protocol sets its own budgets (use --warmup-steps, --horizon-s, --window-s)")
     if args.perturb:

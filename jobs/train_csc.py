@@ -30,8 +30,10 @@ def _ints(text: str) -> list[int]:
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    from endurl.sim.networks import NETWORKS
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", required=True, help="ring or bottleneck")
+    p.add_argument("--env", required=True, help=" or ".join(NETWORKS))
     p.add_argument("--preset", default="quick", help="quick (minutes) or paper (the paper's budgets, docs/csc.md)")
     p.add_argument("--conditions", type=_floats, help="densities veh/km (ring) or inflows veh/h (bottleneck), comma-separated")
     p.add_argument("--seeds", type=_ints, help="collection seeds, comma-separated")

@@ -17,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from endurl.experiments.protocol import evaluate
 from endurl.metrics.safety import paper_basis, time_to_collision
+from endurl.sim.networks import RING_LENGTH_M
 from endurl.viz.figures import approach_figure
 
 
@@ -24,7 +25,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", required=True, help="policy directory of an endurl_safety ring leader")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--length", type=float, default=260.0, help="ring length (m)")
+    p.add_argument("--length", type=float, default=RING_LENGTH_M, help="ring length (m)")
     p.add_argument("--out", type=Path, default=Path("worst_approach.png"))
     args = p.parse_args(argv)
     if not Path(args.policy).exists():

@@ -30,24 +30,21 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from endurl.csc.labels import ENVS, N_STAGES, STAGE_NAMES, CongestionStage
+from endurl.csc.labels import N_STAGES, STAGE_NAMES, CongestionStage
 from endurl.csc.observation import OBS_SIZE, PAD, SPEED_SCALE_MPS, observation_labels
+from endurl.sim.networks import BOTTLENECK, RING, BottleneckNetwork, RingNetwork, check_network
 
 HORIZON_STEPS = 10  # docs/method.md §4: predict the stage of t+10 from the input at t
 OBS_COLUMNS = [f"obs_{i:02d}" for i in range(OBS_SIZE)]
 SAMPLE_COLUMNS = ["run_id", "env", "condition", "seed", "step", "vehicle_id", *OBS_COLUMNS, "label", "label_future"]
-SPEED_LIMIT_MPS = {"ring": 30.0, "bottleneck": 17.0}
+SPEED_LIMIT_MPS = {RING: RingNetwork.speed_limit_mps, BOTTLENECK: BottleneckNetwork.speed_limit_mps}
 
 
 def make_network(env: str, density_or_inflow: float, penetration: float = 0.0):
     """Ring from a density (veh/km) or bottleneck from an inflow (veh/h) (docs/method.md §1)."""
-    from endurl.sim.networks import BottleneckNetwork, RingNetwork
-
-    if env == "ring":
+    if check_network(env) == RING:
         return RingNetwork.from_density(density_or_inflow)
-    if env == "bottleneck":
-        return BottleneckNetwork(inflow_veh_per_h=density_or_inflow, penetration=penetration)
-    raise ValueError(f"env: unknown environment {env!r} (choose from {', '.join(ENVS)})")
+    return BottleneckNetwork(inflow_veh_per_h=density_or_inflow, penetration=penetration)
 
 
 def run_id_for(env: str, density_or_inflow: float, seed: int) -> str:
@@ -150,8 +147,7 @@ def synthetic_no_vehicle(n: int, rng: np.random.Generator, speed_limit_mps: floa
 def balance_samples(df: pd.DataFrame, env: str, rng: np.random.Generator,
                     max_per_group: int | None = None) -> BalancedSet:
     """Balance transition/non-transition and classes; add synthetic No-vehicle samples."""
-    if env not in SPEED_LIMIT_MPS:
-        raise ValueError(f"env: unknown environment {env!r} (choose from {', '.join(ENVS)})")
+    check_network(env)
     if max_per_group is not None and max_per_group < 1:
         raise ValueError(f"max_per_group: must be at least 1, got {max_per_group}")
     label = df["label"].to_numpy(np.int64)

@@ -30,9 +30,10 @@ from enum import IntEnum
 
 import numpy as np
 
+from endurl.sim.networks import check_network
+
 ZONE_LENGTH_M = 50.0  # docs/method.md §4 sensing zone; also the position normaliser
 ZONE_ROWS = 10  # the RV and at most 9 vehicles ahead
-ENVS = ("ring", "bottleneck")
 
 
 class CongestionStage(IntEnum):
@@ -68,9 +69,7 @@ THRESHOLDS = {
 
 
 def thresholds_for(env: str) -> LabelThresholds:
-    if env not in THRESHOLDS:
-        raise ValueError(f"env: unknown environment {env!r} (choose from {', '.join(ENVS)})")
-    return THRESHOLDS[env]
+    return THRESHOLDS[check_network(env)]
 
 
 def label_zones(positions: np.ndarray, env: str) -> np.ndarray:

@@ -25,8 +25,9 @@ import torch
 from torch import nn
 
 from endurl.csc.dataset import HORIZON_STEPS, BalancedSet, balance_samples, make_network
-from endurl.csc.labels import ENVS, N_STAGES, STAGE_NAMES
+from endurl.csc.labels import N_STAGES, STAGE_NAMES
 from endurl.csc.model import CongestionStageClassifier, CSCNet
+from endurl.sim.networks import check_network
 
 # bump when labels, observations or balancing change meaning: old CSCs then no longer match
 CSC_FORMAT_VERSION = 1
@@ -70,8 +71,7 @@ class CSCConfig:
     train_seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.env not in ENVS:
-            raise ValueError(f"env: unknown environment {self.env!r} (choose from {', '.join(ENVS)})")
+        check_network(self.env)
         object.__setattr__(self, "conditions", tuple(float(c) for c in self.conditions))
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         name = "densities" if self.env == "ring" else "inflows"
@@ -144,8 +144,7 @@ class CSCConfig:
     @classmethod
     def preset(cls, env: str, name: str, **overrides) -> CSCConfig:
         """``paper`` (the paper's budgets, docs/csc.md; the data grid of the paper's ranges) or ``quick``."""
-        if env not in PRESETS:
-            raise ValueError(f"env: unknown environment {env!r} (choose from {', '.join(ENVS)})")
+        check_network(env)
         if name not in PRESETS[env]:
             raise ValueError(f"preset: unknown preset {name!r} (choose from {', '.join(PRESETS[env])})")
         return cls(env=env, **{**PRESETS[env][name], **overrides})
@@ -233,8 +232,7 @@ def train_csc(samples: pd.DataFrame, env: str, *, epochs: int, batch_size: int, 
     second thread made each step 10–20× slower when the other core was busy); run several
     trainings side by side to use more cores.
     """
-    if env not in ENVS:
-        raise ValueError(f"env: unknown environment {env!r} (choose from {', '.join(ENVS)})")
+    check_network(env)
     for name, v in (("epochs", epochs), ("batch_size", batch_size)):
         if v < 1:
             raise ValueError(f"{name}: must be at least 1, got {v}")

@@ -17,12 +17,13 @@ import numpy as np
 
 from endurl.drivers.base import RV_ACCEL_BOUND_MPS2, RVInputs, bound_rv_accel
 from endurl.drivers.idm import IDMParams, idm_equilibrium_speed
+from endurl.sim.networks import RING_VEHICLES, VEHICLE_LENGTH_M
 
 DESIRED_SPEED_FRACTION = 0.94  # docs/method.md §3: FS/BCM desired speed = 0.94 · IDM equilibrium speed (ring)
 BOTTLENECK_DESIRED_SPEED_MPS = 5.0  # docs/method.md §3: FS/BCM desired speed in the bottleneck
 
 
-def ring_desired_speed(length_m: float, n_vehicles: int = 22, vehicle_length_m: float = 5.0,
+def ring_desired_speed(length_m: float, n_vehicles: int = RING_VEHICLES, vehicle_length_m: float = VEHICLE_LENGTH_M,
                        idm: IDMParams = IDMParams()) -> float:
     """FS's U and BCM's v_des in the ring: ``0.94 · v_eq(L)`` (docs/method.md §3; 4.53 m/s at 260 m).
 

@@ -34,6 +34,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from endurl.sim.networks import NETWORKS
 from endurl.sim.session import HV, VehicleState
 
 FREQUENCY_WINDOW_S = 360.0  # "for each 6-minute window" (docs/method.md §2.2)
@@ -105,7 +106,7 @@ class PerturbationProfile(BaseModel):
 
     # -- construction ----------------------------------------------------------------------------
     @classmethod
-    def for_network(cls, network: Literal["ring", "bottleneck"], **overrides) -> PerturbationProfile:
+    def for_network(cls, network: Literal[NETWORKS], **overrides) -> PerturbationProfile:
         """The paper's defaults with the network's scale and vehicles per event (ring 1/1, bottleneck 3/4)."""
         if network not in NETWORK_SCALE:
             raise ValueError(f"network: unknown network {network!r} (ring or bottleneck)")

@@ -22,8 +22,8 @@ import numpy as np
 
 from endurl.drivers.idm import IDMParams, idm_acceleration
 from endurl.envs.ring import SEED_BOUND, _check_steps
-from endurl.envs.scenario import BOTTLENECK_INFLOW_VEH_PER_H, BOTTLENECK_WARMUP_STEPS, Scenario, validate_penetration
-from endurl.sim.networks import BottleneckNetwork
+from endurl.envs.scenario import BOTTLENECK_WARMUP_STEPS, Scenario, validate_penetration
+from endurl.sim.networks import BOTTLENECK_INFLOW_VEH_PER_H, BottleneckNetwork
 from endurl.sim.session import RV, VehicleState
 
 BOTTLENECK_HORIZON_STEPS = 1300  # RL horizon (docs/rl.md)

@@ -46,11 +46,10 @@ from endurl.envs.rewards import (
 )
 from endurl.envs.scenario import RING_WARMUP_STEPS, Scenario
 from endurl.metrics.safety import CRITICAL_TTC_S
-from endurl.sim.networks import RingNetwork
+from endurl.sim.networks import RING_LENGTH_M, RingNetwork
 from endurl.sim.session import RV
 
 RING_HORIZON_STEPS = 4500  # RL training horizon after the warm-up (docs/rl.md)
-RING_LENGTH_M = 260.0  # docs/method.md §1.1: the main ring (85 veh/km)
 SEED_BOUND = 2**31 - 1
 
 

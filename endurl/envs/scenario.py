@@ -11,7 +11,7 @@ import numpy as np
 from endurl.drivers.base import RVInputs, bound_rv_accel
 from endurl.drivers.idm import IDMParams, idm_acceleration, idm_noise
 from endurl.drivers.perturbation import StepOverride  # lives in drivers; re-exported here
-from endurl.sim.networks import BottleneckNetwork, RingNetwork
+from endurl.sim.networks import RING_VEHICLES, BottleneckNetwork, RingNetwork
 from endurl.sim.session import HV, RV, SumoSession, VehicleState
 
 Network = RingNetwork | BottleneckNetwork
@@ -19,11 +19,10 @@ Network = RingNetwork | BottleneckNetwork
 # the episode of each network, shared by the RL envs and the evaluation protocol
 RING_WARMUP_STEPS = 2500  # docs/method.md §1.1: all IDM before the RVs take over
 BOTTLENECK_WARMUP_STEPS = 100  # docs/method.md §1.2: RVs take over here
-BOTTLENECK_INFLOW_VEH_PER_H = 3600.0  # docs/method.md §1.2
 BOTTLENECK_LEADER_LOOKAHEAD_M = 200.0  # how far SUMO looks for each vehicle's leader
 
 
-def ring_rv_count(penetration: float, n_vehicles: int = 22) -> int:
+def ring_rv_count(penetration: float, n_vehicles: int = RING_VEHICLES) -> int:
     """RVs in the ring platoon: ``round(22·p)``, one at 5 % (docs/method.md §1.1); 0 for p = 0."""
     if penetration <= 0:
         return 0
@@ -33,7 +32,7 @@ def ring_rv_count(penetration: float, n_vehicles: int = 22) -> int:
 RV_LAYOUTS = ("platoon", "spread")
 
 
-def ring_rv_slots(n_rv: int, n_vehicles: int = 22, layout: str = "platoon") -> list[int]:
+def ring_rv_slots(n_rv: int, n_vehicles: int = RING_VEHICLES, layout: str = "platoon") -> list[int]:
     """Which of the ring's evenly spaced start slots (0 … n−1, in road order) hold RVs: the
     first ``n_rv`` ("platoon": one contiguous platoon, EnduRL, docs/method.md §1.1) or
     ``n_rv`` slots spread evenly round the ring ("spread": RL+L as Wu et al. place them)."""

@@ -47,7 +47,6 @@ import pandas as pd
 from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
 from endurl.drivers.perturbation import PerturbationProfile, Perturber, StepOverride
 from endurl.envs.rollout import rollout
-from endurl.envs.scenario import BOTTLENECK_INFLOW_VEH_PER_H as BOTTLENECK_DEFAULT_INFLOW
 from endurl.envs.scenario import (
     BOTTLENECK_WARMUP_STEPS,
     RING_WARMUP_STEPS,
@@ -73,10 +72,16 @@ from endurl.metrics.traffic import (
     ring_throughput_veh_per_h,
     speed_std_across_vehicles,
 )
-from endurl.sim.networks import BottleneckNetwork, RingNetwork
+from endurl.sim.networks import (
+    BOTTLENECK_INFLOW_VEH_PER_H,
+    RING_LENGTH_M,
+    RING_VEHICLES,
+    BottleneckNetwork,
+    RingNetwork,
+    check_network,
+)
 from endurl.sim.session import HV, RV, VehicleState
 
-ENVS = ("ring", "bottleneck")
 PROTOCOLS = ("perturbed", "stability")
 BOTTLENECK_FILL_STEPS = 500  # docs/method.md §7: the measured window starts here
 WINDOW_S = 360.0  # docs/method.md §7: 6 minutes of perturbations
@@ -86,7 +91,6 @@ STANDARD_PERTURBATION_S = 2.0
 RESPONSE_S = 30.0
 STABLE_HOLD_S = 10.0
 STABILITY_CHECK_EVERY_STEPS = 10
-RING_DEFAULT_LENGTH_M = 260.0  # docs/method.md §1.1: the main ring (85 veh/km)
 # bottleneck WAR: an RV in the 8-lane section before the 8→4 merge at 550 m, behind an HV
 # faster than the forced 3 m/s (so the standard perturbation is a real drop)
 BOTTLENECK_WAR_SECTION_M = (50.0, 520.0)
@@ -168,8 +172,7 @@ def _integer(name: str, value, minimum: int = 0) -> int:
 
 
 def _plan(env, controller, penetration, seed, density, inflow, protocol, options) -> _Plan:
-    if env not in ENVS:
-        raise ValueError(f"env: unknown environment {env!r} (choose from {', '.join(ENVS)})")
+    check_network(env)
     check_controller(controller)
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol: unknown protocol {protocol!r} (choose from {', '.join(PROTOCOLS)})")
@@ -187,7 +190,7 @@ def _plan(env, controller, penetration, seed, density, inflow, protocol, options
         if density is not None:
             network = RingNetwork.from_density(_number("density", density))
         else:
-            network = RingNetwork(length_m=_number("ring_length_m", own.get("ring_length_m", RING_DEFAULT_LENGTH_M)))
+            network = RingNetwork(length_m=_number("ring_length_m", own.get("ring_length_m", RING_LENGTH_M)))
         n_rv = ring_rv_count(penetration, network.n_vehicles)
         scenario_penetration = penetration
         if "n_rv" in own:
@@ -202,7 +205,7 @@ def _plan(env, controller, penetration, seed, density, inflow, protocol, options
                 raise ValueError(f"{name}: only the ring takes {name} (the bottleneck's RVs are a flow share)")
         if density is not None:
             raise ValueError("density: the bottleneck takes an inflow, not a density")
-        q = BOTTLENECK_DEFAULT_INFLOW if inflow is None else _number("inflow", inflow)
+        q = BOTTLENECK_INFLOW_VEH_PER_H if inflow is None else _number("inflow", inflow)
         network = BottleneckNetwork(inflow_veh_per_h=q, penetration=penetration)
         scenario_penetration = penetration
         n_rv = 0
@@ -587,7 +590,8 @@ def min_stabilizing_rvs(controller: str, density: float | None = 81.0, seed: int
     study = StabilizationStudy(controller, density, seed, None, None, None, None)
     r = None
     for n in counts:
-        r = evaluate("ring", controller, n / 22, seed, density=density, protocol="stability", n_rv=n, **options)
+        r = evaluate("ring", controller, n / RING_VEHICLES, seed, density=density, protocol="stability", n_rv=n,
+                     **options)
         m = r.metrics
         study.tried.append({"n_rv": n, "stable": m["stable"], "time_to_stabilize_s": m["time_to_stabilize_s"],
                             "stable_mean_speed": m["stable_mean_speed"], "war": m["war"],

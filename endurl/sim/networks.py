@@ -19,6 +19,20 @@ JAM_DENSITY_VEH_PER_KM = 1000.0 / VEHICLE_LENGTH_M  # 200 veh/km for 5 m cars (d
 EMISSION_CLASS = "HBEFA3/PC_G_EU4"  # docs/method.md §6: the paper's class, set on every vType
 CAR_FOLLOW_MODEL = "IDM"  # SUMO's model behind its safe-speed check (see _vtype)
 
+RING = "ring"
+BOTTLENECK = "bottleneck"
+NETWORKS = (RING, BOTTLENECK)  # the networks every layer names (docs/method.md §1)
+RING_LENGTH_M = 260.0  # docs/method.md §1.1: the main ring (84.6 veh/km)
+RING_VEHICLES = 22  # docs/method.md §1.1
+BOTTLENECK_INFLOW_VEH_PER_H = 3600.0  # docs/method.md §1.2
+
+
+def check_network(name: str, field: str = "env") -> str:
+    """``name`` if it is one of :data:`NETWORKS`; else ``ValueError`` naming ``field``."""
+    if name not in NETWORKS:
+        raise ValueError(f"{field}: unknown environment {name!r} (choose from {', '.join(NETWORKS)})")
+    return name
+
 
 def cache_dir() -> Path:
     """Where generated networks live (``$ENDURL_CACHE`` or ``~/.cache/endurl``)."""
@@ -90,8 +104,8 @@ def _cached_routes(key: str, text: str) -> Path:
 class RingNetwork:
     """Single-lane ring of docs/method.md §1.1: four quarter-arc edges, ``n_vehicles`` cars, 30 m/s limit."""
 
-    length_m: float = 260.0
-    n_vehicles: int = 22
+    length_m: float = RING_LENGTH_M
+    n_vehicles: int = RING_VEHICLES
     speed_limit_mps: float = 30.0
     step_length_s: float = 0.1
     hv_min_gap_m: float = 0.0  # the IDM gap is then the bumper-to-bumper distance
@@ -99,7 +113,7 @@ class RingNetwork:
     # stopped leader; 0.2 m is the reference code's value for its classic RVs
     rv_min_gap_m: float = 0.2
 
-    name = "ring"
+    name = RING
     edges = ("bottom", "right", "top", "left")
 
     def __post_init__(self) -> None:
@@ -115,7 +129,7 @@ class RingNetwork:
             )
 
     @classmethod
-    def from_density(cls, density_veh_per_km: float, n_vehicles: int = 22) -> RingNetwork:
+    def from_density(cls, density_veh_per_km: float, n_vehicles: int = RING_VEHICLES) -> RingNetwork:
         """Ring length ``L = 1000·n/ρ`` (22000/ρ for 22 cars)."""
         if not (density_veh_per_km > 0):
             raise ValueError(f"density: must be positive, got {density_veh_per_km}")
@@ -183,7 +197,7 @@ class BottleneckNetwork:
     ``penetration`` is the RV share of the inflow; RVs form their own evenly spaced flow.
     """
 
-    inflow_veh_per_h: float = 3600.0
+    inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H
     penetration: float = 0.0
     speed_limit_mps: float = 17.0
     step_length_s: float = 0.5
@@ -195,7 +209,7 @@ class BottleneckNetwork:
     rv_min_gap_m: float = 2.5
     horizon_s: float = 100000.0
 
-    name = "bottleneck"
+    name = BOTTLENECK
     # (edge id, length m, lanes), in driving order
     segments = (("start", 100.0, 8), ("approach", 310.0, 8), ("pre_merge", 140.0, 8),
                 ("middle", 280.0, 4), ("narrow", 155.0, 2))
