@@ -52,9 +52,13 @@ def add_option_flags(p: argparse.ArgumentParser) -> None:
 
 
 def parse(argv=None) -> argparse.Namespace:
+    from endurl.drivers.registry import CONTROLLERS, TRAINABLE_CONTROLLERS
+    from endurl.sim.networks import RING
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", required=True, choices=("endurl_safety", "endurl_efficiency", "rl_local"))
-    p.add_argument("--env", default="ring", choices=("ring",))
+    # the ring's trainable policies (the defaults below are the ring's episode and batch)
+    p.add_argument("--policy", required=True, choices=[n for n in TRAINABLE_CONTROLLERS if RING in CONTROLLERS[n].envs])
+    p.add_argument("--env", default=RING, choices=(RING,))
     p.add_argument("--penetration", type=float, default=0.05)
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)

@@ -14,11 +14,6 @@ import numpy as np
 from endurl.drivers.idm import MIN_GAP_FLOOR_M
 
 RV_ACCEL_BOUND_MPS2 = 3.0  # docs/method.md §3: all RV accelerations are bounded to [−3, 3] m/s²
-# controllers that run in one environment only (docs/method.md §3): the others run in both
-CONTROLLER_ENVS = {"rl_local": ("ring",), "rl_global": ("bottleneck",), "endurl_safety_shielded": ("ring",)}
-# a controller that drives another's trained policy through a hand-written filter: its own
-# table row, never the policy's (the ring safety leader under the safe-approach bound below)
-POLICY_OF = {"endurl_safety_shielded": "endurl_safety"}
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,9 @@
-"""Controller registry: a name → a factory ``(env_name, network, **options) -> RVController | None``.
+"""Controller factories: a name of ``endurl.drivers.registry`` → ``(env_name, network, **options) -> RVController | None``.
 
 ``None`` means no RV controller: the RV slots drive by IDM all run long ("idm", docs/method.md §3).
-Classic controllers take no options; learned ones ("endurl_safety", "endurl_efficiency",
-"rl_local", "rl_global", and "endurl_safety_shielded": the safety policy under the safe-approach
-bound) receive theirs, e.g. a policy checkpoint path,
-through :func:`make_controller`'s ``**options`` (and so through
+Classic controllers take no options; learned ones (``LEARNED_CONTROLLERS``, among them
+"endurl_safety_shielded": the safety policy under the safe-approach bound) receive theirs, e.g. a
+policy checkpoint path, through :func:`make_controller`'s ``**options`` (and so through
 ``endurl.experiments.protocol.evaluate(..., **options)``). A factory must reject options it
 does not know with a ``ValueError`` naming the option, before any simulation starts.
 """
@@ -23,38 +22,33 @@ from endurl.drivers.controllers import (
     PIWithSaturation,
     ring_desired_speed,
 )
-from endurl.sim.networks import VEHICLE_LENGTH_M, BottleneckNetwork, RingNetwork
+from endurl.drivers.registry import CONTROLLER_NAMES, CONTROLLERS, LEARNED_CONTROLLERS
+from endurl.sim.networks import RING, VEHICLE_LENGTH_M, BottleneckNetwork, RingNetwork, check_network
 
 Network = RingNetwork | BottleneckNetwork
 ControllerFactory = Callable[..., "RVController | None"]
-ENVS = ("ring", "bottleneck")
-
-_REGISTRY: dict[str, ControllerFactory] = {}
-
-
-def register(name: str, factory: ControllerFactory, replace: bool = False) -> None:
-    """Add a controller; names are unique unless ``replace``."""
-    if name in _REGISTRY and not replace:
-        raise ValueError(f"controller: {name!r} is already registered")
-    _REGISTRY[name] = factory
 
 
 def controller_names() -> tuple[str, ...]:
-    return tuple(_REGISTRY)
+    return CONTROLLER_NAMES
 
 
 def check_controller(name: str) -> str:
-    if name not in _REGISTRY:
-        raise ValueError(f"controller: unknown controller {name!r} (choose from {', '.join(_REGISTRY)})")
+    if name not in CONTROLLERS:
+        raise ValueError(f"controller: unknown controller {name!r} (choose from {', '.join(CONTROLLER_NAMES)})")
     return name
 
 
 def make_controller(name: str, env_name: str, network: Network, **options) -> RVController | None:
     """Build controller ``name`` for ``network`` of ``env_name`` ("ring" or "bottleneck")."""
     check_controller(name)
-    if env_name not in ENVS:
-        raise ValueError(f"env: unknown environment {env_name!r} (choose from {', '.join(ENVS)})")
-    return _REGISTRY[name](env_name, network, **options)
+    check_network(env_name)
+    return FACTORIES[name](env_name, network, **options)
+
+
+def ring_rv_layout(name: str) -> str:
+    """"platoon" or "spread": how controller ``name``'s RVs are placed on the ring."""
+    return CONTROLLERS[check_controller(name)].ring_rv_layout
 
 
 def _no_options(name: str, options: dict) -> None:
@@ -64,7 +58,7 @@ def _no_options(name: str, options: dict) -> None:
 
 def desired_speed(env_name: str, network: Network) -> float:
     """FS's U / BCM's v_des: 0.94·v_eq(L) in the ring, 5 m/s in the bottleneck (docs/method.md §3)."""
-    if env_name == "ring":
+    if env_name == RING:
         return ring_desired_speed(network.length_m, network.n_vehicles, VEHICLE_LENGTH_M)
     return BOTTLENECK_DESIRED_SPEED_MPS
 
@@ -90,11 +84,7 @@ def _bcm(env_name: str, network: Network, **options) -> BilateralControl:
 
 def _lacc(env_name: str, network: Network, **options) -> LinearACC:
     _no_options("lacc", options)
-    return LinearACC(**(LACC_RING_GAINS if env_name == "ring" else LACC_BOTTLENECK_GAINS))
-
-
-for _name, _factory in (("idm", _idm), ("fs", _fs), ("piws", _piws), ("bcm", _bcm), ("lacc", _lacc)):
-    register(_name, _factory)
+    return LinearACC(**(LACC_RING_GAINS if env_name == RING else LACC_BOTTLENECK_GAINS))
 
 
 # Learned controllers: options policy (a policy dir, an MLflow run id, a registered version
@@ -109,14 +99,8 @@ def _learned(name: str) -> ControllerFactory:
     return factory
 
 
-for _name in ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded"):
-    register(_name, _learned(_name))
-
-# Where a controller's RVs start on the ring (endurl.envs.scenario.ring_rv_slots): one contiguous
-# platoon unless listed. RL+L's RVs are spread evenly, as Wu et al. evaluate them.
-_RING_RV_LAYOUT = {"rl_local": "spread"}
-
-
-def ring_rv_layout(name: str) -> str:
-    """"platoon" or "spread": how controller ``name``'s RVs are placed on the ring."""
-    return _RING_RV_LAYOUT.get(check_controller(name), "platoon")
+FACTORIES: dict[str, ControllerFactory] = {"idm": _idm, "fs": _fs, "piws": _piws, "bcm": _bcm, "lacc": _lacc,
+                                           **{name: _learned(name) for name in LEARNED_CONTROLLERS}}
+if set(FACTORIES) != set(CONTROLLERS):
+    raise RuntimeError(f"controller factories {sorted(FACTORIES)} do not match endurl.drivers.registry's "
+                      f"controllers {sorted(CONTROLLERS)}")

@@ -31,24 +31,33 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from endurl.drivers.registry import CONTROLLER_NAMES, CONTROLLERS, Controller, policy_of
 from endurl.experiments.tracking import atomic_write_text
 from endurl.metrics.stability import HALTED_RING_SPEED_MPS
 
-CONTROLLER_ORDER = ("idm", "fs", "piws", "bcm", "lacc", "rl", "endurl", "endurl_shielded")
-ROW_NAMES = {"idm": "IDM", "fs": "FS", "piws": "PIwS", "bcm": "BCM", "lacc": "LACC", "rl": "RL+L / RL+G",
-             "endurl": "EnduRL", "endurl_shielded": "EnduRL + safe-approach bound"}
-# controller → (table row, which metrics of that row it supplies; None = all)
-ROW_OF = {"idm": ("idm", None), "fs": ("fs", None), "piws": ("piws", None), "bcm": ("bcm", None),
-          "lacc": ("lacc", None), "rl_local": ("rl", None), "rl_global": ("rl", None),
-          "endurl_safety": ("endurl", ("ttc_worst_s", "drac_worst", "cav", "war")),
-          "endurl_efficiency": ("endurl", ("fuel_mpg", "throughput_veh_per_h")),
-          # the safety policy under a hand-written filter: its own row, never EnduRL's
-          "endurl_safety_shielded": ("endurl_shielded", ("ttc_worst_s", "drac_worst", "cav", "war"))}
-# the companion table's rows: every controller alone
-CONTROLLER_NAMES = {"idm": "IDM", "fs": "FS", "piws": "PIwS", "bcm": "BCM", "lacc": "LACC", "rl_local": "RL+L",
-                    "rl_global": "RL+G", "endurl_safety": "EnduRL safety+stability",
-                    "endurl_efficiency": "EnduRL efficiency",
-                    "endurl_safety_shielded": "EnduRL safety + safe-approach bound"}
+
+def _rank(name: str) -> int:
+    return CONTROLLER_NAMES.index(name)
+
+
+def _by_row() -> list[Controller]:
+    """The controllers grouped by main-table row: the baselines' rows, then EnduRL's (its platoon
+    controllers, docs/method.md §7), each row and each controller in registry order."""
+    first: dict[str, tuple[bool, int]] = {}
+    for c in CONTROLLERS.values():
+        first.setdefault(c.table_row.key, (c.platoon, _rank(c.name)))
+    rows = sorted(first, key=first.__getitem__)
+    return sorted(CONTROLLERS.values(), key=lambda c: (rows.index(c.table_row.key), _rank(c.name)))
+
+
+# controller → (main-table row, the metrics of that row it supplies; None = all); the companion
+# table's rows are the controllers alone, in this order
+ROW_OF = {c.name: (c.table_row.key, c.cells) for c in _by_row()}
+ROW_NAMES = {c.table_row.key: c.table_row.name for c in _by_row()}
+LABELS = {c.name: c.label for c in _by_row()}
+# paper Table I: registry order, a filter right after the policy it drives
+TABLE_I_ORDER = tuple(sorted(CONTROLLERS, key=lambda c: (_rank(policy_of(c)), _rank(c))))
+
 # metric → (column name, decimals)
 TABLE_METRICS = {"ttc_worst_s": ("TTC (s)", 2), "drac_worst": ("DRAC (m/s²)", 3), "fuel_mpg": ("FE (mpg)", 2),
                  "throughput_veh_per_h": ("Throughput (veh/h)", 0), "cav": ("CAV (m/s²)", 3),
@@ -163,8 +172,8 @@ def main_table(df: pd.DataFrame, metrics: dict = TABLE_METRICS, merge_rows: bool
     long = pd.DataFrame(long_rows)
     table_rows = []
     pens = sorted(df["penetration"].unique())
-    order = CONTROLLER_ORDER if merge_rows else tuple(ROW_OF)
-    names = ROW_NAMES if merge_rows else CONTROLLER_NAMES
+    order = tuple(ROW_NAMES) if merge_rows else tuple(ROW_OF)
+    names = ROW_NAMES if merge_rows else LABELS
     rows_present = [r for r in order if r in set(long["row"])] if len(long) else []
     for p in pens:
         for row in rows_present:
@@ -201,8 +210,7 @@ def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
     stabilise and the average speed once stable at that count (mean ± std over stable seeds)."""
     if df.empty:
         return pd.DataFrame()
-    order = {c: i for i, c in enumerate(("idm", "fs", "piws", "bcm", "lacc", "endurl_safety", "endurl_safety_shielded",
-                                         "endurl_efficiency", "rl_local"))}
+    order = {c: i for i, c in enumerate(TABLE_I_ORDER)}
     rows = []
     df = df.assign(platoon=_to_float(df["platoon"]) if "platoon" in df else np.nan)
 
@@ -212,7 +220,7 @@ def stabilization_table(df: pd.DataFrame) -> pd.DataFrame:
 
     for (controller, platoon), g in sorted(df.groupby(["controller", "platoon"], dropna=False), key=rank):
         n = len(g)
-        name = CONTROLLER_NAMES.get(controller, controller)
+        name = LABELS.get(controller, controller)
         if not pd.isna(platoon):  # EnduRL's platoon rows (paper Table I "Ours 20 %")
             name = f"{name}, {round(float(platoon) * 100):g} % platoon"
         # a ring brought to a halt has no speed spread: "stable", but it is stopped, not stabilised
@@ -263,12 +271,12 @@ def metric_figures(long: pd.DataFrame, out_dir: Path) -> list[Path]:
         fig, axes = plt.subplots(2, 3, figsize=(13, 7), dpi=100)
         for ax, (metric, (col, _)) in zip(axes.ravel(), TABLE_METRICS.items()):
             gm = g[g["metric"] == metric]
-            for row in CONTROLLER_ORDER:
+            for row, row_name in ROW_NAMES.items():
                 gr = gm[gm["row"] == row].sort_values("penetration")
                 if gr.empty:
                     continue
                 ax.errorbar(gr["penetration"] * 100, gr["mean"], yerr=gr["std"].fillna(0), marker="o",
-                            capsize=3, label=ROW_NAMES[row])
+                            capsize=3, label=row_name)
             ax.set_title(col)
             ax.set_xlabel("penetration (%)")
         axes.ravel()[0].legend(fontsize=8)

@@ -8,8 +8,8 @@ keys, types are strict (no "0.5" for 0.5, no ``true`` for 1), and impossible val
 or above the jam density, docs/method.md §1.1; a penetration outside (0, 1); a learned controller without
 a policy) are errors. :func:`load_sweep` turns every problem into one line naming the field.
 
-This module imports only pydantic, PyYAML, the network constants and the training options
-(``endurl.rl.options``), so validating a sweep takes well under a second (Ray and MLflow are
+This module imports only pydantic, PyYAML, the network constants, the controller registry
+(``endurl.drivers.registry``) and the training options (``endurl.rl.options``), so validating a sweep takes well under a second (Ray and MLflow are
 imported later, by the runner).
 """
 from __future__ import annotations
@@ -32,28 +32,23 @@ from pydantic import (
     model_validator,
 )
 
-from endurl.drivers.base import CONTROLLER_ENVS, POLICY_OF
+from endurl.drivers.registry import (
+    CLASSIC_CONTROLLERS,
+    CONTROLLER_NAMES,
+    LEARNED_CONTROLLERS,
+    PLATOON_CONTROLLERS,
+    TRAINABLE_CONTROLLERS,
+    controller_envs,
+    policy_of,
+)
 from endurl.rl.options import TrainOptions
-from endurl.sim.networks import JAM_DENSITY_VEH_PER_KM
+from endurl.sim.networks import JAM_DENSITY_VEH_PER_KM, NETWORKS, RING, RING_VEHICLES
 
-ENVS = ("ring", "bottleneck")
-CLASSIC_CONTROLLERS = ("idm", "fs", "piws", "bcm", "lacc")
-LEARNED_CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded")
-CONTROLLERS = CLASSIC_CONTROLLERS + LEARNED_CONTROLLERS
-# RL+L is the ring baseline and RL+G the bottleneck one (docs/method.md §3); the others run on both.
-RING_VEHICLES = 22  # docs/method.md §1.1
-
-EnvName = Literal["ring", "bottleneck"]
-ControllerName = Literal["idm", "fs", "piws", "bcm", "lacc",
-                         "endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded"]
-# what the train stage trains; the shielded controller drives endurl_safety's policy
-TrainableName = Literal["endurl_safety", "endurl_efficiency", "rl_local", "rl_global"]
-LearnedControllerName = Literal["endurl_safety", "endurl_efficiency", "rl_local", "rl_global",
-                                "endurl_safety_shielded"]
-
-
-# the controllers whose RVs above 5 % form a platoon of a leader and followers (docs/method.md §5)
-PLATOON_CONTROLLERS = ("endurl_safety", "endurl_efficiency", "endurl_safety_shielded")
+EnvName = Literal[NETWORKS]
+ControllerName = Literal[CONTROLLER_NAMES]
+# what the train stage trains; a filter such as endurl_safety_shielded drives a trained policy
+TrainableName = Literal[TRAINABLE_CONTROLLERS]
+LearnedControllerName = Literal[LEARNED_CONTROLLERS]
 
 
 class SweepError(ValueError):
@@ -152,7 +147,7 @@ class EnvGrid(Strict):
 
     @property
     def names(self) -> tuple[str, ...]:
-        return tuple(e for e in ENVS if getattr(self, e) is not None)
+        return tuple(e for e in NETWORKS if getattr(self, e) is not None)
 
 
 class Stage(Strict):
@@ -166,7 +161,7 @@ class CSCStage(Stage):
     paper's data grid and budgets of docs/csc.md, ``quick`` minutes) gives everything not set here."""
 
     preset: Literal["quick", "paper"] = "paper"
-    envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = ["ring", "bottleneck"]
+    envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = list(NETWORKS)
     densities: Annotated[list[Density], Field(min_length=1), AfterValidator(_unique)] | None = None  # ring data
     inflows: Annotated[list[Inflow], Field(min_length=1), AfterValidator(_unique)] | None = None  # bottleneck data
     seeds: Seeds | None = None
@@ -235,7 +230,7 @@ class _TrainStage(Stage):
     penetration, with the training options of endurl.rl.options.TrainOptions."""
 
     policies: Annotated[list[TrainableName], Field(min_length=1), AfterValidator(_unique)]
-    envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = ["ring", "bottleneck"]
+    envs: Annotated[list[EnvName], Field(min_length=1), AfterValidator(_unique)] = list(NETWORKS)
     penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] = [0.05]
     # the bottleneck's policies train at these (default: penetrations); evaluation takes the nearest
     bottleneck_penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] | None = None
@@ -300,7 +295,7 @@ class StabilityStage(Stage):
 
     density: Density = 81.0
     controllers: Annotated[list[ControllerName], Field(min_length=1),
-                           AfterValidator(_unique)] = ["idm", "fs", "piws", "bcm", "lacc"]
+                           AfterValidator(_unique)] = list(CLASSIC_CONTROLLERS)
     min_rvs: Annotated[int, Field(ge=1, le=RING_VEHICLES - 1)] = 1
     max_rvs: Annotated[int, Field(ge=1, le=RING_VEHICLES - 1)] = 13
     seeds: Seeds = [0]
@@ -314,7 +309,7 @@ class StabilityStage(Stage):
     @field_validator("controllers")
     @classmethod
     def _ring_only(cls, v: list[str]) -> list[str]:
-        bad = [c for c in v if "ring" not in CONTROLLER_ENVS.get(c, ENVS)]
+        bad = [c for c in v if RING not in controller_envs(c)]
         if bad:
             raise ValueError(f"{', '.join(bad)} does not drive the ring")
         return v
@@ -382,7 +377,7 @@ class Sweep(Strict):
                     raise _FieldError(("stages", stage_name, "policies", name),
                                       f"{name} is not one of this stage's controllers")
             for i, c in enumerate(stage.controllers):
-                base = POLICY_OF.get(c, c)  # a shielded controller drives its policy's
+                base = policy_of(c)  # a shielded controller drives its policy's
                 if c in LEARNED_CONTROLLERS and base not in trained and c not in stage.policies:
                     raise _FieldError(("stages", stage_name, "controllers", i),
                                       f"{c} needs a trained policy{'' if base == c else f' ({base})'}: enable "
@@ -396,7 +391,7 @@ class Sweep(Strict):
                                           "must not be the evaluation's (selecting on them would report the selection)")
             if stage_name == "evaluate":
                 for i, c in enumerate(stage.controllers):
-                    allowed = CONTROLLER_ENVS.get(c, ENVS)
+                    allowed = controller_envs(c)
                     if not set(allowed) & set(stage.envs.names):
                         raise _FieldError(("stages", "evaluate", "controllers", i),
                                           f"{c} runs only on the {allowed[0]}, which is not in stages.evaluate.envs")

@@ -5,8 +5,7 @@ Each stage is registered by name in :data:`STAGES` as a :class:`StageSpec`:
 - ``plan(sweep)`` expands the stage's grid into :class:`Phase` objects (pure, no SUMO/Ray),
   each a list of :class:`Trial` run by one registered trial function; a stage with several
   phases runs them in order (the CSC collects data, then trains on it);
-- ``available(sweep)`` says why the stage cannot run yet (its code, or a controller it lists,
-  has not landed), or ``None``.
+- ``available(sweep)`` says why the stage cannot run, or ``None`` (the default).
 
 A trial function ``fn(params, out_dir, context) -> {"metrics": {...}, "figures": {name: path}}``
 runs inside a Tune trial (its own process) and writes only into its own ``out_dir``; the
@@ -21,25 +20,15 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib
 import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from endurl.drivers.registry import PLATOON_CONTROLLERS, controller_envs, policy_of
 from endurl.envs.scenario import ring_rv_count as ring_platoon_size
-from endurl.experiments.schema import (
-    CONTROLLER_ENVS,
-    ENVS,
-    PLATOON_CONTROLLERS,
-    POLICY_OF,
-    PPO_OPTIONS,
-    RING_VEHICLES,
-    STAGE_ORDER,
-    Sweep,
-    SweepError,
-)
+from endurl.experiments.schema import PPO_OPTIONS, STAGE_ORDER, Sweep, SweepError
 from endurl.rl.options import for_role, role_of
 from endurl.sim.networks import BottleneckNetwork
 
@@ -121,10 +110,10 @@ def penetration_code(p: float) -> str:
 # -- evaluate ----------------------------------------------------------------------------------
 def _policy_param(sweep: Sweep, stage_cfg, controller: str) -> str | None:
     """The policy a learned controller drives: given in the stage, or this sweep's trained one
-    (a shielded controller drives the policy of its base controller, POLICY_OF)."""
+    (a shielded controller drives the policy of its base controller, ``policy_of``)."""
     if controller in stage_cfg.policies:
         return stage_cfg.policies[controller]
-    base = POLICY_OF.get(controller, controller)
+    base = policy_of(controller)
     if sweep.stages.train is not None and sweep.stages.train.enabled and base in sweep.stages.train.policies:
         return f"train:{base}"
     return None
@@ -149,7 +138,7 @@ def _learned_params(sweep: Sweep, stage_cfg, controller: str, train_digests: dic
     policy = _policy_param(sweep, stage_cfg, controller)
     out = {"policy": policy}
     if policy is not None and policy.startswith("train:"):
-        out["trained_by"] = train_digests.get(POLICY_OF.get(controller, controller), "")
+        out["trained_by"] = train_digests.get(policy_of(controller), "")
     return out
 
 
@@ -166,7 +155,7 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
     digests = _train_digests(sweep)
     for env, level, value in cfg.envs.levels():
         for controller in cfg.controllers:
-            if env not in CONTROLLER_ENVS.get(controller, ENVS):
+            if env not in controller_envs(controller):
                 continue  # RL+L is a ring controller, RL+G a bottleneck one (docs/method.md §3)
             if not _trained_for(sweep, cfg, controller, env):
                 continue  # this sweep trains the controller's policy for other environments only
@@ -287,7 +276,7 @@ def plan_train(sweep: Sweep) -> list[Phase]:
         own_options, own_batch = recipe.overrides() if recipe is not None else ({}, {})
         iterations = recipe.iterations if recipe is not None and recipe.iterations else cfg.iterations
         for env in cfg.envs:
-            if env not in CONTROLLER_ENVS.get(policy, ENVS):
+            if env not in controller_envs(policy):
                 continue
             rates = cfg.bottleneck_penetrations if env == "bottleneck" and cfg.bottleneck_penetrations else cfg.penetrations
             if recipe is not None and recipe.penetrations:
@@ -320,51 +309,11 @@ def plan_train(sweep: Sweep) -> list[Phase]:
     return [Phase("train", "train", trials, self_tracked=True)]  # train_policy_trial logs its own run
 
 
-# -- availability ------------------------------------------------------------------------------
-def _needs(module: str, *names: str) -> Callable[[Sweep], str | None]:
-    def check(sweep: Sweep) -> str | None:
-        try:
-            mod = importlib.import_module(module)
-        except ImportError as e:
-            return f"not implemented yet ({module} cannot be imported: {e})"
-        missing = []
-        for n in names:
-            try:
-                getattr(mod, n)
-            except Exception as e:  # a lazy attribute whose module is not there yet raises ImportError
-                missing.append(n if isinstance(e, AttributeError) else f"{n} ({type(e).__name__}: {e})")
-        if missing:
-            return f"not implemented yet ({module} has no {', '.join(missing)})"
-        return None
-
-    return check
-
-
-def _protocol_and_controllers(stage: str) -> Callable[[Sweep], str | None]:
-    """The protocol must exist and know every controller the stage lists."""
-    protocol = _needs("endurl.experiments.protocol", "evaluate", "min_stabilizing_rvs")
-
-    def check(sweep: Sweep) -> str | None:
-        reason = protocol(sweep)
-        if reason:
-            return reason
-        from endurl.experiments.controllers import controller_names
-
-        missing = [c for c in getattr(sweep.stages, stage).controllers if c not in controller_names()]
-        if missing:
-            return (f"controller(s) {', '.join(missing)} not implemented yet "
-                    f"(endurl.experiments.controllers knows {', '.join(controller_names())})")
-        return None
-
-    return check
-
-
 STAGES: dict[str, StageSpec] = {
-    "csc": StageSpec("csc", plan_csc, _needs("endurl.experiments.csc_pipeline", "collect_to_parquet", "train_and_log"),
-                     heavy_plan=True, reused=csc_reused),
-    "train": StageSpec("train", plan_train, _needs("endurl.rl", "train_policy")),
-    "evaluate": StageSpec("evaluate", plan_evaluate, _protocol_and_controllers("evaluate")),
-    "stability": StageSpec("stability", plan_stability, _protocol_and_controllers("stability")),
+    "csc": StageSpec("csc", plan_csc, heavy_plan=True, reused=csc_reused),
+    "train": StageSpec("train", plan_train),
+    "evaluate": StageSpec("evaluate", plan_evaluate),
+    "stability": StageSpec("stability", plan_stability),
     "report": StageSpec("report", lambda sweep: []),
 }
 assert tuple(STAGES) == STAGE_ORDER
@@ -498,7 +447,7 @@ def models_used(params: dict, context: dict | None = None) -> dict:
     from endurl.rl.policy import read_policy_info
 
     controller = params["controller"]
-    dirs = resolve_policies(POLICY_OF.get(controller, controller), params["env"], options["policy"],
+    dirs = resolve_policies(policy_of(controller), params["env"], options["policy"],
                             options.get("trials_dir"), options.get("tracking_uri"), params.get("penetration"))
     policies = {}
     for role, path in dirs.items():
@@ -527,23 +476,13 @@ def stability_trial(params: dict, out_dir: Path, context: dict) -> dict:
     """The minimum-RV search of docs/method.md §6 Table I for one controller and seed.
 
     The figures in ``out_dir`` are those of the last run tried: the stabilising one when found.
-    (While ``min_stabilizing_rvs`` takes no ``out_dir``, that run is repeated once, seeded, with
-    figures.)
     """
-    import inspect
-
-    from endurl.experiments.protocol import evaluate, min_stabilizing_rvs
+    from endurl.experiments.protocol import min_stabilizing_rvs
 
     options = {**budget_options("ring", params["steps_scale"], params["horizon_s"]),
                **_policy_options(params, context)}
-    takes_out_dir = "out_dir" in inspect.signature(min_stabilizing_rvs).parameters
     study = min_stabilizing_rvs(params["controller"], density=params["density"], seed=params["seed"],
-                                max_rvs=params["rvs_to"], min_rvs=params["rvs_from"],
-                                **({"out_dir": out_dir} if takes_out_dir else {}), **options)
-    if not takes_out_dir and study.tried:
-        n = study.tried[-1]["n_rv"]
-        evaluate("ring", params["controller"], n / RING_VEHICLES, params["seed"], density=params["density"],
-                 protocol="stability", out_dir=out_dir, n_rv=n, **options)
+                                max_rvs=params["rvs_to"], min_rvs=params["rvs_from"], out_dir=out_dir, **options)
     (out_dir / "study.json").write_text(json.dumps(study.to_dict(), indent=1, default=str))
     metrics = {"min_rvs": study.min_rvs, "stable": study.min_rvs is not None,
                "time_to_stabilize_s": study.time_to_stabilize_s, "stable_mean_speed": study.stable_mean_speed,

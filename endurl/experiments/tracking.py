@@ -642,7 +642,7 @@ def resolve_references(sweep, store_dir: Path) -> dict[str, str]:
     refs = model_references(sweep)
     if not refs:
         return {}
-    from endurl.drivers.base import POLICY_OF
+    from endurl.drivers.registry import policy_of
     from endurl.rl.controller import registered_version
 
     db = Path(store_dir) / "mlflow.db"
@@ -654,7 +654,7 @@ def resolve_references(sweep, store_dir: Path) -> dict[str, str]:
             mv = registered_version(ref, tracking_uri(store_dir))
         except ValueError as e:
             raise ValueError(f"{field_name}: {e}") from None
-        want = POLICY_OF.get(controller, controller)
+        want = policy_of(controller)
         kind, trained_for = mv.tags.get("kind", "policy"), mv.tags.get("controller", want)
         if kind != "policy" or trained_for != want:
             raise ValueError(f"{field_name}: {ref} is version {mv.version} of {mv.name}, "

@@ -31,11 +31,12 @@ import hashlib
 import json
 import math
 from functools import partial
-from typing import Annotated, Literal, get_args
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from endurl.drivers.base import CONTROLLER_ENVS, RV_ACCEL_BOUND_MPS2
+from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
+from endurl.drivers.registry import TRAINABLE_CONTROLLERS, controller_envs
 from endurl.envs.bottleneck import (
     BOTTLENECK_HORIZON_STEPS,
     BOTTLENECK_INFLOW_VEH_PER_H,
@@ -43,7 +44,7 @@ from endurl.envs.bottleneck import (
     GLOBAL_OBS_SIZE,
 )
 from endurl.envs.observations import FOLLOWER_OBS_SIZE, LEADER_OBS_SIZE, RL_LOCAL_OBS_SIZE
-from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS
+from endurl.envs.ring import RING_HORIZON_STEPS, RING_WARMUP_STEPS
 from endurl.rl.options import (
     ENTROPY_END,
     ENTROPY_START,
@@ -55,11 +56,10 @@ from endurl.rl.options import (
     role_of,
     role_problems,
 )
+from endurl.sim.networks import NETWORKS, RING_LENGTH_M
 
-LearnedController = Literal["endurl_safety", "endurl_efficiency", "rl_local", "rl_global"]
-EnvName = Literal["ring", "bottleneck"]
-CONTROLLERS = get_args(LearnedController)
-ENVS = get_args(EnvName)
+LearnedController = Literal[TRAINABLE_CONTROLLERS]
+EnvName = Literal[NETWORKS]
 # bumped whenever an env or reward changes what a role's policy learns, so the policy cache never
 # hands back a policy trained on other code (leader 2 was the realised-acceleration reward, since
 # withdrawn); a follower's key also holds its leader's key
@@ -161,7 +161,7 @@ class TrainSpec(TrainOptions):
 
     @model_validator(mode="after")
     def _consistent(self) -> TrainSpec:
-        allowed = CONTROLLER_ENVS.get(self.controller, ENVS)
+        allowed = controller_envs(self.controller)
         problems = [] if self.env in allowed else [f"env: {self.controller} trains on {', '.join(allowed)}, got "
                                                    + repr(self.env)]
         if self.minibatch_size > self.train_batch_size:

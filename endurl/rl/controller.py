@@ -7,7 +7,7 @@
   policy is needed. RVs outside the platoon (none in the ring) act with the leader policy on
   their own observation, as the dispersed RVs of the bottleneck do with theirs.
 - ``rl_local`` (RL+L): every RV acts with the one-RV policy on its local observation (docs/method.md §3;
-  the ring spreads RL+L's RVs evenly, ``endurl.experiments.controllers.ring_rv_layout``).
+  the ring spreads RL+L's RVs evenly, ``endurl.drivers.registry``).
 - ``endurl_*`` in the bottleneck: every (dispersed) RV acts with the shared bottleneck policy on
   its own 9-number observation, the CSC with the bottleneck's thresholds.
 - ``rl_global`` (RL+G, bottleneck): one policy sees the road by cells and changes each controlled
@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from endurl.drivers.base import CONTROLLER_ENVS, POLICY_OF, RVInputs, safe_approach
+from endurl.drivers.base import RVInputs, safe_approach
+from endurl.drivers.registry import LEARNED_CONTROLLERS, controller_envs, policy_of
 from endurl.envs.observations import (
     follower_observations,
     leader_observations,
@@ -44,7 +45,6 @@ from endurl.envs.observations import (
 )
 from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
 
-LEARNED = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded")
 BOTTLENECK_ROLES = ("dispersed", "global")
 OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri")
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
@@ -186,8 +186,8 @@ class LearnedRVController:
 
     def __init__(self, name: str, policies: dict[str, Path], ring_length_m: float | None, csc=None,
                  env_name: str = "ring") -> None:
-        if name not in LEARNED:
-            raise ValueError(f"controller: {name!r} is not a learned controller ({', '.join(LEARNED)})")
+        if name not in LEARNED_CONTROLLERS:
+            raise ValueError(f"controller: {name!r} is not a learned controller ({', '.join(LEARNED_CONTROLLERS)})")
         self.name = name
         self.env_name = env_name
         self.ring_length_m = ring_length_m
@@ -198,7 +198,7 @@ class LearnedRVController:
         self.leader: LoadedPolicy | None = loaded.get("leader") or loaded.get("dispersed")
         self.follower: LoadedPolicy | None = loaded.get("follower")
         # the shielded controller: the leader's actions under the safe-approach bound (drivers/base.py)
-        self.leader_safe_approach = name in POLICY_OF and self.leader is not None
+        self.leader_safe_approach = policy_of(name) != name and self.leader is not None
         if name == "rl_local" and self.local is None:
             raise ValueError("policy: rl_local needs its one-RV (local) policy")
         if name != "rl_local" and self.leader is None:
@@ -285,10 +285,10 @@ def make_learned_controller(name: str, env_name: str, network, **options) -> Lea
     unknown = [k for k in options if k not in OPTIONS]
     if unknown:
         raise ValueError(f"{unknown[0]}: unknown option for controller {name!r} (choose from {', '.join(OPTIONS)})")
-    allowed = CONTROLLER_ENVS.get(name, ("ring", "bottleneck"))
+    allowed = controller_envs(name)
     if env_name not in allowed:
         raise ValueError(f"env: {name} runs in the {' / '.join(allowed)} only (docs/method.md §3), got {env_name!r}")
-    policies = resolve_policies(POLICY_OF.get(name, name), env_name, options.get("policy"), options.get("trials_dir"),
+    policies = resolve_policies(policy_of(name), env_name, options.get("policy"), options.get("trials_dir"),
                                 options.get("tracking_uri"), getattr(network, "penetration", None))
     if name == "rl_global":
         if "global" not in policies:
