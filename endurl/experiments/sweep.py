@@ -260,6 +260,92 @@ def _trial_error_text(trial) -> str:
         return "unknown error (no traceback recorded)"
 
 
+class TrialRecorder:
+    """Records each trial of a phase the moment it starts and ends, and prints the phase's
+    progress (every trial's end, else every ``HEARTBEAT_S``). Tune calls it in the driver's
+    process (:func:`tune_recorder`); its trials are anything with Tune's ``config``,
+    ``last_result``, ``error_file`` and ``get_error()``."""
+
+    def __init__(self, driver: Driver, trials: dict[str, Trial], progress: Progress, runs: dict,
+                 parent: str | None, self_tracked: bool = False, clock: Callable[[], float] = time.monotonic) -> None:
+        self.driver = driver
+        self.trials = trials
+        self.progress = progress
+        self.runs = runs  # trial key → its MLflow run from an earlier run of the sweep
+        self.parent = parent
+        self.self_tracked = self_tracked
+        self.clock = clock
+        self.run_ids: dict[str, str] = {}
+        self.last_print = clock()
+
+    @staticmethod
+    def key(trial) -> str:
+        return trial.config["trial"]["key"]
+
+    def print_progress(self, force: bool = False) -> None:
+        now = self.clock()
+        if force or now - self.last_print >= HEARTBEAT_S:
+            self.last_print = now
+            self.driver.echo(self.progress.line(now))
+
+    def on_trial_start(self, iteration, trials, trial, **info) -> None:
+        key = self.key(trial)
+        self.progress.start(key, self.clock())
+        if self.self_tracked:
+            return
+        try:
+            self.run_ids[key] = self.driver.tracker.start(key, self.trials[key].tags, key, self.runs.get(key),
+                                                          parent=self.parent)
+        except Exception as e:  # tracking trouble must not stop the sweep; reconciled next run
+            self.driver.echo(f"  warning: MLflow could not open the run of {key}: {e}")
+
+    def on_trial_complete(self, iteration, trials, trial, **info) -> None:
+        key = self.key(trial)
+        result = (trial.last_result or {}).get("endurl")
+        try:
+            if result is None:
+                self.driver.on_failed(self.trials[key], self.run_ids.get(key),
+                                      "RuntimeError: the trial returned no result")
+            else:
+                self.driver.on_finished(self.trials[key], self.run_ids.get(key), result, self.self_tracked)
+        except Exception as e:
+            self.driver.echo(f"  warning: recording {key} failed: {e} (it is reconciled on the next run)")
+        self.progress.finish(key, self.clock(), ok=result is not None)
+        if result is None:
+            self.driver.echo(f"  FAILED {key}: the trial returned no result")
+        self.print_progress(force=True)
+
+    def on_trial_error(self, iteration, trials, trial, **info) -> None:
+        key = self.key(trial)
+        text = _trial_error_text(trial)
+        try:
+            self.driver.on_failed(self.trials[key], self.run_ids.get(key), str(text))
+        except Exception as e:
+            self.driver.echo(f"  warning: recording the failure of {key} failed: {e}")
+        self.progress.finish(key, self.clock(), ok=False)
+        self.driver.echo(f"  FAILED {key}: {short_error(str(text))}")
+        self.print_progress(force=True)
+
+    def on_step_end(self, iteration, trials, **info) -> None:
+        self.print_progress()
+
+    def interrupted(self) -> None:
+        """Mark the MLflow runs of the trials still running as KILLED."""
+        for key, run_id in self.run_ids.items():
+            if key in self.progress.started_at:
+                try:
+                    self.driver.tracker.client.set_terminated(run_id, status="KILLED")
+                except Exception:
+                    pass
+
+
+def tune_recorder(*args, **kwargs) -> TrialRecorder:
+    """A :class:`TrialRecorder` that is also a ``ray.tune.Callback`` (imports Ray)."""
+    from ray import tune
+
+    return type("TuneTrialRecorder", (TrialRecorder, tune.Callback), {"__module__": __name__})(*args, **kwargs)
+
+
 @dataclass
 class Driver:
     sweep: Sweep
@@ -342,7 +428,7 @@ class Driver:
         import ray
 
         # Tune's result analysis looks for the result files of the loggers switched off above, and
-        # Tune logs every failed trial's traceback: the Recorder below reports both its own way
+        # Tune logs every failed trial's traceback: the TrialRecorder reports both its own way
         logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
         logging.getLogger("ray.tune.execution.tune_controller").setLevel(logging.CRITICAL)
         logging.getLogger("ray.tune.tune").setLevel(logging.CRITICAL)
@@ -371,89 +457,32 @@ class Driver:
 
     def run_phase(self, stage: str, phase: str, trials: list[Trial], previous: int, total: int,
                   self_tracked: bool = False) -> None:
+        """Run ``trials`` as one Tune grid; each is recorded as it ends (:class:`TrialRecorder`)."""
+        self.ensure_ray()
+        parent = self.tracker.stage_run(stage)
+        payload = self.trial_payload(trials, parent)
+        progress = Progress(f"{stage}" if stage == phase else f"{stage}/{phase}", total, self.concurrency, previous)
+        recorder = tune_recorder(self, {t.key: t for t in trials}, progress, self.tracker.runs(), parent, self_tracked)
+        self.echo(progress.line(time.monotonic()))
+        self.run_grid(f"{stage}-{phase}", payload, recorder)
+
+    def trial_payload(self, trials: list[Trial], parent: str | None) -> list[dict]:
+        """What each trial's process gets: its function and params, its directory, the tracking
+        context, and whether it must fail (``ENDURL_FAIL_TRIALS``)."""
+        patterns = failing_patterns()
+        context = {"sweep": self.sweep.name, "tracking_uri": self.tracker.uri, "experiment": self.sweep.experiment,
+                   "artifact_root": self.tracker.artifact_root, "trials_dir": str(self.store.trials_dir),
+                   "run_tags": self.tracker.run_tags(parent)}
+        return [{"key": t.key, "function": t.function, "params": t.params, "context": context,
+                 "out_dir": str(self.store.out_dir(t.key)),
+                 "inject_failure": any(fnmatch.fnmatchcase(t.key, p) for p in patterns)} for t in trials]
+
+    def run_grid(self, name: str, payload: list[dict], recorder: TrialRecorder) -> None:
+        """One Tune grid over ``payload``, one fresh process per trial (``reuse_actors=False``)."""
         from ray import tune
 
         from endurl.experiments.stages import run_trial
 
-        self.ensure_ray()
-        by_key = {t.key: t for t in trials}
-        patterns = failing_patterns()
-        parent = self.tracker.stage_run(stage)
-        context = {"sweep": self.sweep.name, "tracking_uri": self.tracker.uri, "experiment": self.sweep.experiment,
-                   "artifact_root": self.tracker.artifact_root, "trials_dir": str(self.store.trials_dir),
-                   "run_tags": self.tracker.run_tags(parent)}
-        payload = [{"key": t.key, "function": t.function, "params": t.params, "context": context,
-                    "out_dir": str(self.store.out_dir(t.key)),
-                    "inject_failure": any(fnmatch.fnmatchcase(t.key, p) for p in patterns)} for t in trials]
-        progress = Progress(f"{stage}" if stage == phase else f"{stage}/{phase}", total, self.concurrency, previous)
-        runs = self.tracker.runs()
-        driver = self
-
-        class Recorder(tune.Callback):
-            """Records each trial the moment it starts and ends (runs in the driver)."""
-
-            def __init__(self) -> None:
-                self.run_ids: dict[str, str] = {}
-                self.last_print = time.monotonic()
-
-            def _key(self, trial) -> str:
-                return trial.config["trial"]["key"]
-
-            def _print(self, force: bool = False) -> None:
-                now = time.monotonic()
-                if force or now - self.last_print >= HEARTBEAT_S:
-                    self.last_print = now
-                    driver.echo(progress.line(now))
-
-            def on_trial_start(self, iteration, trials, trial, **info):
-                key = self._key(trial)
-                progress.start(key, time.monotonic())
-                if self_tracked:
-                    return
-                try:
-                    self.run_ids[key] = driver.tracker.start(key, by_key[key].tags, key, runs.get(key), parent=parent)
-                except Exception as e:  # tracking trouble must not stop the sweep; reconciled next run
-                    driver.echo(f"  warning: MLflow could not open the run of {key}: {e}")
-
-            def on_trial_complete(self, iteration, trials, trial, **info):
-                key = self._key(trial)
-                result = (trial.last_result or {}).get("endurl")
-                try:
-                    if result is None:
-                        driver.on_failed(by_key[key], self.run_ids.get(key),
-                                         "RuntimeError: the trial returned no result")
-                    else:
-                        driver.on_finished(by_key[key], self.run_ids.get(key), result, self_tracked)
-                except Exception as e:
-                    driver.echo(f"  warning: recording {key} failed: {e} (it is reconciled on the next run)")
-                progress.finish(key, time.monotonic(), ok=result is not None)
-                if result is None:
-                    driver.echo(f"  FAILED {key}: the trial returned no result")
-                self._print(force=True)
-
-            def on_trial_error(self, iteration, trials, trial, **info):
-                key = self._key(trial)
-                text = _trial_error_text(trial)
-                try:
-                    driver.on_failed(by_key[key], self.run_ids.get(key), str(text))
-                except Exception as e:
-                    driver.echo(f"  warning: recording the failure of {key} failed: {e}")
-                progress.finish(key, time.monotonic(), ok=False)
-                driver.echo(f"  FAILED {key}: {short_error(str(text))}")
-                self._print(force=True)
-
-            def on_step_end(self, iteration, trials, **info):
-                self._print()
-
-            def interrupted(self) -> None:
-                for key, run_id in self.run_ids.items():
-                    if key in progress.started_at:
-                        try:
-                            driver.tracker.client.set_terminated(run_id, status="KILLED")
-                        except Exception:
-                            pass
-
-        recorder = Recorder()
         tune_dir = self.store.dir / ".tune"
         shutil.rmtree(tune_dir, ignore_errors=True)
         tuner = tune.Tuner(
@@ -462,10 +491,9 @@ class Driver:
             tune_config=tune.TuneConfig(max_concurrent_trials=self.concurrency, reuse_actors=False,
                                         trial_name_creator=lambda tr: tr.config["trial"]["key"],
                                         trial_dirname_creator=lambda tr: tr.config["trial"]["key"][:120]),
-            run_config=tune.RunConfig(name=f"{stage}-{phase}", storage_path=str(tune_dir), verbose=0,
+            run_config=tune.RunConfig(name=name, storage_path=str(tune_dir), verbose=0,
                                       callbacks=[recorder], failure_config=tune.FailureConfig(max_failures=0)),
         )
-        self.echo(progress.line(time.monotonic()))
         try:
             tuner.fit()
         except KeyboardInterrupt:
