@@ -122,7 +122,8 @@ def _fit(args: argparse.Namespace) -> tuple[CarFollowingData, PerturbationProfil
         with tempfile.TemporaryDirectory(prefix="endurl-fit-") as tmp:
             traj = simulate_idm_ring(args.seed, Path(tmp))
             idm = idm_accelerations(pd.read_parquet(traj), args.idm_window_steps, "the ring run")
-        idm_label = f"IDM in simulation (ring {RING_LENGTH_M:g} m, seed {args.seed}, HVs, last {args.idm_window_steps} steps)"
+        idm_label = (f"IDM in simulation (ring {RING_LENGTH_M:g} m, seed {args.seed}, HVs, "
+                     f"last {args.idm_window_steps} steps)")
     return data, profile, AccelHistogram.of(idm.to_numpy()), idm_label
 
 

@@ -1,4 +1,5 @@
-"""Controller factories: a name of ``endurl.drivers.registry`` → ``(env_name, network, **options) -> RVController | None``.
+"""Controller factories: each controller of ``endurl.drivers.registry`` →
+``(env_name, network, **options) -> RVController | None``.
 
 ``None`` means no RV controller: the RV slots drive by IDM all run long ("idm", docs/method.md §3).
 Classic controllers take no options; learned ones (``LEARNED_CONTROLLERS``, among them

@@ -9,8 +9,8 @@ or above the jam density, docs/method.md §1.1; a penetration outside (0, 1); a 
 a policy) are errors. :func:`load_sweep` turns every problem into one line naming the field.
 
 This module imports only pydantic, PyYAML, the network constants, the controller registry
-(``endurl.drivers.registry``) and the training options (``endurl.rl.options``), so validating a sweep takes well under a second (Ray and MLflow are
-imported later, by the runner).
+(``endurl.drivers.registry``) and the training options (``endurl.rl.options``), so validating
+a sweep takes well under a second (Ray and MLflow are imported later, by the runner).
 """
 from __future__ import annotations
 
