@@ -305,3 +305,15 @@ def test_each_policy_can_have_its_own_recipe():
     assert "stages.train.recipes.rl_local" in msg and "not one of this stage's policies" in msg
     assert "stages.train.recipes.endurl_safety.iterations" in error_of(
         with_("stages.train", {"policies": ["endurl_safety"], "recipes": {"endurl_safety": {"iterations": 0}}}))
+
+
+def test_a_network_may_run_fewer_controllers_than_the_stage():
+    grid = {"ring": {"densities": [85]}, "bottleneck": {"inflows": [3600], "controllers": ["idm"]}}
+    sweep = parse_sweep(with_("stages.evaluate.envs", grid), "s.yaml")
+    trials = [t for sp in build_plan(sweep) if sp.name == "evaluate" for t in sp.trials]
+    ran = {(t.params["env"], t.params["controller"]) for t in trials}
+    assert ran == {("ring", "idm"), ("ring", "fs"), ("bottleneck", "idm")}
+    assert len(trials) == (2 + 1) * 2 * 2  # (ring: idm, fs; bottleneck: idm) x 2 penetrations x 2 seeds
+    grid["bottleneck"]["controllers"] = ["bcm"]
+    msg = error_of(with_("stages.evaluate.envs", grid))
+    assert "stages.evaluate.envs.bottleneck.controllers" in msg and "bcm is not one of this stage's controllers" in msg

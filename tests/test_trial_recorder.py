@@ -103,3 +103,18 @@ def test_an_interrupt_marks_the_running_trials_killed():
     rec.on_trial_complete(1, [], fake_trial("a", {"metrics": {}}))
     rec.interrupted()
     assert driver.tracker.killed == [("run-b", "KILLED")]
+
+
+def test_a_training_trials_reports_give_it_a_progress_line_and_an_eta():
+    rec, driver, clock = recorder(["train-a"], self_tracked=True)
+    t = fake_trial("train-a")
+    rec.on_trial_start(0, [], t)
+    clock.now += 30
+    rec.on_trial_result(0, [], t, {"progress": {"iterations_done": 5, "iterations": 20, "env_steps": 45_000,
+                                                "env_steps_budget": 180_000}})
+    rec.on_trial_result(0, [], t, {"done": False})  # a result without progress changes nothing
+    clock.now += HEARTBEAT_S
+    rec.on_step_end(0, [])
+    # a quarter of the budget after 50 s: 150 s to go, the phase's ETA too (its only trial)
+    assert driver.lines[-1].splitlines() == ["[evaluate] 0/1 done, 1 running, 0 failed, ETA 2m30s",
+                                             "  train-a: iteration 5/20, 45k/180k env steps, ETA 2m30s"]

@@ -85,6 +85,9 @@ class Progress:
         if not durations:
             return None
         mean = sum(durations) / len(durations)
+        if self.remaining <= self.running:  # the last wave: the slowest running trial
+            return max(eta if (eta := self.trial_eta_s(k, now)) is not None else max(0.0, mean - (now - t))
+                       for k, t in self.started_at.items())
         waves = math.ceil(self.remaining / max(1, self.concurrency))
         spent = sum(now - t for t in self.started_at.values()) / max(1, self.concurrency)
         return max(0.0, waves * mean - spent)

@@ -309,11 +309,11 @@ def robustness_figures(df: pd.DataFrame, out_dir: Path, metrics: dict = TABLE_ME
             gp = g[g["penetration"] == p]
             for i, (metric, (col, _)) in enumerate(metrics.items()):
                 ax = axes[i, j]
-                for controller in [c for c in CONTROLLER_NAMES if c in set(gp["controller"])]:
+                for controller in [c for c in LABELS if c in set(gp["controller"])]:
                     gc = gp[gp["controller"] == controller]
                     stats = pd.Series(_to_float(gc[metric]), index=gc[level]).groupby(level=0).agg(["mean", "std"])
                     x = stats.index.to_numpy(dtype=float)
-                    line, = ax.plot(x, stats["mean"], marker="o", ms=3, label=CONTROLLER_NAMES[controller])
+                    line, = ax.plot(x, stats["mean"], marker="o", ms=3, label=LABELS[controller])
                     ax.fill_between(x, stats["mean"] - stats["std"].fillna(0), stats["mean"] + stats["std"].fillna(0),
                                     color=line.get_color(), alpha=0.15, lw=0)
                 if i == 0:

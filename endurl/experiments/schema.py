@@ -116,12 +116,18 @@ class RayResources(Strict):
     max_concurrent_trials: Annotated[int, Field(ge=1)] | None = None  # default: CPUs / cpus_per_trial
 
 
+# the controllers one network runs, where not all of the stage's (e.g. learned policies of the ring only)
+NetworkControllers = Annotated[list[ControllerName], Field(min_length=1), AfterValidator(_unique)] | None
+
+
 class RingLevels(Strict):
     densities: Annotated[list[Density], Field(min_length=1), AfterValidator(_unique)] = [85.0]
+    controllers: NetworkControllers = None
 
 
 class BottleneckLevels(Strict):
     inflows: Annotated[list[Inflow], Field(min_length=1), AfterValidator(_unique)] = [3600.0]
+    controllers: NetworkControllers = None
 
 
 class EnvGrid(Strict):
@@ -289,7 +295,17 @@ class EvaluateStage(Stage):
             if name not in self.controllers:
                 raise _FieldError(("stages", "evaluate", "controller_penetrations", name),
                                   f"{name} is not one of this stage's controllers")
+        for env in self.envs.names:
+            for name in getattr(self.envs, env).controllers or []:
+                if name not in self.controllers:
+                    raise _FieldError(("stages", "evaluate", "envs", env, "controllers"),
+                                      f"{name} is not one of this stage's controllers")
         return self
+
+    def controllers_of(self, env: str) -> list[str]:
+        """The stage's controllers that run on ``env`` (its own list, if it has one)."""
+        own = getattr(self.envs, env).controllers
+        return [c for c in self.controllers if own is None or c in own]
 
 
 class StabilityStage(Stage):

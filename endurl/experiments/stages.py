@@ -154,7 +154,7 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
     trials: list[Trial] = []
     digests = _train_digests(sweep)
     for env, level, value in cfg.envs.levels():
-        for controller in cfg.controllers:
+        for controller in cfg.controllers_of(env):
             if env not in controller_envs(controller):
                 continue  # RL+L is a ring controller, RL+G a bottleneck one (docs/method.md §3)
             if not _trained_for(sweep, cfg, controller, env):

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-from endurl.experiments.progress import Progress, format_duration
+from endurl.experiments.progress import Progress, format_duration, training_work
 from endurl.experiments.schema import Sweep, SweepError
 from endurl.experiments.stages import STAGES, StagePlan, Trial, build_plan
 from endurl.experiments.tracking import (
@@ -55,6 +55,7 @@ from endurl.experiments.tracking import (
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 HEARTBEAT_S = 20.0
+RATE_STAGES = ("evaluate", "stability", "csc")  # many short trials: their progress line shows runs per minute
 FAIL_ENV = "ENDURL_FAIL_TRIALS"
 
 
@@ -327,6 +328,12 @@ class TrialRecorder:
         self.driver.echo(f"  FAILED {key}: {short_error(str(text))}")
         self.print_progress(force=True)
 
+    def on_trial_result(self, iteration, trials, trial, result, **info) -> None:
+        """A long trial's report of how far it is (a training's iterations and env steps)."""
+        progress = (result or {}).get("progress")
+        if progress:
+            self.progress.advance(self.key(trial), *training_work(progress))
+
     def on_step_end(self, iteration, trials, **info) -> None:
         self.print_progress()
 
@@ -462,7 +469,8 @@ class Driver:
         self.ensure_ray()
         parent = self.tracker.stage_run(stage)
         payload = self.trial_payload(trials, parent)
-        progress = Progress(f"{stage}" if stage == phase else f"{stage}/{phase}", total, self.concurrency, previous)
+        progress = Progress(f"{stage}" if stage == phase else f"{stage}/{phase}", total, self.concurrency, previous,
+                            rate=stage in RATE_STAGES)
         recorder = tune_recorder(self, {t.key: t for t in trials}, progress, self.tracker.runs(), parent, self_tracked)
         self.echo(progress.line(time.monotonic()))
         self.run_grid(f"{stage}-{phase}", payload, recorder)
