@@ -32,6 +32,7 @@ SET = {"lr": {"lr": 1e-4}, "entropy_coeff": {"entropy_coeff": (0.01, 0.001)},
        "perturb": {"perturb": True}, "reward_accel": {"reward_accel": "larger"},
        "forming_penalty": {"forming_penalty": "accelerating"}, "ttc_penalty": {"ttc_penalty": True},
        "ttc_penalty_below_s": {"ttc_penalty": True, "ttc_penalty_below_s": 3.0},
+       "ring_length_range_m": {"ring_length_range_m": (220.0, 270.0)},
        "follower_reward": {"follower_reward": "headway"}, "select_seeds": {"select_seeds": (1000,)},
        "checkpoint_every": {"checkpoint_every": 5}}
 # (controller, env, penetration) → role

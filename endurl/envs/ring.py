@@ -65,13 +65,30 @@ def action_space() -> gym.spaces.Box:
 
 
 class RingRun:
-    """One ring simulation with ``n_rv`` RVs: lazy start, warm-up, step counting (docs/method.md §1.1)."""
+    """One ring simulation with ``n_rv`` RVs: lazy start, warm-up, step counting (docs/method.md §1.1).
+
+    ``length_range_m = (shortest, longest)``: each episode draws its ring length uniformly from
+    that range (with the episode's seed, to 0.5 m), and the simulation restarts on the new ring;
+    ``ring_length_m`` is then the current episode's and ``longest_ring_m`` bounds the observations."""
+
+    LENGTH_STEP_M = 0.5  # drawn lengths are rounded to this: a bounded set of cached networks
 
     def __init__(self, ring_length_m: float = RING_LENGTH_M, n_rv: int = 1,
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
-                 perturb: bool = False) -> None:
+                 perturb: bool = False, length_range_m: tuple[float, float] | None = None) -> None:
         if isinstance(ring_length_m, bool) or not isinstance(ring_length_m, (int, float)):
             raise ValueError(f"ring_length_m: must be a number, got {ring_length_m!r}")
+        if length_range_m is not None:
+            lo, hi = (float(v) for v in length_range_m)
+            if not 0 < lo < hi:
+                raise ValueError(f"ring_length_range_m: must be [shortest, longest] with 0 < shortest < longest, "
+                                 f"got {list(length_range_m)}")
+            RingNetwork(length_m=lo)  # the shortest ring must hold the vehicles: fail before any episode
+            self.length_range_m = (lo, hi)
+            ring_length_m = hi
+        else:
+            self.length_range_m = None
+        self.longest_ring_m = float(ring_length_m)
         self.network = RingNetwork(length_m=float(ring_length_m))
         self.n_rv = _check_steps("n_rv", n_rv, 1)
         if self.n_rv >= self.network.n_vehicles:
@@ -93,6 +110,14 @@ class RingRun:
 
     def reset(self, seed: int):
         """Restart with ``seed`` and run the all-IDM warm-up; returns the state after it."""
+        if self.length_range_m is not None:
+            lo, hi = self.length_range_m
+            drawn = np.random.default_rng([seed, 1]).uniform(lo, hi)
+            length = min(hi, max(lo, round(drawn / self.LENGTH_STEP_M) * self.LENGTH_STEP_M))
+            if length != self.network.length_m or self.scenario is None:
+                self.close()
+                self.network = RingNetwork(length_m=length)
+                self.ring_length_m = self.network.length_m
         if self.scenario is None:
             # ring_rv_count(n/22) == n for every n < 22
             self.scenario = Scenario(self.network, self.n_rv / self.network.n_vehicles, seed=seed)
@@ -140,7 +165,8 @@ class RingLeaderEnv(gym.Env):
     def __init__(self, reward: str = "safety", csc=None, ring_length_m: float = RING_LENGTH_M,
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
                  perturb: bool = False, reward_accel: str = "commanded", forming_penalty: str = "always",
-                 ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S) -> None:
+                 ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S,
+                 ring_length_range_m: tuple[float, float] | None = None) -> None:
         self.reward_kind = check_reward_kind(reward)
         self.reward_accel = check_reward_accel(reward_accel)
         self.forming_penalty = check_forming_penalty(forming_penalty)
@@ -148,10 +174,10 @@ class RingLeaderEnv(gym.Env):
             raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")
         self.ttc_penalty = ttc_penalty
         self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
-        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
+        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.stage_source = make_stage_source(csc, "ring")
         self.csc_source = self.stage_source.name
-        self.observation_space = leader_observation_space(self.run.ring_length_m)
+        self.observation_space = leader_observation_space(self.run.longest_ring_m)
         self.action_space = action_space()
         self._stage = np.zeros(1, dtype=np.int64)
 
@@ -192,8 +218,9 @@ class RingLocalEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
-                 horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False) -> None:
-        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
+                 horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
+                 ring_length_range_m: tuple[float, float] | None = None) -> None:
+        self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.observation_space = rl_local_observation_space()
         self.action_space = action_space()
 

@@ -59,7 +59,7 @@ class RingPlatoonEnv(MultiAgentEnv):
     def __init__(self, leader_policy: LeaderPolicy | None = None, penetration: float = 0.2, csc=None,
                  ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
                  horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
-                 follower_reward: str = "paper") -> None:
+                 follower_reward: str = "paper", ring_length_range_m: tuple[float, float] | None = None) -> None:
         super().__init__()
         self.follower_reward = check_follower_reward(follower_reward)
         if leader_policy is None or not callable(leader_policy):
@@ -73,12 +73,12 @@ class RingPlatoonEnv(MultiAgentEnv):
                              f"at least 2 (p ≥ 0.07, e.g. 0.2)")
         self.leader_policy = leader_policy
         self.penetration = penetration
-        self.run = RingRun(ring_length_m, n_rv, warmup_steps, horizon_steps, perturb)
+        self.run = RingRun(ring_length_m, n_rv, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.stage_source = make_stage_source(csc, "ring")
         self.csc_source = self.stage_source.name
         self.possible_agents = follower_agent_ids(n_rv)
         self.agents = list(self.possible_agents)
-        obs_space = follower_observation_space(self.run.ring_length_m)
+        obs_space = follower_observation_space(self.run.longest_ring_m)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         self.action_spaces = {a: action_space() for a in self.possible_agents}
         self.members = np.zeros(0, dtype=np.int64)

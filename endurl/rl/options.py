@@ -60,6 +60,12 @@ def _unique(values: tuple) -> tuple:
     return values
 
 
+def _increasing(values: tuple | None) -> tuple | None:
+    if values is not None and not values[0] < values[1]:
+        raise ValueError(f"must be [shortest, longest] with shortest < longest, got {list(values)}")
+    return values
+
+
 def _needs_ttc_penalty(value: float, info: ValidationInfo) -> float:
     if value != TTC_PENALTY_BELOW_S and not info.data.get("ttc_penalty"):
         raise ValueError("sets the TTC penalty's threshold: turn on ttc_penalty with it")
@@ -96,6 +102,11 @@ class TrainOptions(BaseModel):
     ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60),
                                    AfterValidator(_needs_ttc_penalty)] = TTC_PENALTY_BELOW_S
     """the TTC penalty's threshold in seconds (the default is the critical TTC of docs/method.md §6.1)"""
+    ring_length_range_m: Annotated[tuple[Annotated[float, Field(gt=0, allow_inf_nan=False)], ...],
+                                   Field(min_length=2, max_length=2, strict=False),
+                                   AfterValidator(_increasing)] | None = None
+    """ring: draw each episode's ring length uniformly from [shortest, longest] m (the reference
+    code's 220-270 m: densities 81-100 veh/km) instead of training on ring_length_m alone"""
     follower_reward: FollowerReward = "paper"
     """platoon followers: the reward of docs/method.md §5 ("paper") or its "headway" form (§8)"""
     select_seeds: Annotated[tuple[Seed, ...], Field(strict=False), AfterValidator(_unique)] = ()
@@ -150,6 +161,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
                                  env=("leader",), controllers=("endurl_safety",)),
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
+    "ring_length_range_m": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
     "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
     "select_seeds": OptionUse("a ring role (leader, follower, local)", RING_ROLES),
     "checkpoint_every": OptionUse(),
