@@ -32,7 +32,8 @@ from endurl.drivers.perturbation import PerturbationProfile, Perturber
 from endurl.envs.rollout import rollout
 from endurl.envs.scenario import BOTTLENECK_WARMUP_STEPS, RING_WARMUP_STEPS, Scenario, validate_penetration
 from endurl.experiments.controllers import check_controller, controller_names, make_controller
-from endurl.experiments.protocol import PROTOCOLS, check_inputs, evaluate, window_flags, window_metrics
+from endurl.experiments.protocol import WindowMetrics, check_inputs, evaluate
+from endurl.experiments.request import PROTOCOLS
 from endurl.metrics.safety import paper_basis
 from endurl.metrics.traffic import window
 from endurl.sim.networks import BottleneckNetwork, RingNetwork
@@ -137,16 +138,14 @@ def run_protocol(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     result = evaluate(**call, out_dir=args.out, sumo_args=ssm_args(args))
-    if args.ssm:
-        traj, ph = result.trajectory, result.phases
-        rows = traj[(traj["step"] >= ph["window_start_step"]) & (traj["step"] < ph["window_end_step"])]
-        dt = (RingNetwork if args.env == "ring" else BottleneckNetwork).step_length_s
-        result.metrics.update(ssm_check(args, rows, dt))
+    traj, window = result.trajectory, result.segments.window
+    rows = traj[(traj["step"] >= window.start_step) & (traj["step"] < window.end_step)]
+    ssm = ssm_check(args, rows, result.request.dt)
     result.trajectory.to_parquet(args.out / "trajectory.parquet", index=False)
-    result.write_summary(args.out / "summary.json")
-    if result.perturbations:
-        (args.out / "perturbations.json").write_text(json.dumps({"applied": result.perturbations}, indent=1))
-    print(json.dumps(result.summary(), indent=2))
+    result.write_summary(args.out / "summary.json", extra=ssm)
+    if window.perturbations:
+        (args.out / "perturbations.json").write_text(json.dumps({"applied": list(window.perturbations)}, indent=1))
+    print(json.dumps(result.summary(extra=ssm), indent=2))
     return 0
 
 
@@ -189,16 +188,16 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     traj = result.trajectory
     last = window(traj, SUMMARY_WINDOW_STEPS[args.env])
-    metrics = window_metrics(last, network, args.controller, args.seed)
+    metrics = WindowMetrics.of(last, network, args.controller, args.seed)
     summary = {
         "env": args.env, "controller": args.controller, "penetration": args.penetration, "seed": args.seed,
         "ring_length_m": getattr(network, "length_m", None) if args.env == "ring" else None,
         "inflow_veh_per_h": network.inflow_veh_per_h if args.env == "bottleneck" else None,
-        **metrics,
+        **metrics.as_dict(),
         "collisions": result.collisions, "overrides": result.overrides,
         "perturbed": perturber is not None,
         "perturbation_events": len(perturber.applied) if perturber is not None else 0,
-        "steps": steps, "wall_s": wall, "flags": window_flags(metrics),
+        "steps": steps, "wall_s": wall, "flags": metrics.flags(),
         "window_start_step": int(last["step"].min()), "window_end_step": int(last["step"].max()) + 1,
         "vehicle_types": vehicle_types,
         **ssm_check(args, last, network.step_length_s),

@@ -35,10 +35,12 @@ def main(argv=None) -> int:
         r = evaluate("ring", controller, 0.05, args.seed, protocol="perturbed", ring_length_m=args.length,
                      policy=args.policy)
         t = r.trajectory
-        rows = paper_basis(t[(t["step"] >= r.phases["window_start_step"]) & (t["step"] < r.phases["window_end_step"])])
+        w = r.segments.window
+        rows = paper_basis(t[(t["step"] >= w.start_step) & (t["step"] < w.end_step)])
         runs[label] = rows.assign(ttc_s=time_to_collision(rows))
-        print(f"{label}: worst TTC {r.metrics['ttc_worst_s']:.2f} s, WAR {r.metrics['war']}")
-    idm = evaluate("ring", "idm", 0.05, args.seed, protocol="perturbed", ring_length_m=args.length).metrics["ttc_worst_s"]
+        print(f"{label}: worst TTC {r.metrics.window.ttc_worst_s:.2f} s, WAR {r.metrics.war}")
+    idm = evaluate("ring", "idm", 0.05, args.seed, protocol="perturbed",
+                   ring_length_m=args.length).metrics.window.ttc_worst_s
     print(f"IDM: worst TTC {idm:.2f} s")
     approach_figure(runs, args.out, f"endurl_safety, ring {args.length:g} m, seed {args.seed}: the RV's worst "
                     "approach with and without the bound", idm_worst_ttc_s=idm)

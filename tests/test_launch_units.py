@@ -205,12 +205,12 @@ def test_nan_core_metrics_fail_the_trial():
 
 
 def test_budget_options_scale_every_budget():
-    from endurl.experiments import protocol as P
+    from endurl.experiments import request as R
 
     assert budget_options("ring", 1.0, 1200.0) == {"stabilization_horizon_s": 1200.0}
     ring = budget_options("ring", 0.1, 1200.0)
-    assert ring == {"stabilization_horizon_s": 120.0, "warmup_steps": round(P.RING_WARMUP_STEPS * 0.1),
-                    "window_s": P.WINDOW_S * 0.1}
+    assert ring == {"stabilization_horizon_s": 120.0, "warmup_steps": round(R.RING_WARMUP_STEPS * 0.1),
+                    "window_s": R.WINDOW_S * 0.1}
     bn = budget_options("bottleneck", 0.1, 1200.0)
     # the fill must leave the 30 s (60 steps) WAR response window after the warm-up
     assert bn["warmup_steps"] == 10 and bn["fill_steps"] == 10 + 60

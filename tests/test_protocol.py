@@ -3,7 +3,9 @@
 Validation, the platoon's neighbours and the RV-count search are checked without SUMO; a few
 small real runs (each in its own process) check the protocol end to end.
 """
+import dataclasses
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -12,6 +14,7 @@ from conftest import run_job
 
 from endurl.experiments import protocol
 from endurl.experiments.protocol import EvalResult, evaluate, min_stabilizing_rvs, platoon_neighbours
+from endurl.experiments.request import EvaluationRequest
 from endurl.sim.session import HV, RV, VehicleState, _followers
 
 METRIC_KEYS = ["ttc_worst_s", "drac_worst", "fuel_mpg", "throughput_veh_per_h", "cav", "war", "stable",
@@ -128,12 +131,46 @@ def test_bottleneck_war_vehicle_is_an_rv_behind_a_fast_hv_before_the_merge():
     assert protocol.bottleneck_wave_vehicles(s, any_rv=True)["lead"] is None
 
 
+def window_metrics(**values) -> protocol.WindowMetrics:
+    names = [f.name for f in dataclasses.fields(protocol.WindowMetrics)]
+    return protocol.WindowMetrics(**{n: 1.0 for n in names if n not in values}, **values)
+
+
+def run_metrics(**values) -> protocol.RunMetrics:
+    facts = {"stable": False, "time_to_stabilize_s": None, "stable_mean_speed": None, "war": None, "collisions": 0,
+             "collision_vehicles": 0, "sumo_collisions": 0, "overrides": 0, "perturbation_events": 0, "n_rv": 1,
+             "steps": 10, "wall_s": 0.0}
+    return protocol.RunMetrics(window=window_metrics(), **{**facts, **values})
+
+
 def test_summary_is_json_safe():
-    r = EvalResult(config={"env": "ring"}, metrics={"ttc_worst_s": float("inf"), "war": None, "stable": False,
-                                                    "collisions": np.int64(0)},
-                   flags={"ttc_worst_s": "inf: no RV closed in"}, trajectory=pd.DataFrame())
+    metrics = protocol.RunMetrics(**{**dataclasses.asdict(run_metrics(collisions=np.int64(0))),
+                                     "window": window_metrics(ttc_worst_s=float("inf")),
+                                     "flags": {"ttc_worst_s": "inf: no RV closed in"}})
+    segments = protocol.Segments(protocol.WarmUp(0, 5), protocol.Settling(5, 10, False, None), None,
+                                 protocol.Window(10, 20))
+    r = EvalResult(request=EvaluationRequest.of("ring", "fs", 0.05, 0), metrics=metrics, segments=segments,
+                   trajectory=pd.DataFrame())
     s = json.loads(json.dumps(r.summary(), allow_nan=False))
     assert s["ttc_worst_s"] is None and s["flags"]["ttc_worst_s"].startswith("inf") and s["collisions"] == 0
+    assert s["window_start_step"] == s["phases"]["window_start_step"] == 10 and s["standard_perturbation_step"] is None
+    assert list(s)[:9] == ["env", "controller", "penetration", "seed", "protocol", "density_veh_per_km",
+                           "ring_length_m", "inflow_veh_per_h", "ttc_worst_s"]
+
+
+def test_run_metrics_row_is_flat_window_first():
+    row = run_metrics(war=0.5).as_dict()
+    names = [f.name for f in dataclasses.fields(protocol.WindowMetrics)]
+    assert list(row)[:len(names)] == names and row["war"] == 0.5 and "flags" not in row and "window" not in row
+    assert list(row)[len(names):] == ["stable", "time_to_stabilize_s", "stable_mean_speed", "war", "collisions",
+                                      "collision_vehicles", "sumo_collisions", "overrides", "perturbation_events",
+                                      "n_rv", "steps", "wall_s"]
+
+
+def test_window_flags_say_why_a_metric_is_not_a_number():
+    flags = window_metrics(ttc_worst_s=float("inf"), cav=float("nan"), min_gap_rv_behind_rv_m=float("nan")).flags()
+    assert flags["ttc_worst_s"].startswith("inf") and flags["cav"].startswith("nan: no rows")
+    assert flags["min_gap_rv_behind_rv_m"].startswith("nan: no RV followed") and "fuel_mpg" not in flags
 
 
 # -- the stabilisation study's search ------------------------------------------------------------
@@ -143,10 +180,9 @@ def test_min_stabilizing_rvs_searches_upwards(monkeypatch):
     def fake(env, controller, penetration, seed, density=None, protocol=None, n_rv=None, **options):
         calls.append(n_rv)
         stable = n_rv >= 3
-        return EvalResult(config={}, trajectory=pd.DataFrame(), flags={}, metrics={
-            "stable": stable, "time_to_stabilize_s": 100.0 / n_rv if stable else None,
-            "stable_mean_speed": 5.0 if stable else None, "war": 0.5 if stable else None,
-            "collisions": 0, "wall_s": 0.0})
+        return SimpleNamespace(metrics=run_metrics(
+            stable=stable, time_to_stabilize_s=100.0 / n_rv if stable else None,
+            stable_mean_speed=5.0 if stable else None, war=0.5 if stable else None))
 
     monkeypatch.setattr(protocol, "evaluate", fake)
     study = min_stabilizing_rvs("bcm", density=81.0, max_rvs=13)
@@ -171,7 +207,8 @@ def test_ring_stability_fs_stabilises_with_one_rv(tmp_path):
     out = run_eval(
         f"r = evaluate('ring', 'fs', 0.05, 0, density=81, protocol='stability', stabilization_horizon_s=200,"
         f" out_dir={str(tmp_path)!r})\n"
-        "print(json.dumps({**r.summary(), 'wave': r.wave}))\n")
+        "import dataclasses\n"
+        "print(json.dumps({**r.summary(), 'wave': dataclasses.asdict(r.segments.standard_perturbation.vehicles)}))\n")
     assert out["stable"] is True and out["collisions"] == 0
     assert 0 < out["time_to_stabilize_s"] < 200
     ph = out["phases"]  # the online rule and the metric agree on when traffic became stable

@@ -100,9 +100,10 @@ def main(tmp):
     for name, pen, pol in (("endurl_safety", 0.05, tmp / "leader"), ("endurl_safety", 0.2, tmp / "follower"),
                            ("endurl_safety", 0.4, tmp / "follower"), ("rl_local", 0.05, tmp / "local")):
         r = evaluate("ring", name, pen, 0, protocol="perturbed", policy=str(pol), **budget)
-        evals[f"{name}@{pen}"] = {k: r.metrics[k] for k in ("n_rv", "mean_speed", "collisions", "steps", "cav")}
+        m = r.metrics.as_dict()
+        evals[f"{name}@{pen}"] = {k: m[k] for k in ("n_rv", "mean_speed", "collisions", "steps", "cav")}
     r1 = evaluate("ring", "endurl_safety", 0.05, 0, protocol="perturbed", policy=str(tmp / "leader"), **budget)
-    evals["repeat"] = r1.metrics["mean_speed"]
+    evals["repeat"] = r1.metrics.window.mean_speed
     out["evals"] = evals
     try:
         evaluate("ring", "endurl_safety", 0.2, 0, protocol="stability", policy=str(tmp / "leader"), **budget)

@@ -33,9 +33,10 @@ def main(tmp):
     evals = {}
     for name in ("endurl_efficiency", "rl_global"):
         r = evaluate("bottleneck", name, 0.2, 0, policy=f"train:{name}", trials_dir=str(trials), **budget)
-        evals[name] = {k: r.metrics[k] for k in ("throughput_veh_per_h", "mean_speed", "collisions", "steps", "cav")}
+        m = r.metrics.as_dict()
+        evals[name] = {k: m[k] for k in ("throughput_veh_per_h", "mean_speed", "collisions", "steps", "cav")}
         again = evaluate("bottleneck", name, 0.2, 0, policy=f"train:{name}", trials_dir=str(trials), **budget)
-        evals[name]["repeat_same"] = again.metrics["mean_speed"] == r.metrics["mean_speed"]
+        evals[name]["repeat_same"] = again.metrics.window.mean_speed == r.metrics.window.mean_speed
     out["evals"] = evals
     print("RESULT" + json.dumps(out, default=str))
 

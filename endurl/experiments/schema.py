@@ -36,6 +36,9 @@ from endurl.drivers.base import CONTROLLER_ENVS, POLICY_OF
 from endurl.rl.options import TrainOptions
 from endurl.sim.networks import JAM_DENSITY_VEH_PER_KM
 
+if typing.TYPE_CHECKING:
+    from endurl.experiments.request import EvaluationRequest
+
 ENVS = ("ring", "bottleneck")
 CLASSIC_CONTROLLERS = ("idm", "fs", "piws", "bcm", "lacc")
 LEARNED_CONTROLLERS = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded")
@@ -292,6 +295,19 @@ class EvaluateStage(Stage):
                 raise _FieldError(("stages", "evaluate", "controller_penetrations", name),
                                   f"{name} is not one of this stage's controllers")
         return self
+
+    def requests(self) -> list[EvaluationRequest]:
+        """The :class:`endurl.experiments.request.EvaluationRequest` of each cell of the grid
+        (env level × controller × penetration × seed; a controller only on the envs it drives),
+        without the budgets and policies the trial adds."""
+        from endurl.experiments.request import EvaluationRequest
+
+        return [EvaluationRequest(env=env, controller=controller, penetration=p, seed=seed, protocol=self.protocol,
+                                  **{level: value})
+                for env, level, value in self.envs.levels()
+                for controller in self.controllers if env in CONTROLLER_ENVS.get(controller, ENVS)
+                for p in self.controller_penetrations.get(controller, self.penetrations)
+                for seed in self.seeds]
 
 
 class StabilityStage(Stage):

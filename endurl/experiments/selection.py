@@ -155,10 +155,10 @@ def checkpoint_validator(spec) -> Callable[[Path], dict]:
 
 
 def _metrics_of_runs(jobs: list[dict]) -> list[dict]:
-    """``evaluate(**job).metrics`` of each job, in this process."""
+    """``evaluate(**job).metrics`` of each job as its flat record, in this process."""
     from endurl.experiments.protocol import evaluate
 
-    return [evaluate(**job).metrics for job in jobs]
+    return [evaluate(**job).metrics.as_dict() for job in jobs]
 
 
 def _run_elsewhere(jobs: list[dict]) -> list[dict]:

@@ -164,21 +164,17 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
     cfg = sweep.stages.evaluate
     trials: list[Trial] = []
     digests = _train_digests(sweep)
-    for env, level, value in cfg.envs.levels():
-        for controller in cfg.controllers:
-            if env not in CONTROLLER_ENVS.get(controller, ENVS):
-                continue  # RL+L is a ring controller, RL+G a bottleneck one (docs/method.md §3)
-            if not _trained_for(sweep, cfg, controller, env):
-                continue  # this sweep trains the controller's policy for other environments only
-            for p in cfg.controller_penetrations.get(controller, cfg.penetrations):
-                for seed in cfg.seeds:
-                    params = {"env": env, level: value, "controller": controller, "penetration": p,
-                              "seed": seed, "protocol": cfg.protocol, "horizon_s": cfg.horizon_s,
-                              "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller, digests)}
-                    tags = {"stage": "evaluate", **_level_tags(env, level, value), "controller": controller,
-                            "penetration": _num(p), "seed": str(seed), "protocol": cfg.protocol}
-                    readable = f"{env}-{_level_code(level, value)}-{controller}-{penetration_code(p)}-s{seed}"
-                    trials.append(Trial("evaluate", "evaluate", "evaluate", trial_key(readable, params), params, tags))
+    for r in cfg.requests():  # RL+L drives the ring only, RL+G the bottleneck (docs/method.md §3)
+        if not _trained_for(sweep, cfg, r.controller, r.env):
+            continue  # this sweep trains the controller's policy for other environments only
+        level, value = ("density", r.density) if r.env == "ring" else ("inflow", r.inflow)
+        params = {"env": r.env, level: value, "controller": r.controller, "penetration": r.penetration,
+                  "seed": r.seed, "protocol": r.protocol, "horizon_s": cfg.horizon_s,
+                  "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, r.controller, digests)}
+        tags = {"stage": "evaluate", **_level_tags(r.env, level, value), "controller": r.controller,
+                "penetration": _num(r.penetration), "seed": str(r.seed), "protocol": r.protocol}
+        readable = f"{r.env}-{_level_code(level, value)}-{r.controller}-{penetration_code(r.penetration)}-s{r.seed}"
+        trials.append(Trial("evaluate", "evaluate", "evaluate", trial_key(readable, params), params, tags))
     return [Phase("evaluate", "evaluate", trials)]
 
 
@@ -458,19 +454,19 @@ def budget_options(env: str, steps_scale: float, horizon_s: float) -> dict:
     The bottleneck's fill is kept long enough for the WAR response window after the warm-up.
     ``steps_scale`` < 1 is for smoke runs and tests; it changes the physics of the protocol.
     """
-    from endurl.experiments import protocol as P
+    from endurl.experiments import request as R
 
     opts: dict = {"stabilization_horizon_s": horizon_s * steps_scale}
     if steps_scale == 1.0:
         return opts
     if env == "ring":
-        opts["warmup_steps"] = max(1, round(P.RING_WARMUP_STEPS * steps_scale))
+        opts["warmup_steps"] = max(1, round(R.RING_WARMUP_STEPS * steps_scale))
     else:
-        warmup = max(1, round(P.BOTTLENECK_WARMUP_STEPS * steps_scale))
-        response_steps = round(P.RESPONSE_S / BottleneckNetwork.step_length_s)
+        warmup = max(1, round(R.BOTTLENECK_WARMUP_STEPS * steps_scale))
+        response_steps = round(R.RESPONSE_S / BottleneckNetwork.step_length_s)
         opts["warmup_steps"] = warmup
-        opts["fill_steps"] = max(round(P.BOTTLENECK_FILL_STEPS * steps_scale), warmup + response_steps)
-    opts["window_s"] = P.WINDOW_S * steps_scale
+        opts["fill_steps"] = max(round(R.BOTTLENECK_FILL_STEPS * steps_scale), warmup + response_steps)
+    opts["window_s"] = R.WINDOW_S * steps_scale
     return opts
 
 
@@ -516,7 +512,7 @@ def evaluate_trial(params: dict, out_dir: Path, context: dict) -> dict:
     result = evaluate(params["env"], params["controller"], params["penetration"], params["seed"],
                       density=params.get("density"), inflow=params.get("inflow"),
                       protocol=params["protocol"], out_dir=out_dir, **options)
-    metrics = {k: _plain(v) for k, v in result.metrics.items()}
+    metrics = {k: _plain(v) for k, v in result.metrics.as_dict().items()}
     check_metrics(metrics)
     (out_dir / "summary.json").write_text(json.dumps(result.summary(), indent=1, default=str))
     return {"metrics": metrics, "figures": {k: str(v) for k, v in (result.figures or {}).items()},
