@@ -539,7 +539,7 @@ def _rv_controller(request: EvaluationRequest, network: RingNetwork | Bottleneck
 
 def check_inputs(env: str, controller: str, penetration: float, seed: int, density: float | None = None,
                  inflow: float | None = None, protocol: str = "perturbed", **options) -> EvaluationRequest:
-    """Validate an :func:`evaluate` call without running it (``ValueError`` naming the field)."""
+    """Validate an :func:`evaluate` call without running it (``ValueError`` naming the field); its request."""
     request = EvaluationRequest.of(env, controller, penetration, seed, density, inflow, protocol, **options)
     _rv_controller(request, request.network)
     return request
