@@ -44,6 +44,9 @@ from endurl.drivers.registry import (
 from endurl.rl.options import TrainOptions
 from endurl.sim.networks import JAM_DENSITY_VEH_PER_KM, NETWORKS, RING, RING_VEHICLES
 
+if typing.TYPE_CHECKING:
+    from endurl.experiments.request import EvaluationRequest
+
 EnvName = Literal[NETWORKS]
 ControllerName = Literal[CONTROLLER_NAMES]
 # what the train stage trains; a filter such as endurl_safety_shielded drives a trained policy
@@ -306,6 +309,19 @@ class EvaluateStage(Stage):
         """The stage's controllers that run on ``env`` (its own list, if it has one)."""
         own = getattr(self.envs, env).controllers
         return [c for c in self.controllers if own is None or c in own]
+
+    def requests(self) -> list[EvaluationRequest]:
+        """The :class:`endurl.experiments.request.EvaluationRequest` of each cell of the grid
+        (env level × controller × penetration × seed; a controller only on the envs it drives),
+        without the budgets and policies the trial adds."""
+        from endurl.experiments.request import EvaluationRequest
+
+        return [EvaluationRequest(env=env, controller=controller, penetration=p, seed=seed, protocol=self.protocol,
+                                  **{level: value})
+                for env, level, value in self.envs.levels()
+                for controller in self.controllers_of(env) if env in controller_envs(controller)
+                for p in self.controller_penetrations.get(controller, self.penetrations)
+                for seed in self.seeds]
 
 
 class StabilityStage(Stage):
