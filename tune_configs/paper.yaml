@@ -21,7 +21,7 @@ stages:
     penetrations: [0.05, 0.2]             # ring: 5 % leaders; one follower policy (20 %) drives 20/40/60 % platoons
     bottleneck_penetrations: [0.05, 0.2, 0.4, 0.6]   # a dispersed-RV policy and RL+G per rate
     iterations: 1000                      # ring 9 M, bottleneck 2.6 M env steps per policy (the reference: 8-12 M)
-    num_env_runners: 4
+    num_env_runners: 4                    # remote env runners per policy (1 CPU each), placed on any node of the cluster
   evaluate:
     envs:
       ring: {densities: [84.615]}      # 22000 / 84.615 = 260 m (docs/method.md §1.1)
