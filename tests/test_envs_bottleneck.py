@@ -7,7 +7,8 @@ import pytest
 from conftest import run_result_script
 
 from endurl.drivers.idm import IDMParams, idm_acceleration
-from endurl.envs.bottleneck import BottleneckGlobalEnv, BottleneckRun, DesiredSpeedCells
+from endurl.envs.adapters import DesiredSpeedCells
+from endurl.envs.bottleneck import BottleneckGlobalEnv, BottleneckRun
 from endurl.envs.rewards import efficiency_reward, safety_stability_bottleneck_reward
 from endurl.sim.networks import BottleneckNetwork
 from endurl.sim.session import HV, RV, VehicleState

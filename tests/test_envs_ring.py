@@ -120,7 +120,7 @@ def test_training_episodes_can_be_perturbed_by_real_world_events(checked):
     # 2 minutes: a third of 10-30 events per 6 minutes (docs/method.md §2.2), each on one HV of the ring
     assert 3 <= len(p["applied"]) <= 10
     assert all(e["vehicle_id"].startswith("hv_") and -3 <= e["accel"] <= 3 and e["steps"] >= 1 for e in p["applied"])
-    assert all(0 <= e["start_step"] < 1200 for e in p["applied"])
+    assert all(30 <= e["start_step"] < 30 + 1200 for e in p["applied"])  # steps from the reset: after the warm-up
     assert p["same"], "the same episode seed must give the same events and speeds"
     assert p["differs_from_unperturbed"]
 

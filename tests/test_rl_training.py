@@ -79,12 +79,13 @@ def main(tmp):
     out["validated_rows"] = (tmp / "validated" / "policy" / "selection.csv").read_text()
     ray.shutdown()
 
+    from endurl.envs.adapters import LeaderAdapter
     from endurl.rl.policy import load_policy
     p = load_policy(tmp / "leader" / "policy")
     obs = np.random.default_rng(0).uniform(0, 1, size=(5, 9)).astype(np.float32)
     mean = p.normalized_actions(obs)[:, 0]
-    out["rescale_ok"] = bool(np.allclose(p(obs), np.clip(3 * mean, -3, 3)))
-    out["deterministic"] = bool(np.array_equal(p(obs), p(obs)))
+    out["rescale_ok"] = bool(np.allclose(LeaderAdapter(None, 260.0).accelerations(p.normalized_actions(obs)), np.clip(3 * mean, -3, 3)))
+    out["deterministic"] = bool(np.array_equal(p.normalized_actions(obs), p.normalized_actions(obs)))
     import torch
     stds = {}
     for name in ("leader", "calm"):

@@ -2,8 +2,8 @@
 
 One agent per RV on the road, all mapped to one shared policy. Agents appear when their RV
 enters at the inflow and leave (``terminated``) when it drives off the end of the road.
-Observation: the 9 numbers of the ring leader (:func:`endurl.envs.observations.leader_observations`,
-with the CSC's bottleneck thresholds); rewards: efficiency or the bottleneck's safety+stability
+Observation and action: :class:`endurl.envs.adapters.DispersedAdapter` (the 9 numbers of the ring
+leader, with the CSC's bottleneck thresholds), as the deployed controller sees them; rewards: efficiency or the bottleneck's safety+stability
 (:mod:`endurl.envs.rewards`, ``v* = v_n``). The episode is :class:`endurl.envs.bottleneck.BottleneckRun`'s.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import ClassVar
 import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
-from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
+from endurl.envs.adapters import DispersedAdapter, agent_actions
 from endurl.envs.bottleneck import (
     BOTTLENECK_HORIZON_STEPS,
     BOTTLENECK_INFLOW_VEH_PER_H,
@@ -21,11 +21,9 @@ from endurl.envs.bottleneck import (
     BOTTLENECK_WARMUP_STEPS,
     BottleneckRun,
 )
-from endurl.envs.observations import leader_observation_space, leader_observations, make_stage_source
 from endurl.envs.rewards import bottleneck_rv_reward, check_reward_kind
-from endurl.envs.ring import SEED_BOUND, action_space
-from endurl.envs.scenario import BOTTLENECK_LEADER_LOOKAHEAD_M
-from endurl.sim.networks import RV_FLOW_ID, VEHICLE_LENGTH_M
+from endurl.envs.ring import SEED_BOUND
+from endurl.sim.networks import RV_FLOW_ID
 from endurl.sim.session import VehicleState
 
 
@@ -46,10 +44,11 @@ class BottleneckRVEnv(MultiAgentEnv):
         super().__init__()
         self.reward_kind = check_reward_kind(reward)
         self.run = BottleneckRun(inflow_veh_per_h, penetration, warmup_steps, horizon_steps)
-        self.stage_source = make_stage_source(csc, "bottleneck")
-        self.csc_source = self.stage_source.name
-        self._obs_space = self.shared_observation_space()
-        self._act_space = self.shared_action_space()
+        self.adapter = DispersedAdapter(csc)
+        self.stage_source = self.adapter.stage_source
+        self.csc_source = self.adapter.csc_source
+        self._obs_space = self.adapter.observation_space
+        self._act_space = self.adapter.action_space
         # agents come and go; RLlib's action connectors need every id's space up front: SUMO names
         # the RVs of the "rv" flow rv.0, rv.1, … and at most this many depart in an episode
         net = self.run.network
@@ -67,11 +66,11 @@ class BottleneckRVEnv(MultiAgentEnv):
     @staticmethod
     def shared_observation_space():
         """Every agent's space: the 9 numbers of the leader observation (leaders up to 200 m)."""
-        return leader_observation_space(BOTTLENECK_LEADER_LOOKAHEAD_M + VEHICLE_LENGTH_M)
+        return DispersedAdapter().observation_space
 
     @staticmethod
     def shared_action_space():
-        return action_space()
+        return DispersedAdapter().action_space
 
     def _observe(self, state: VehicleState) -> dict[str, np.ndarray]:
         rv = self.run.rv_indices()
@@ -79,8 +78,8 @@ class BottleneckRVEnv(MultiAgentEnv):
         if not ids:
             self._stage = {}
             return {}
-        stages = self.stage_source.stages(state, rv, None)
-        obs = leader_observations(state, rv, stages)
+        stages = self.adapter.stages(state, rv)
+        obs = self.adapter.observe(state, rv, stages)
         self._stage = dict(zip(ids, stages.tolist()))
         out = {vid: obs[k] for k, vid in enumerate(ids)}
         unknown = [v for v in ids if v not in self.observation_spaces]
@@ -106,11 +105,7 @@ class BottleneckRVEnv(MultiAgentEnv):
         state = self.run.state
         rv = self.run.rv_indices()
         ids = [state.ids[i] for i in rv]
-        a = np.zeros(len(ids))
-        for k, vid in enumerate(ids):
-            if vid in action_dict:
-                a[k] = np.asarray(action_dict[vid], dtype=np.float64).reshape(-1)[0]
-        np.clip(a, -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2, out=a)
+        a = self.adapter.command(agent_actions(action_dict, ids))
         stage = np.array([self._stage.get(v, 0) for v in ids], dtype=np.int64)
         state, _ = self.run.step(a)
         obs = self._observe(state)

@@ -16,8 +16,10 @@ env's seeded ``np_random``, so ``reset(seed=s)`` reproduces a whole sequence of 
 the HVs get events drawn from the ring's default profile over the whole horizon (4500 steps:
 one 6-minute part and a 1.5-minute part, 10–30 events per 6 minutes), seeded by the episode.
 
-Actions are accelerations in m/s², ``Box(−3, 3)`` (docs/method.md §5); RLlib maps its normalised
-[−1, 1] outputs onto that box. SUMO starts at the first ``reset``, not in the constructor, so
+Observations and actions go through the role adapters of :mod:`endurl.envs.adapters`, which the
+deployed controllers use too. Actions are accelerations in m/s², ``Box(−3, 3)`` (docs/method.md §5);
+RLlib maps its normalised [−1, 1] outputs onto that box. The episode (warm-up, take-over,
+perturbations) is :class:`endurl.envs.episode.EpisodeRun`'s. SUMO starts at the first ``reset``, not in the constructor, so
 building an env (e.g. to read its spaces) is free. One env per process (libsumo).
 """
 from __future__ import annotations
@@ -25,15 +27,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
-from endurl.drivers.perturbation import PerturbationProfile, Perturber
-from endurl.envs.observations import (
-    leader_observation_space,
-    leader_observations,
-    make_stage_source,
-    rl_local_observation_space,
-    rl_local_observations,
-)
+from endurl.drivers.perturbation import PerturbationProfile
+from endurl.envs.adapters import LeaderAdapter, LocalAdapter
+from endurl.envs.episode import EpisodeRun, check_steps
 from endurl.envs.rewards import (
     charged_accel,
     check_forming_penalty,
@@ -44,7 +40,7 @@ from endurl.envs.rewards import (
     rl_local_reward,
     ttc_penalty,
 )
-from endurl.envs.scenario import RING_WARMUP_STEPS, Scenario
+from endurl.envs.scenario import RING_WARMUP_STEPS
 from endurl.metrics.safety import CRITICAL_TTC_S
 from endurl.sim.networks import RingNetwork
 from endurl.sim.session import RV
@@ -54,78 +50,33 @@ RING_LENGTH_M = 260.0  # docs/method.md §1.1: the main ring (85 veh/km)
 SEED_BOUND = 2**31 - 1
 
 
-def _check_steps(name: str, value, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name}: must be an integer ≥ {minimum}, got {value!r}")
-    return int(value)
-
-
-def action_space() -> gym.spaces.Box:
-    """One acceleration in m/s², bounded to ±3 (docs/method.md §3, §5)."""
-    return gym.spaces.Box(-RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2, shape=(1,), dtype=np.float32)
-
-
-class RingRun:
-    """One ring simulation with ``n_rv`` RVs: lazy start, warm-up, step counting (docs/method.md §1.1)."""
+class RingRun(EpisodeRun):
+    """One ring simulation with ``n_rv`` RVs in one platoon (docs/method.md §1.1): the episode of
+    :class:`endurl.envs.episode.EpisodeRun`; ``perturb`` gives the HVs the ring's real-world
+    perturbations (docs/method.md §2.2) over the horizon."""
 
     def __init__(self, ring_length_m: float = RING_LENGTH_M, n_rv: int = 1,
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
                  perturb: bool = False) -> None:
         if isinstance(ring_length_m, bool) or not isinstance(ring_length_m, (int, float)):
             raise ValueError(f"ring_length_m: must be a number, got {ring_length_m!r}")
-        self.network = RingNetwork(length_m=float(ring_length_m))
-        self.n_rv = _check_steps("n_rv", n_rv, 1)
-        if self.n_rv >= self.network.n_vehicles:
-            raise ValueError(f"n_rv: must be below the {self.network.n_vehicles} vehicles of the ring, got {n_rv}")
-        self.warmup_steps = _check_steps("warmup_steps", warmup_steps, 0)
-        self.horizon_steps = _check_steps("horizon_steps", horizon_steps, 1)
-        self.ring_length_m = self.network.length_m
+        network = RingNetwork(length_m=float(ring_length_m))
+        self.n_rv = check_steps("n_rv", n_rv, 1)
+        if self.n_rv >= network.n_vehicles:
+            raise ValueError(f"n_rv: must be below the {network.n_vehicles} vehicles of the ring, got {n_rv}")
         if not isinstance(perturb, bool):
             raise ValueError(f"perturb: must be true or false, got {perturb!r}")
         self.perturb = perturb
-        self.perturber: Perturber | None = None
-        self.scenario: Scenario | None = None
-        self.t = 0
+        # ring_rv_count(n/22) == n for every n < 22
+        super().__init__(network, self.n_rv / network.n_vehicles, warmup_steps, horizon_steps,
+                         PerturbationProfile.for_network("ring") if perturb else None)
+        self.ring_length_m = network.length_m
         self.rv_indices = np.zeros(0, dtype=np.int64)
 
-    @property
-    def state(self):
-        return self.scenario.state
-
     def reset(self, seed: int):
-        """Restart with ``seed`` and run the all-IDM warm-up; returns the state after it."""
-        if self.scenario is None:
-            # ring_rv_count(n/22) == n for every n < 22
-            self.scenario = Scenario(self.network, self.n_rv / self.network.n_vehicles, seed=seed)
-        self.scenario.reset(seed)
-        step = self.scenario.step
-        for _ in range(self.warmup_steps):
-            step()
-        self.t = 0
-        self.rv_indices = np.flatnonzero(self.scenario.state.kind == RV)
-        if self.perturb:  # events over the whole episode after the warm-up, seeded by the episode
-            self.perturber = Perturber(PerturbationProfile.for_network("ring"), 0, self.horizon_steps,
-                                       self.scenario.dt, seed)
-        return self.scenario.state
-
-    def step(self, rv_accel: np.ndarray):
-        """One 0.1 s step with the RVs' accelerations (aligned with ``rv_indices``)."""
-        override = self.perturber(self.t, self.scenario) if self.perturber is not None else None
-        state = self.scenario.step(rv_accel, override)
-        self.t += 1
+        state = super().reset(seed)
+        self.rv_indices = np.flatnonzero(state.kind == RV)
         return state
-
-    @property
-    def truncated(self) -> bool:
-        return self.t >= self.horizon_steps
-
-    def episode_info(self) -> dict:
-        return {"collisions": self.scenario.collisions, "overrides": self.scenario.overrides}
-
-    def close(self) -> None:
-        if self.scenario is not None:
-            self.scenario.close()
-            self.scenario = None
 
 
 class RingLeaderEnv(gym.Env):
@@ -150,16 +101,17 @@ class RingLeaderEnv(gym.Env):
         self.ttc_penalty = ttc_penalty
         self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
-        self.stage_source = make_stage_source(csc, "ring")
-        self.csc_source = self.stage_source.name
-        self.observation_space = leader_observation_space(self.run.ring_length_m)
-        self.action_space = action_space()
+        self.adapter = LeaderAdapter(csc, self.run.ring_length_m)
+        self.stage_source = self.adapter.stage_source
+        self.csc_source = self.adapter.csc_source
+        self.observation_space = self.adapter.observation_space
+        self.action_space = self.adapter.action_space
         self._stage = np.zeros(1, dtype=np.int64)
 
     def _observe(self, state) -> np.ndarray:
         rv = self.run.rv_indices
-        self._stage = self.stage_source.stages(state, rv, self.run.ring_length_m)
-        return leader_observations(state, rv, self._stage)[0]
+        self._stage = self.adapter.stages(state, rv)
+        return self.adapter.observe(state, rv, self._stage)[0]
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -168,8 +120,7 @@ class RingLeaderEnv(gym.Env):
         return self._observe(state), {"csc_source": self.csc_source, "episode_seed": episode_seed}
 
     def step(self, action):
-        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -RV_ACCEL_BOUND_MPS2,
-                          RV_ACCEL_BOUND_MPS2))
+        a = float(self.adapter.command(action)[0])
         stage = self._stage  # the stage the action was chosen upon (rewards.py)
         state = self.run.step(np.array([a]))
         a = float(charged_accel(self.reward_accel, a, state.accel_mps2[self.run.rv_indices[0]]))
@@ -195,21 +146,22 @@ class RingLocalEnv(gym.Env):
     def __init__(self, ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
                  horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False) -> None:
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb)
-        self.observation_space = rl_local_observation_space()
-        self.action_space = action_space()
+        self.adapter = LocalAdapter()
+        self.observation_space = self.adapter.observation_space
+        self.action_space = self.adapter.action_space
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         episode_seed = int(self.np_random.integers(SEED_BOUND))
         state = self.run.reset(episode_seed)
-        return rl_local_observations(state, self.run.rv_indices)[0], {"episode_seed": episode_seed}
+        return self.adapter.observe(state, self.run.rv_indices)[0], {"episode_seed": episode_seed}
 
     def step(self, action):
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:1], -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2)
+        a = self.adapter.command(action)
         state = self.run.step(a)
         reward = rl_local_reward(state.speed_mps, a)
         truncated = self.run.truncated
-        obs = rl_local_observations(state, self.run.rv_indices)[0]
+        obs = self.adapter.observe(state, self.run.rv_indices)[0]
         return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})
 
     def close(self) -> None:

@@ -3,8 +3,10 @@ trained followers sharing one policy.
 
 At penetration p the ring holds one contiguous platoon of ``round(22·p)`` RVs (20 % → 4,
 40 % → 9, 60 % → 13). Its leader (the RV whose leader is an HV) is driven by the leader
-policy trained at 5 % (``leader_policy``: a callable from (n, 9) leader observations to (n,)
-accelerations, e.g. :func:`endurl.rl.policy.load_policy`), frozen; each follower is an agent
+policy trained at 5 % (``leader_policy``: a callable from (n, 9) leader observations to the
+policy's (n, 1) outputs in RLlib's normalised action space, e.g. the ``normalized_actions`` of
+:func:`endurl.rl.policy.load_policy`), frozen and driven through
+:class:`endurl.envs.adapters.LeaderAdapter` as it is deployed; each follower is an agent
 ``follower_j`` (j = 1 … k−1, its place behind the leader), all mapped to one shared follower
 policy. Follower observations have the same size at every p
 (:func:`endurl.envs.observations.follower_observations`), so a follower policy trained at 20 %
@@ -22,14 +24,8 @@ from collections.abc import Callable
 import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
-from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
-from endurl.envs.observations import (
-    follower_observation_space,
-    follower_observations,
-    leader_observations,
-    make_stage_source,
-    platoon_order,
-)
+from endurl.envs.adapters import FollowerAdapter, LeaderAdapter, agent_actions
+from endurl.envs.observations import platoon_order
 from endurl.envs.rewards import (
     charged_accel,
     check_follower_reward,
@@ -42,7 +38,6 @@ from endurl.envs.ring import (
     RING_WARMUP_STEPS,
     SEED_BOUND,
     RingRun,
-    action_space,
 )
 from endurl.envs.scenario import ring_rv_count, validate_penetration
 
@@ -64,8 +59,8 @@ class RingPlatoonEnv(MultiAgentEnv):
         self.follower_reward = check_follower_reward(follower_reward)
         if leader_policy is None or not callable(leader_policy):
             raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
-                             "(a callable from (n, 9) observations to (n,) accelerations, e.g. "
-                             "endurl.rl.policy.load_policy(checkpoint))")
+                             "(a callable from (n, 9) observations to its (n, 1) normalised outputs, e.g. "
+                             "endurl.rl.policy.load_policy(checkpoint).normalized_actions)")
         validate_penetration(penetration)
         n_rv = ring_rv_count(penetration)
         if n_rv < 2:
@@ -74,19 +69,20 @@ class RingPlatoonEnv(MultiAgentEnv):
         self.leader_policy = leader_policy
         self.penetration = penetration
         self.run = RingRun(ring_length_m, n_rv, warmup_steps, horizon_steps, perturb)
-        self.stage_source = make_stage_source(csc, "ring")
-        self.csc_source = self.stage_source.name
+        self.leader = LeaderAdapter(csc, self.run.ring_length_m)
+        self.adapter = FollowerAdapter(self.run.ring_length_m)
+        self.stage_source = self.leader.stage_source
+        self.csc_source = self.leader.csc_source
         self.possible_agents = follower_agent_ids(n_rv)
         self.agents = list(self.possible_agents)
-        obs_space = follower_observation_space(self.run.ring_length_m)
-        self.observation_spaces = {a: obs_space for a in self.possible_agents}
-        self.action_spaces = {a: action_space() for a in self.possible_agents}
+        self.observation_spaces = {a: self.adapter.observation_space for a in self.possible_agents}
+        self.action_spaces = {a: self.adapter.action_space for a in self.possible_agents}
         self.members = np.zeros(0, dtype=np.int64)
         self._slot = np.zeros(0, dtype=np.int64)
         self.np_random = np.random.default_rng()
 
     def _observe(self, state) -> dict[str, np.ndarray]:
-        obs = follower_observations(state, self.members, self.run.ring_length_m)
+        obs = self.adapter.observe(state, self.members)
         return {a: obs[i] for i, a in enumerate(self.possible_agents)}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -104,19 +100,11 @@ class RingPlatoonEnv(MultiAgentEnv):
         info = {"csc_source": self.csc_source, "episode_seed": episode_seed}
         return self._observe(state), {a: dict(info) for a in self.agents}
 
-    def leader_acceleration(self, state) -> float:
-        lead = self.members[:1]
-        stage = self.stage_source.stages(state, lead, self.run.ring_length_m)
-        a = float(np.asarray(self.leader_policy(leader_observations(state, lead, stage))).reshape(-1)[0])
-        return a
-
     def step(self, action_dict: dict):
         state = self.run.state
         a = np.empty(len(self.members))
-        a[0] = self.leader_acceleration(state)
-        for j, agent in enumerate(self.possible_agents, start=1):
-            a[j] = np.asarray(action_dict[agent], dtype=np.float64).reshape(-1)[0]
-        np.clip(a, -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2, out=a)
+        a[0] = self.leader.act(self.leader_policy, state, self.members[:1])[0]
+        a[1:] = self.adapter.command(agent_actions(action_dict, self.possible_agents))
         rv_accel = np.empty(len(a))
         rv_accel[self._slot] = a
         state = self.run.step(rv_accel)

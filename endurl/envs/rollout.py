@@ -1,13 +1,15 @@
-"""Run a scenario for a number of steps with a classic RV controller and record it."""
+"""Run a scenario for a number of steps with an RV controller and record it: the evaluation's
+episode (:class:`endurl.envs.episode.Episode`: warm-up, take-over, perturbations)."""
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import pandas as pd
 
 from endurl.drivers.base import RVController
-from endurl.envs.scenario import Scenario, StepOverride
+from endurl.envs.episode import Episode, Override
+from endurl.envs.scenario import Scenario
 from endurl.sim.trajectory import TrajectoryRecorder
 
 
@@ -25,7 +27,7 @@ def rollout(
     controller: RVController | None = None,
     takeover_step: int = 0,
     record_from: int = 0,
-    override: Callable[[int, Scenario], StepOverride | None] | None = None,
+    override: Override | None = None,
     progress: Callable[[int], None] | None = None,
     stop: Callable[[int, Scenario], bool] | None = None,
 ) -> RolloutResult:
@@ -39,15 +41,16 @@ def rollout(
     rec = TrajectoryRecorder(scenario.dt)
     if controller is not None:
         controller.reset()
+    episode = Episode(scenario, takeover_step, override)
     done = 0
     for k in range(steps):
         scenario.session.read_fuel = k >= record_from
         rv_accel = None
-        if controller is not None and k >= takeover_step:
+        if controller is not None and episode.controlled:
             rv = scenario.rv_inputs()
             if rv.n:
                 rv_accel = controller.accelerations(rv)
-        state = scenario.step(rv_accel, override(k, scenario) if override else None)
+        state = episode.step(rv_accel)
         if k >= record_from:
             rec.record(k, state)
         if progress is not None:

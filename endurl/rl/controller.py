@@ -12,7 +12,10 @@
   its own 9-number observation, the CSC with the bottleneck's thresholds.
 - ``rl_global`` (RL+G, bottleneck): one policy sees the road by cells and changes each controlled
   cell's desired speed every step; the RVs there drive the IDM at that speed
-  (:class:`endurl.envs.bottleneck.DesiredSpeedCells`).
+  (:class:`endurl.envs.adapters.DesiredSpeedCells`).
+
+Observations and commands are those of the training envs: the role adapters of
+:mod:`endurl.envs.adapters` (the policy's normalised output mapped onto the action space once).
 
 The ``policy`` option names the trained policy: a policy directory (``policy.json`` inside,
 :mod:`endurl.rl.policy`), a sweep trial directory holding one (``<trial>/policy``), an MLflow
@@ -35,13 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from endurl.drivers.base import CONTROLLER_ENVS, POLICY_OF, RVInputs, safe_approach
-from endurl.envs.observations import (
-    follower_observations,
-    leader_observations,
-    make_stage_source,
-    platoon_order,
-    rl_local_observations,
-)
+from endurl.envs.adapters import DesiredSpeedCells, DispersedAdapter, FollowerAdapter, LeaderAdapter, LocalAdapter
+from endurl.envs.observations import platoon_order
 from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
 
 LEARNED = ("endurl_safety", "endurl_efficiency", "rl_local", "rl_global", "endurl_safety_shielded")
@@ -182,7 +180,8 @@ def resolve_policies(controller: str, env_name: str, policy, trials_dir=None, tr
 
 
 class LearnedRVController:
-    """A trained policy (or the leader + follower pair of a platoon) driving the RVs."""
+    """A trained policy (or the leader + follower pair of a platoon) driving the RVs, through the
+    role adapters the training envs use (:mod:`endurl.envs.adapters`)."""
 
     def __init__(self, name: str, policies: dict[str, Path], ring_length_m: float | None, csc=None,
                  env_name: str = "ring") -> None:
@@ -207,39 +206,54 @@ class LearnedRVController:
         if csc is None and self.leader is not None:  # the CSC the policy was trained with
             meta = self.leader.info.meta
             csc = self.leader.info.path / meta["csc_file"] if meta.get("csc_file") else meta.get("csc")
-        self.stage_source = make_stage_source(csc, env_name) if name != "rl_local" else None
+        self.adapters: dict = {}
+        if name == "rl_local":
+            self.adapters["local"] = LocalAdapter()
+        else:
+            self.adapters["leader"] = (LeaderAdapter(csc, ring_length_m) if env_name == "ring"
+                                       else DispersedAdapter(csc))
+            if env_name == "ring":
+                self.adapters["follower"] = FollowerAdapter(ring_length_m)
+        self.policies = {"local": self.local, "leader": self.leader, "follower": self.follower}
+        self.stage_source = self.adapters["leader"].stage_source if "leader" in self.adapters else None
         self.csc_source = self.stage_source.name if self.stage_source is not None else None
 
     def reset(self) -> None:
         """Stateless: nothing to forget."""
 
-    def accelerations(self, rv: RVInputs) -> np.ndarray:
+    def observe(self, rv: RVInputs) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per role, ``(positions in rv.ids, observations)`` of the RVs it drives: with RL+L every
+        RV; else a platoon's followers (ring) and every other RV on the leader policy."""
         state = rv.state
         if state is None:
             raise RuntimeError(f"{self.name}: needs the full step state (RVInputs.state), e.g. from Scenario.rv_inputs()")
         idx = np.fromiter((state.index[v] for v in rv.ids), np.int64, rv.n)
         if self.name == "rl_local":
-            return self.local(rl_local_observations(state, idx))
-        out = np.zeros(rv.n)
+            return {"local": (np.arange(rv.n), self.adapters["local"].observe(state, idx))}
+        out = {}
         slot = {int(i): k for k, i in enumerate(idx)}
         members = platoon_order(state) if self.env_name == "ring" else np.zeros(0, dtype=np.int64)
         in_platoon = set(members[1:].tolist())
         alone = np.array([i for i in idx if int(i) not in in_platoon], dtype=np.int64)
         if len(alone):
-            stages = self.stage_source.stages(state, alone, self.ring_length_m)
-            a = self.leader(leader_observations(state, alone, stages))
-            if self.leader_safe_approach:
-                k = [slot[int(i)] for i in alone]
-                a = safe_approach(a, rv.speed[k], rv.gap[k], rv.leader_speed[k])
-            for i, ai in zip(alone, a):
-                out[slot[int(i)]] = ai
+            leader = self.adapters["leader"]
+            out["leader"] = (np.array([slot[int(i)] for i in alone], dtype=np.int64),
+                             leader.observe(state, alone, leader.stages(state, alone)))
         if len(members) > 1:
             if self.follower is None:
                 raise RuntimeError(f"{self.name}: a platoon of {len(members)} RVs needs the follower policy; only the "
                                    f"5 % leader policy was given ({self.policy_dirs.get('leader')})")
-            a = self.follower(follower_observations(state, members, self.ring_length_m))
-            for i, ai in zip(members[1:], a):
-                out[slot[int(i)]] = ai
+            out["follower"] = (np.array([slot[int(i)] for i in members[1:]], dtype=np.int64),
+                               self.adapters["follower"].observe(state, members))
+        return out
+
+    def accelerations(self, rv: RVInputs) -> np.ndarray:
+        out = np.zeros(rv.n)
+        for role, (slots, obs) in self.observe(rv).items():
+            a = self.adapters[role].accelerations(self.policies[role].normalized_actions(obs))
+            if role == "leader" and self.leader_safe_approach:
+                a = safe_approach(a, rv.speed[slots], rv.gap[slots], rv.leader_speed[slots])
+            out[slots] = a
         return out
 
 
@@ -250,8 +264,6 @@ class GlobalSpeedController:
     name = "rl_global"
 
     def __init__(self, policy_dir: Path, network) -> None:
-        from endurl.envs.bottleneck import DesiredSpeedCells
-
         self.policy_dirs = {"global": policy_dir}
         self.policy = load_policy(policy_dir)
         self.cells = DesiredSpeedCells(network)
@@ -273,9 +285,8 @@ class GlobalSpeedController:
         if self._seen:  # vehicles only leave at the end of the road (no teleports)
             self.cells.record_outflow(len(self._seen - ids))
         self._seen = ids
-        lo, hi = self.cells.ACTION_LOW, self.cells.ACTION_HIGH
-        mean = self.policy.normalized_actions(self.cells.observe(state)[None, :])[0]
-        self.cells.apply(lo + (np.clip(mean, -1.0, 1.0) + 1.0) * 0.5 * (hi - lo))  # RLlib's unsquash
+        output = self.policy.normalized_actions(self.cells.observe(state)[None, :])[0]
+        self.cells.apply(self.cells.from_policy(output))
         idx = np.fromiter((state.index[v] for v in rv.ids), np.int64, rv.n)
         return self.cells.rv_accelerations(state, idx)
 

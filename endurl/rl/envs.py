@@ -69,8 +69,7 @@ def _make_env(kind: str, kwargs: dict):
         leader_dir = kwargs.pop("leader_policy_dir", None)
         if leader_dir is None:
             raise ValueError("leader_policy_dir: the platoon env needs the leader policy trained at 5 %")
-        leader = load_policy(leader_dir)
-        return RingPlatoonEnv(leader_policy=leader, **kwargs)
+        return RingPlatoonEnv(leader_policy=load_policy(leader_dir).normalized_actions, **kwargs)
     if kind == "bottleneck_rv":
         from endurl.envs.bottleneck_agents import BottleneckRVEnv
 

@@ -9,10 +9,9 @@ A **policy directory** is what :func:`endurl.rl.train.train_policy` writes::
 
 :func:`load_policy` loads only the RLModule
 (``<checkpoint>/learner_group/learner/rl_module/<module_id>``) with
-``RLModule.from_checkpoint`` and acts with ``forward_inference`` (Ray is not started). The
-module's Gaussian mean lives in RLlib's normalised action space [−1, 1]; like RLlib's env
-runner (``unsquash_action``) it is mapped onto the env's ``Box(−3, 3)``: ``a = clip(3·μ, −3, 3)``
-(deterministic: the mean, no sampling).
+``RLModule.from_checkpoint`` and runs ``forward_inference`` (Ray is not started). It returns the
+module's Gaussian mean (deterministic: no sampling) in RLlib's normalised action space [−1, 1];
+the role's adapter (:mod:`endurl.envs.adapters`) maps it onto the env's action space.
 """
 from __future__ import annotations
 
@@ -21,8 +20,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
 
 POLICY_FILE = "policy.json"
 CHECKPOINT_DIR = "checkpoint"
@@ -66,7 +63,7 @@ def read_policy_info(policy_dir) -> PolicyInfo:
 
 
 class LoadedPolicy:
-    """A trained RLModule as a function ``(n, obs_size) observations → (n,) accelerations (m/s²)``."""
+    """A trained RLModule: ``(n, obs_size)`` observations → its ``(n, action size)`` normalised outputs."""
 
     def __init__(self, info: PolicyInfo, num_threads: int | None = 1) -> None:
         import torch
@@ -96,10 +93,6 @@ class LoadedPolicy:
             out = self.module.forward_inference({"obs": torch.from_numpy(np.ascontiguousarray(x))})
         inputs = out["action_dist_inputs"].numpy()
         return inputs[:, : inputs.shape[1] // 2]  # [mean, log_std] of a diagonal Gaussian
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        mean = self.normalized_actions(obs)[:, 0]
-        return np.clip(RV_ACCEL_BOUND_MPS2 * mean, -RV_ACCEL_BOUND_MPS2, RV_ACCEL_BOUND_MPS2)
 
 
 def load_policy(policy_dir, num_threads: int | None = 1) -> LoadedPolicy:
