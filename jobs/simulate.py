@@ -35,6 +35,7 @@ from endurl.experiments.controllers import check_controller, controller_names, m
 from endurl.experiments.protocol import WindowMetrics, check_inputs, evaluate
 from endurl.experiments.request import PROTOCOLS
 from endurl.metrics.safety import paper_basis
+from endurl.metrics.ssm import cross_check
 from endurl.metrics.traffic import window
 from endurl.sim.networks import (
     BOTTLENECK_INFLOW_VEH_PER_H,
@@ -44,7 +45,7 @@ from endurl.sim.networks import (
     RingNetwork,
     check_network,
 )
-from endurl.sim.ssm import SSM_FILE, cross_check, read_ssm, ssm_sumo_args
+from endurl.sim.ssm import SSM_FILE, read_ssm, ssm_sumo_args
 
 CONTROLLERS = controller_names()
 SUMMARY_WINDOW_STEPS = {"ring": 3600, "bottleneck": 720}

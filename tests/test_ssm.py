@@ -8,7 +8,8 @@ import pandas as pd
 import pytest
 from conftest import run_job
 
-from endurl.sim.ssm import cross_check, match_rows, read_ssm
+from endurl.metrics.ssm import cross_check, match_rows
+from endurl.sim.ssm import read_ssm
 
 SNIPPET = """<?xml version="1.0" encoding="UTF-8"?>
 <SSMLog>
