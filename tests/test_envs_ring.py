@@ -73,6 +73,17 @@ for _ in range(40):
     realised.append({"a": a, "ok": abs(r - float(ring_leader_reward("safety", env.run.state.speed_mps, a, stage))) < 1e-9})
 env.close()
 out["realised"] = realised
+from endurl.envs.ring import RingLocalEnv
+from endurl.envs.rewards import rl_local_reward
+env = RingLocalEnv(warmup_steps=30, horizon_steps=60, reward_accel="realised")
+env.reset(seed=2)
+local = []
+for _ in range(60):
+    _, r, *_ = env.step(np.array([-3.0], np.float32))
+    a = float(env.run.state.accel_mps2[env.run.rv_indices[0]])
+    local.append({"a": a, "ok": abs(r - rl_local_reward(env.run.state.speed_mps, [a])) < 1e-9})
+env.close()
+out["local_realised"] = local
 s1, a1 = episode(True, 5)
 s2, a2 = episode(True, 5)
 s0, _ = episode(False, 5)
@@ -133,6 +144,13 @@ def test_leader_reward_can_charge_the_realised_acceleration(checked):
     assert min(s["a"] for s in steps) < -1.0  # while it still moved it braked
 
 
+@pytest.mark.integration
+def test_rl_local_reward_can_charge_the_realised_acceleration(checked):
+    steps = checked["local_realised"]
+    assert all(s["ok"] for s in steps)
+    assert steps[-1]["a"] == pytest.approx(0.0, abs=1e-6)  # standing: -3 commanded, nothing realised or charged
+
+
 def test_bad_configuration_is_a_clear_error_before_sumo_starts():
     with pytest.raises(ValueError, match="reward"):
         RingLeaderEnv(reward="speed")
@@ -146,6 +164,8 @@ def test_bad_configuration_is_a_clear_error_before_sumo_starts():
         RingRun(perturb="sometimes")
     with pytest.raises(ValueError, match="reward_accel"):
         RingLeaderEnv(reward_accel="sumo")
+    with pytest.raises(ValueError, match="reward_accel"):
+        RingLocalEnv(reward_accel="sumo")
     with pytest.raises(ValueError, match="forming_penalty"):
         RingLeaderEnv(forming_penalty="never")
     with pytest.raises(ValueError, match="ttc_penalty"):

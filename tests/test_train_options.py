@@ -106,8 +106,12 @@ def test_role_rules_come_from_the_one_table(option, policy):
 
 def test_role_errors_say_who_uses_the_option():
     with pytest.raises(ValueError) as e:
-        TrainSpec("rl_local", reward_accel="larger")
-    assert str(e.value) == "reward_accel: only the ring leader (and a platoon's leader) uses it, not role 'local'"
+        TrainSpec("rl_local", ttc_penalty=True)
+    assert str(e.value) == "ttc_penalty: only the ring leader (and a platoon's leader) uses it, not role 'local'"
+    with pytest.raises(ValueError) as e:
+        TrainSpec("rl_global", env="bottleneck", reward_accel="larger")
+    assert str(e.value) == ("reward_accel: only the ring leader (and a platoon's leader) or RL+L uses it, "
+                            "not role 'global'")
     with pytest.raises(ValueError) as e:
         TrainSpec("endurl_efficiency", forming_penalty="accelerating")
     assert str(e.value) == ("forming_penalty: only the ring safety+stability leader (and a platoon's leader) uses "
@@ -226,7 +230,8 @@ def test_sweep_train_stage_takes_its_options_from_the_model():
     assert trials["endurl_safety", "ring", 0.2].params["follower_reward"] == "headway"
     assert all("follower_reward" not in t.params for k, t in trials.items() if k != ("endurl_safety", "ring", 0.2))
     assert trials["endurl_safety", "ring", 0.05].params["reward_accel"] == "larger"
-    assert "reward_accel" not in trials["rl_local", "ring", 0.05].params
+    assert trials["rl_local", "ring", 0.05].params["reward_accel"] == "larger"  # RL+L charges its a the same way
+    assert "reward_accel" not in trials["rl_global", "bottleneck", 0.05].params
     assert trials["rl_local", "ring", 0.05].params["perturb"] is True
     assert "perturb" not in trials["endurl_safety", "bottleneck", 0.2].params
     assert all(t.params["initial_action_std"] == 0.3 and t.params["train_batch_size"] == 4500
@@ -284,4 +289,4 @@ def test_cli_has_a_flag_per_option_and_passes_only_those_given(monkeypatch):
         job.main(["--policy", "endurl_safety", "--penetration", "0.2", "--follower-reward", "headway", "--no-mlflow",
                   "--out", "unused"])
     assert seen["follower_reward"] == "headway" and "reward_accel" not in seen and "perturb" not in seen
-    assert job.main(["--policy", "rl_local", "--reward-accel", "larger", "--no-mlflow"]) == 2  # refused by the table
+    assert job.main(["--policy", "rl_local", "--ttc-penalty", "--no-mlflow"]) == 2  # refused by the table

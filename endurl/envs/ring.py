@@ -164,13 +164,14 @@ class RingLeaderEnv(gym.Env):
 
 class RingLocalEnv(gym.Env):
     """RL+L (Wu et al., docs/method.md §3): one RV at 5 %, obs ``[v/15, Δv/15, headway/270]``, reward
-    ``0.2·mean(v_all) − 4·|a_RV|``."""
+    ``0.2·mean(v_all) − 4·|a_RV|``; ``reward_accel`` says which a_RV it charges (as the leader's)."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
                  horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
-                 ring_length_range_m: tuple[float, float] | None = None) -> None:
+                 ring_length_range_m: tuple[float, float] | None = None, reward_accel: str = "commanded") -> None:
+        self.reward_accel = check_reward_accel(reward_accel)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.adapter = LocalAdapter()
         self.observation_space = self.adapter.observation_space
@@ -185,7 +186,8 @@ class RingLocalEnv(gym.Env):
     def step(self, action):
         a = self.adapter.command(action)
         state = self.run.step(a)
-        reward = rl_local_reward(state.speed_mps, a)
+        reward = rl_local_reward(state.speed_mps, charged_accel(self.reward_accel, a,
+                                                                state.accel_mps2[self.run.rv_indices]))
         truncated = self.run.truncated
         obs = self.adapter.observe(state, self.run.rv_indices)[0]
         return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})

@@ -92,8 +92,8 @@ class TrainOptions(BaseModel):
     perturb: bool = False
     """ring: train under the real-world perturbations of the HVs (docs/method.md §2.2)"""
     reward_accel: RewardAccel = "commanded"
-    """ring leader: the a_n its reward charges: the commanded acceleration, the realised one (SUMO's
-    safe-speed braking included) or the larger of the two (endurl/envs/rewards.py)"""
+    """ring leader and RL+L: the a_n its reward charges: the commanded acceleration, the realised one
+    (SUMO's safe-speed braking included) or the larger of the two (endurl/envs/rewards.py)"""
     forming_penalty: FormingPenalty = "always"
     """ring safety+stability leader: the Forming penalty always (docs/method.md §5) or only when
     a_n ≥ 0 (the reference code's rule)"""
@@ -156,7 +156,8 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "initial_action_std": OptionUse(),
     "reward_scale": OptionUse(),  # the env always gets the scale in force (TrainSpec.effective_reward_scale)
     "perturb": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
-    "reward_accel": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
+    "reward_accel": OptionUse("the ring leader (and a platoon's leader) or RL+L", (*RING_LEADER_ROLES, "local"),
+                              env=("leader", "local")),
     "forming_penalty": OptionUse("the ring safety+stability leader (and a platoon's leader)", RING_LEADER_ROLES,
                                  env=("leader",), controllers=("endurl_safety",)),
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
