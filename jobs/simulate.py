@@ -71,6 +71,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--protocol", default=None,
                    help="run the evaluation protocol of docs/method.md §7 instead of --steps: "
                         + " or ".join(PROTOCOLS))
+    p.add_argument("--policy", default=None,
+                   help="a learned controller's policy: a policy directory (a platoon follower's holds its "
+                        "leader), an MLflow run id or models:/NAME@ALIAS")
     p.add_argument("--n-rv", type=int, default=None, help="ring RV count (instead of round(22·penetration))")
     p.add_argument("--warmup-steps", type=int, default=None, help="protocol warm-up (ring 2500, bottleneck 100)")
     p.add_argument("--horizon-s", type=float, default=None, help="protocol stabilisation horizon (s, default 1200)")
@@ -111,6 +114,7 @@ def protocol_call(args: argparse.Namespace) -> dict:
     call = {"env": args.env, "controller": args.controller, "penetration": args.penetration, "seed": args.seed,
                 "density": args.density, "inflow": args.inflow, "protocol": args.protocol}
     for name, value in (("n_rv", args.n_rv), ("ring_length_m", args.length), ("profile", args.profile),
+                        ("policy", args.policy),
                         ("warmup_steps", args.warmup_steps), ("stabilization_horizon_s", args.horizon_s),
                         ("window_s", args.window_s)):
         if value is not None:
@@ -163,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
             if getattr(args, name) is not None:
                 raise ValueError(f"{name}: only used with --protocol")
         network = build_network(args)
-        controller = make_controller(args.controller, args.env, network)
+        controller = make_controller(args.controller, args.env, network,
+                                     **({"policy": args.policy} if args.policy is not None else {}))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

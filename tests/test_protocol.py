@@ -269,6 +269,8 @@ def test_simulate_bottleneck_perturbed(tmp_path):
     (["--protocol", "stability", "--controller", "fs"], "penetration"),
     (["--protocol", "stability", "--env", "bottleneck", "--n-rv", "3", "--penetration", "0.1"], "n_rv"),
     (["--n-rv", "3"], "n_rv"),
+    (["--protocol", "perturbed", "--controller", "endurl_safety", "--penetration", "0.05", "--policy", "/no/such"],
+     "policy"),
 ])
 def test_simulate_protocol_bad_input_is_one_clear_line(tmp_path, args, field):
     cmd = ["--env", "ring", *args] if "--env" not in args else args

@@ -230,5 +230,5 @@ class LinearACC:
         return bound_rv_accel(a)
 
 
-LACC_RING_GAINS = {"k1": 0.4, "k2": 0.7, "headway_s": 1.4}  # docs/method.md §3 (reference code's ring values)
+LACC_RING_GAINS = {"k1": 0.4, "k2": 0.7, "headway_s": 1.4}  # docs/method.md §3, §8 (reference code's ring values)
 LACC_BOTTLENECK_GAINS = {"k1": 0.3, "k2": 0.4, "headway_s": 1.0}  # docs/method.md §3 (paper appendix)

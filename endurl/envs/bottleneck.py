@@ -8,7 +8,7 @@
   docs/method.md §3), one agent that sees the whole road by cells and sets a desired speed per controlled
   cell (:class:`endurl.envs.adapters.DesiredSpeedCells`, RL+G's adapter); reward = outflow.
 
-An episode (docs/method.md §1.2): ``reset`` restarts SUMO (``libsumo.load``) with an empty road, runs the
+An episode (docs/method.md §1.2, §5): ``reset`` restarts SUMO (``libsumo.load``) with an empty road, runs the
 100-step warm-up with every vehicle (RVs too) on IDM + noise, then ``horizon_steps`` = 1300
 steps of 0.5 s under the policy, after which the episode is truncated. The inflow is 3600 veh/h
 with the RVs an evenly spaced flow of ``3600·p`` veh/h. One env per process (libsumo); SUMO

@@ -6,7 +6,7 @@
 - :class:`RingLocalEnv`: RL+L (Wu et al., FLOW ``WaveAttenuationPOEnv``), one RV at 5 %.
 - The platoon followers' multi-agent env is :mod:`endurl.envs.ring_platoon`.
 
-An episode (docs/method.md §1.1): ``reset`` restarts SUMO with ``libsumo.load`` (no new process), spreads
+An episode (docs/method.md §1.1, §5): ``reset`` restarts SUMO with ``libsumo.load`` (no new process), spreads
 the 22 cars at speed 0 and runs the 2500-step warm-up with every car (RVs too) driving IDM +
 noise; then ``horizon_steps`` = 4500 steps of 0.1 s under the policy, after which the episode is
 truncated (never terminated: SUMO's safe-speed check prevents crashes; collisions and

@@ -98,7 +98,7 @@ class TrainOptions(BaseModel):
     """ring safety+stability leader: the Forming penalty always (docs/method.md §5) or only when
     a_n ≥ 0 (the reference code's rule)"""
     ttc_penalty: bool = False
-    """ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (not in docs/method.md §5)"""
+    """ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (not in the paper; docs/method.md §5.1)"""
     ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60),
                                    AfterValidator(_needs_ttc_penalty)] = TTC_PENALTY_BELOW_S
     """the TTC penalty's threshold in seconds (the default is the critical TTC of docs/method.md §6.1)"""

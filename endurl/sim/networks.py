@@ -109,7 +109,7 @@ class RingNetwork:
     speed_limit_mps: float = 30.0
     step_length_s: float = 0.1
     hv_min_gap_m: float = 0.0  # the IDM gap is then the bumper-to-bumper distance
-    # docs/method.md §1.1: at minGap 0 SUMO's standstill check lets a BCM RV creep into its
+    # docs/method.md §1.1, §8: at minGap 0 SUMO's standstill check lets a BCM RV creep into its
     # stopped leader; 0.2 m is the reference code's value for its classic RVs
     rv_min_gap_m: float = 0.2
 
@@ -203,7 +203,7 @@ class BottleneckNetwork:
     step_length_s: float = 0.5
     depart_speed_mps: float = 6.0
     hv_min_gap_m: float = 2.5
-    # docs/method.md §1.2: every RV controller keeps the HVs' 2.5 m (at the reference RL
+    # docs/method.md §1.2, §8: every RV controller keeps the HVs' 2.5 m (at the reference RL
     # config's 0.1 m, BCM, LACC and tailgating policies overlap their leaders in stopped queues
     # and at the zipper merges)
     rv_min_gap_m: float = 2.5
