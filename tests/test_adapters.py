@@ -105,6 +105,19 @@ csc = CongestionStageClassifier(net)
 out = {"steps": 0, "obs_equal": True, "accel_equal": True, "rllib_gap": 0.0, "rvs": 0, "stages": set(),
        "clipped": 0}
 
+def snapshot(env):
+    """The scenario, its state before this step and the RVs' inputs the deployed controller gets."""
+    sc = env.run.scenario
+    return sc, sc.state, sc.rv_inputs()
+
+
+def tally(sc, before, rv, deployed):
+    """After the env's step: the RVs were commanded what the deployed controller commands."""
+    out["accel_equal"] &= bool(np.array_equal(rv_commands(sc, before), deployed))
+    out["steps"] += 1
+    out["rvs"] = max(out["rvs"], rv.n)
+
+
 if case in ("leader", "local"):
     from endurl.envs.ring import RingLeaderEnv, RingLocalEnv
     env = (RingLeaderEnv(reward="safety", csc=csc, warmup_steps=300, horizon_steps=300, perturb=True)
@@ -116,9 +129,7 @@ if case in ("leader", "local"):
     obs, _ = env.reset(seed=4)
     done = False
     while not done:
-        sc = env.run.scenario
-        before = sc.state
-        rv = sc.rv_inputs()
+        sc, before, rv = snapshot(env)
         seen = ctrl.observe(rv)[case][1]
         out["obs_equal"] &= bool(np.array_equal(seen, obs[None, :]))
         if case == "leader":
@@ -129,9 +140,7 @@ if case in ("leader", "local"):
         out["clipped"] += int(np.abs(output).max() > 1)
         deployed = deployed_commands(ctrl, rv)
         obs, r, term, done, info = env.step(action)
-        out["accel_equal"] &= bool(np.array_equal(rv_commands(sc, before), deployed))
-        out["steps"] += 1
-        out["rvs"] = max(out["rvs"], rv.n)
+        tally(sc, before, rv, deployed)
 elif case == "platoon":
     from endurl.envs.adapters import LeaderAdapter
     from endurl.envs.ring_platoon import RingPlatoonEnv
@@ -147,9 +156,7 @@ elif case == "platoon":
     obs, _ = env.reset(seed=4)
     done = False
     while not done:
-        sc = env.run.scenario
-        before = sc.state
-        rv = sc.rv_inputs()
+        sc, before, rv = snapshot(env)
         seen = ctrl.observe(rv)
         stacked = np.stack([obs[a] for a in env.possible_agents])
         out["obs_equal"] &= bool(np.array_equal(seen["follower"][1], stacked))
@@ -165,9 +172,7 @@ elif case == "platoon":
         deployed = deployed_commands(ctrl, rv)
         obs, r, term, trunc, info = env.step({a: actions[k:k + 1] for k, a in enumerate(env.possible_agents)})
         done = trunc["__all__"]
-        out["accel_equal"] &= bool(np.array_equal(rv_commands(sc, before), deployed))
-        out["steps"] += 1
-        out["rvs"] = max(out["rvs"], rv.n)
+        tally(sc, before, rv, deployed)
 elif case == "dispersed":
     from endurl.envs.bottleneck_agents import BottleneckRVEnv
     env = BottleneckRVEnv(reward="safety", csc=csc, penetration=0.2, horizon_steps=120)
@@ -177,9 +182,7 @@ elif case == "dispersed":
     obs, _ = env.reset(seed=4)
     done = False
     while not done:
-        sc = env.run.scenario
-        before = sc.state
-        rv = sc.rv_inputs()
+        sc, before, rv = snapshot(env)
         if rv.n:
             seen = ctrl.observe(rv)["leader"][1]
             out["obs_equal"] &= sorted(obs) == sorted(rv.ids)
@@ -192,9 +195,7 @@ elif case == "dispersed":
         obs, r, term, trunc, info = env.step({v: actions[k:k + 1] for k, v in enumerate(rv.ids)} if rv.n else {})
         obs = {v: o for v, o in obs.items() if not term.get(v)}
         done = trunc["__all__"]
-        out["accel_equal"] &= bool(np.array_equal(rv_commands(sc, before), deployed))
-        out["steps"] += 1
-        out["rvs"] = max(out["rvs"], rv.n)
+        tally(sc, before, rv, deployed)
 else:  # global
     from endurl.envs.bottleneck import BottleneckGlobalEnv
     env = BottleneckGlobalEnv(penetration=0.2, horizon_steps=120)
@@ -206,9 +207,7 @@ else:  # global
     done = False
     exits = 0
     while not done:
-        sc = env.run.scenario
-        before = sc.state
-        rv = sc.rv_inputs()
+        sc, before, rv = snapshot(env)
         deployed = deployed_commands(ctrl, rv)
         out["obs_equal"] &= bool(np.array_equal(ctrl.cells.observe(before), obs))
         output = policy.normalized_actions(obs[None, :])[0]
@@ -216,9 +215,7 @@ else:  # global
         obs, r, term, done, info = env.step(env.cells.from_policy(output))
         exits += int(r)
         out["accel_equal"] &= bool(np.array_equal(ctrl.cells.desired, env.cells.desired))
-        out["accel_equal"] &= bool(np.array_equal(rv_commands(sc, before), deployed))
-        out["steps"] += 1
-        out["rvs"] = max(out["rvs"], rv.n)
+        tally(sc, before, rv, deployed)
     out["exits"] = exits
 env.close()
 out["stages"] = sorted(out["stages"])

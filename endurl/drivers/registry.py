@@ -5,6 +5,7 @@ building it (its name, table rows, networks, policy). Their factories are in
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from endurl.sim.networks import BOTTLENECK, NETWORKS, RING
 
@@ -13,8 +14,7 @@ SAFETY_CELLS = ("ttc_worst_s", "drac_worst", "cav", "war")
 EFFICIENCY_CELLS = ("fuel_mpg", "throughput_veh_per_h")
 
 
-@dataclass(frozen=True)
-class TableRow:
+class TableRow(NamedTuple):
     """A row of the main table (docs/method.md §7): its key in table_values.csv and its name."""
 
     key: str
