@@ -166,6 +166,8 @@ def test_bad_configuration_is_a_clear_error_before_sumo_starts():
         RingLeaderEnv(reward_accel="sumo")
     with pytest.raises(ValueError, match="reward_accel"):
         RingLocalEnv(reward_accel="sumo")
+    with pytest.raises(ValueError, match="local_accel_weight"):
+        RingLocalEnv(local_accel_weight=-1.0)
     with pytest.raises(ValueError, match="forming_penalty"):
         RingLeaderEnv(forming_penalty="never")
     with pytest.raises(ValueError, match="ttc_penalty"):

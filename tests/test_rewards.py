@@ -61,6 +61,8 @@ def test_rl_local_reward():
     # 0.2·mean(4, 6) − 4·mean|0.5| = 1 − 2
     assert R.rl_local_reward([4.0, 6.0], [0.5]) == pytest.approx(-1.0)
     assert R.rl_local_reward([4.0, 6.0], [0.5, -1.5]) == pytest.approx(1.0 - 4.0)
+    # 0.2 · 5 − 0.25 · 0.5: a lighter acceleration charge
+    assert R.rl_local_reward([4.0, 6.0], [0.5], accel_weight=0.25) == pytest.approx(1.0 - 0.125)
 
 
 def test_vectorised_over_rvs_equals_one_by_one():

@@ -12,6 +12,7 @@ from conftest import ROOT
 from pydantic import ValidationError
 
 from endurl.envs.rewards import FOLLOWER_REWARDS, FORMING_PENALTIES, REWARD_ACCELS
+from endurl.envs.rewards import RL_LOCAL_ACCEL_WEIGHT as REWARDS_LOCAL_ACCEL_WEIGHT
 from endurl.experiments.schema import PPOOptions, SweepError, TrainStage, parse_sweep
 from endurl.experiments.stages import plan_train
 from endurl.metrics.safety import CRITICAL_TTC_S
@@ -33,6 +34,7 @@ SET = {"lr": {"lr": 1e-4}, "entropy_coeff": {"entropy_coeff": (0.01, 0.001)},
        "forming_penalty": {"forming_penalty": "accelerating"}, "ttc_penalty": {"ttc_penalty": True},
        "ttc_penalty_below_s": {"ttc_penalty": True, "ttc_penalty_below_s": 3.0},
        "ring_length_range_m": {"ring_length_range_m": (220.0, 270.0)},
+       "local_accel_weight": {"local_accel_weight": 0.25},
        "follower_reward": {"follower_reward": "headway"}, "select_seeds": {"select_seeds": (1000,)},
        "checkpoint_every": {"checkpoint_every": 5}}
 # (controller, env, penetration) → role
@@ -55,6 +57,7 @@ def test_defaults_and_one_row_per_option():
     assert (get_args(RewardAccel), get_args(FormingPenalty), get_args(FollowerReward)) == \
         (REWARD_ACCELS, FORMING_PENALTIES, FOLLOWER_REWARDS)
     assert TTC_PENALTY_BELOW_S == CRITICAL_TTC_S
+    assert TrainOptions().local_accel_weight == REWARDS_LOCAL_ACCEL_WEIGHT
     # TrainSpec is the options plus the structure; lists are taken for tuples
     spec = TrainSpec("endurl_safety", select_seeds=[1000, 1001], entropy_coeff=[1, 0])
     assert spec.options() == {**TrainOptions().options(), "select_seeds": (1000, 1001), "entropy_coeff": (1.0, 0.0)}

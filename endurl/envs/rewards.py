@@ -184,10 +184,11 @@ def platoon_follower_reward(gap_m, speed_mismatch_mps, accel):
     return LAMBDA_6 * r_p + LAMBDA_7 * r_v + LAMBDA_8 * np.abs(np.asarray(accel, dtype=float)) + LAMBDA_9
 
 
-def rl_local_reward(speeds_mps, rv_accel) -> float:
-    """RL+L (Wu et al., docs/method.md §3): ``0.2·mean(v_all) − 4·mean|a_RV|``."""
+def rl_local_reward(speeds_mps, rv_accel, accel_weight: float = RL_LOCAL_ACCEL_WEIGHT) -> float:
+    """RL+L (Wu et al., docs/method.md §3): ``0.2·mean(v_all) − 4·mean|a_RV|``; ``accel_weight``
+    replaces the 4 (docs/method.md §8: FLOW's code carries 0.25 beside it)."""
     v = np.asarray(speeds_mps, dtype=float)
     a = np.abs(np.asarray(rv_accel, dtype=float))
     if v.size == 0 or a.size == 0:
         raise ValueError("speeds_mps/rv_accel: need at least one vehicle and one RV")
-    return float(RL_LOCAL_SPEED_WEIGHT * v.mean() - RL_LOCAL_ACCEL_WEIGHT * a.mean())
+    return float(RL_LOCAL_SPEED_WEIGHT * v.mean() - accel_weight * a.mean())

@@ -31,6 +31,7 @@ from endurl.drivers.perturbation import PerturbationProfile
 from endurl.envs.adapters import LeaderAdapter, LocalAdapter
 from endurl.envs.episode import EpisodeRun, check_steps
 from endurl.envs.rewards import (
+    RL_LOCAL_ACCEL_WEIGHT,
     charged_accel,
     check_forming_penalty,
     check_reward_accel,
@@ -170,8 +171,13 @@ class RingLocalEnv(gym.Env):
 
     def __init__(self, ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
                  horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
-                 ring_length_range_m: tuple[float, float] | None = None, reward_accel: str = "commanded") -> None:
+                 ring_length_range_m: tuple[float, float] | None = None, reward_accel: str = "commanded",
+                 local_accel_weight: float = RL_LOCAL_ACCEL_WEIGHT) -> None:
         self.reward_accel = check_reward_accel(reward_accel)
+        if isinstance(local_accel_weight, bool) or not isinstance(local_accel_weight, (int, float)) \
+                or not local_accel_weight >= 0:
+            raise ValueError(f"local_accel_weight: must be a number ≥ 0, got {local_accel_weight!r}")
+        self.local_accel_weight = float(local_accel_weight)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.adapter = LocalAdapter()
         self.observation_space = self.adapter.observation_space
@@ -186,8 +192,8 @@ class RingLocalEnv(gym.Env):
     def step(self, action):
         a = self.adapter.command(action)
         state = self.run.step(a)
-        reward = rl_local_reward(state.speed_mps, charged_accel(self.reward_accel, a,
-                                                                state.accel_mps2[self.run.rv_indices]))
+        reward = rl_local_reward(state.speed_mps, charged_accel(self.reward_accel, a, state.accel_mps2[self.run.rv_indices]),
+                                 self.local_accel_weight)
         truncated = self.run.truncated
         obs = self.adapter.observe(state, self.run.rv_indices)[0]
         return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})

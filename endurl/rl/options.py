@@ -40,6 +40,7 @@ NonNegative = Annotated[float, Field(ge=0)]
 
 LEARNING_RATE = 5e-5  # docs/method.md §5
 ENTROPY_START, ENTROPY_END = 0.1, 0.01  # docs/method.md §5, linear over the budget
+RL_LOCAL_ACCEL_WEIGHT = 4.0  # docs/method.md §3 (endurl.envs.rewards.RL_LOCAL_ACCEL_WEIGHT)
 TTC_PENALTY_BELOW_S = 4.0  # the critical TTC of docs/method.md §6.1 (endurl.metrics.safety.CRITICAL_TTC_S)
 CHECKPOINT_EVERY = 10
 
@@ -107,6 +108,9 @@ class TrainOptions(BaseModel):
                                    AfterValidator(_increasing)] | None = None
     """ring: draw each episode's ring length uniformly from [shortest, longest] m (the reference
     code's 220-270 m: densities 81-100 veh/km) instead of training on ring_length_m alone"""
+    local_accel_weight: Annotated[float, Field(ge=0, allow_inf_nan=False)] = RL_LOCAL_ACCEL_WEIGHT
+    """RL+L: the weight of mean|a_RV| in its reward 0.2·mean(v) − w·mean|a_RV| (docs/method.md §3;
+    the paper's 4 makes crawling the optimum here, docs/method.md §8)"""
     follower_reward: FollowerReward = "paper"
     """platoon followers: the reward of docs/method.md §5 ("paper") or its "headway" form (§8)"""
     select_seeds: Annotated[tuple[Seed, ...], Field(strict=False), AfterValidator(_unique)] = ()
@@ -163,6 +167,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ring_length_range_m": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
+    "local_accel_weight": OptionUse("RL+L", ("local",), env=("local",)),
     "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
     "select_seeds": OptionUse("a ring role (leader, follower, local)", RING_ROLES),
     "checkpoint_every": OptionUse(),
