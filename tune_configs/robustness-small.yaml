@@ -1,6 +1,7 @@
 # The robustness study (tune_configs/robustness.yaml) cut to fit one 2-core machine: ring
 # densities 60-120 veh/km (7 levels) and bottleneck inflows 2400-4200 veh/h (4 levels), 5 % and
-# 40 % RVs, 2 seeds, perturbed protocol. The ring's learned controllers drive the policies of
+# 40 % RVs, 2 seeds, perturbed protocol with 300 s (not 1200 s) for the ring's RVs to stabilise
+# before the measured window. The ring's learned controllers drive the policies of
 # tune_configs/ring-rl.yaml (trained on the 260 m ring; run that sweep first, its policies are
 # taken from the policy cache); the bottleneck has the classic controllers only.
 #   .venv/bin/python jobs/launch.py tune_configs/robustness-small.yaml
@@ -27,6 +28,7 @@ stages:
     penetrations: [0.05, 0.4]
     controller_penetrations: {endurl_efficiency: [0.05]}   # no efficiency followers yet
     seeds: [0, 1]
+    horizon_s: 300             # ring: an unstable controller would otherwise simulate 20 minutes first
     policies:
       endurl_safety: results/.policies/ring-endurl_safety-follower-p20-4553dce4cc         # with its leader
       endurl_safety_shielded: results/.policies/ring-endurl_safety-follower-p20-4553dce4cc
