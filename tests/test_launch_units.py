@@ -290,3 +290,23 @@ def test_robustness_figures_draw_each_metric_against_density_per_penetration(tmp
     height, width = matplotlib.image.imread(path).shape[:2]
     assert (width, height) == (680, 480)  # 2 penetrations x 340 px, 2 metrics x 240 px
     assert robustness_figures(pd.DataFrame(rows[:8]), tmp_path, metrics) == []  # ring at one density
+
+
+def test_a_policy_directory_is_checked_before_the_sweep_and_found_from_the_root(tmp_path):
+    from endurl.experiments.schema import parse_sweep
+    from endurl.experiments.stages import _policy_options
+    from endurl.experiments.tracking import check_policy_paths
+
+    data = {"name": "p", "stages": {"evaluate": {"envs": {"ring": {"densities": [85]}}, "controllers": ["rl_local"],
+                                                 "penetrations": [0.05], "seeds": [0],
+                                                 "policies": {"rl_local": "results/.policies/mine"}}}}
+    sweep = parse_sweep(data, "p.yaml")
+    with pytest.raises(ValueError, match=r"^stages\.evaluate\.policies\.rl_local: results/\.policies/mine: there is no"):
+        check_policy_paths(sweep, tmp_path)
+    (tmp_path / "results" / ".policies" / "mine").mkdir(parents=True)
+    check_policy_paths(sweep, tmp_path)  # now it exists
+    # the trial runs in its own directory: the relative path is taken from the sweep's root
+    options = _policy_options({"policy": "results/.policies/mine"}, {"root": str(tmp_path)})
+    assert options["policy"] == str(tmp_path / "results" / ".policies" / "mine")
+    assert _policy_options({"policy": "train:rl_local"}, {"root": str(tmp_path), "trials_dir": "t"})["policy"] == \
+        "train:rl_local"

@@ -29,6 +29,7 @@ from pathlib import Path
 from endurl.drivers.registry import PLATOON_CONTROLLERS, controller_envs, policy_of
 from endurl.envs.scenario import ring_rv_count as ring_platoon_size
 from endurl.experiments.schema import PPO_OPTIONS, STAGE_ORDER, Sweep, SweepError
+from endurl.experiments.tracking import local_policy_path
 from endurl.rl.options import for_role, role_of
 from endurl.sim.networks import BottleneckNetwork
 
@@ -427,6 +428,9 @@ def _policy_options(params: dict, context: dict | None = None) -> dict:
     if not params.get("policy"):
         return {}
     out = {"policy": f"models:/{params['policy_version']}" if params.get("policy_version") else params["policy"]}
+    local = local_policy_path(out["policy"], Path(context["root"])) if context and context.get("root") else None
+    if local is not None:  # a relative directory starts where the sweep's results do, not in the trial's
+        out["policy"] = str(local)
     if str(params["policy"]).startswith("train:") and context and context.get("trials_dir"):
         out["trials_dir"] = context["trials_dir"]
     if context and context.get("tracking_uri"):

@@ -47,6 +47,7 @@ from endurl.experiments.stages import STAGES, StagePlan, Trial, build_plan
 from endurl.experiments.tracking import (
     ResultStore,
     Tracker,
+    check_policy_paths,
     policy_model_name,
     record_files,
     remove_results,
@@ -367,6 +368,7 @@ class Driver:
     ray_started: bool = False
     concurrency: int = 1
     plan: list[StagePlan] = field(default_factory=list)
+    root: Path = REPO_ROOT  # where the sweep's relative paths (results, store, policies) start
 
     # -- records --------------------------------------------------------------------------------
     def all_trials(self) -> list[Trial]:
@@ -479,7 +481,8 @@ class Driver:
         """What each trial's process gets: its function and params, its directory, the tracking
         context, and whether it must fail (``ENDURL_FAIL_TRIALS``)."""
         patterns = failing_patterns()
-        context = {"sweep": self.sweep.name, "tracking_uri": self.tracker.uri, "experiment": self.sweep.experiment,
+        context = {"sweep": self.sweep.name, "root": str(self.root), "tracking_uri": self.tracker.uri,
+                   "experiment": self.sweep.experiment,
                    "artifact_root": self.tracker.artifact_root, "trials_dir": str(self.store.trials_dir),
                    "run_tags": self.tracker.run_tags(parent)}
         return [{"key": t.key, "function": t.function, "params": t.params, "context": context,
@@ -630,7 +633,8 @@ def run_sweep(sweep: Sweep, source: str, root: Path = REPO_ROOT, address: str | 
               verbose: bool = False, echo: Callable[[str], None] = print) -> int:
     """Validate availability, then run ``sweep``; returns the number of failed trials."""
     t0 = time.perf_counter()
-    try:  # models:/ policies must name registered versions before anything starts
+    try:  # policy directories must exist and models:/ policies name registered versions before anything starts
+        check_policy_paths(sweep, root)
         models = resolve_references(sweep, store_dir(sweep, root))
     except ValueError as e:
         raise SweepError(f"{source}: {e}") from None
@@ -649,7 +653,7 @@ def run_sweep(sweep: Sweep, source: str, root: Path = REPO_ROOT, address: str | 
         results.mkdir(parents=True, exist_ok=True)
         note = "\n\n".join(x for x in (sweep.description, f"Sweep file `{source}`; results in `{results}`.") if x)
         tracker.open_sweep(sweep_digest(sweep), note=note, files=[Path(source)])
-        driver = Driver(sweep, source, ResultStore(results), tracker, echo, address, verbose, plan=plan)
+        driver = Driver(sweep, source, ResultStore(results), tracker, echo, address, verbose, plan=plan, root=root)
         echo(f"sweep {sweep.name}: results in {results}, MLflow experiment {sweep.experiment!r} at {tracker.uri}")
         status = "KILLED"
         try:

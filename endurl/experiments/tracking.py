@@ -635,6 +635,30 @@ def model_references(sweep) -> list[tuple[str, str, str]]:
     return out
 
 
+def local_policy_path(ref: str, root: Path) -> Path | None:
+    """The directory a policy reference names on disk (a relative one from ``root``, where the
+    sweep's results and store live too), or None for ``train:``, ``models:/`` and MLflow run ids."""
+    text = str(ref)
+    if text.startswith(("train:", "models:")) or re.fullmatch(r"[0-9a-f]{32}", text):
+        return None
+    path = Path(text)
+    return path if path.is_absolute() else Path(root) / path
+
+
+def check_policy_paths(sweep, root: Path) -> None:
+    """``ValueError`` "<field>: <what is wrong>" for the first policy directory the sweep names
+    that does not exist (checked before anything starts)."""
+    for stage_name in ("evaluate", "stability"):
+        stage = getattr(sweep.stages, stage_name)
+        if stage is None or not stage.enabled:
+            continue
+        for controller, ref in stage.policies.items():
+            path = local_policy_path(ref, root)
+            if path is not None and not path.exists():
+                raise ValueError(f"stages.{stage_name}.policies.{controller}: {ref}: there is no such policy "
+                                 f"directory (relative paths start at {root})")
+
+
 def resolve_references(sweep, store_dir: Path) -> dict[str, str]:
     """``reference → NAME/VERSION`` for every ``models:/`` policy of ``sweep`` in the store at
     ``store_dir``; ``ValueError`` "<field>: <what is wrong>" for the first one that does not resolve
