@@ -300,7 +300,8 @@ def test_each_policy_can_have_its_own_recipe():
     assert trials[("endurl_safety", 0.2)]["follower_reward"] == "headway"
     assert (trials[("endurl_safety", 0.2)]["iterations"], trials[("endurl_safety", 0.2)]["leader_iterations"]) == (30, 50)
     local = trials[("rl_local", 0.05)]
-    assert local["perturb"] is True and local["train_batch_size"] == 4500 and "reward_accel" not in local
+    assert local["perturb"] is True and local["train_batch_size"] == 4500
+    assert local["reward_accel"] == "larger"  # RL+L charges its acceleration as the leader does
     msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "recipes": {"rl_local": {"iterations": 5}}}))
     assert "stages.train.recipes.rl_local" in msg and "not one of this stage's policies" in msg
     assert "stages.train.recipes.endurl_safety.iterations" in error_of(

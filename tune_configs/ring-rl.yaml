@@ -47,7 +47,7 @@ stages:
       endurl_safety: {follower_iterations: 10}
       endurl_efficiency: {iterations: 80, checkpoint_every: 10, penetrations: [0.05],
                           select_seeds: [1000, 1001, 1002, 1003]}
-      rl_local: {iterations: 100, select_seeds: []}
+      rl_local: {iterations: 100, select_seeds: [], reward_accel: commanded}   # the paper's: the leader's "larger" is not RL+L's
   evaluate:
     protocol: perturbed
     envs:
