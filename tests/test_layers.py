@@ -5,7 +5,6 @@ after every module has loaded)."""
 from __future__ import annotations
 
 import ast
-from pathlib import Path
 
 from conftest import ROOT
 

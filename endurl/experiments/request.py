@@ -25,7 +25,13 @@ from endurl.experiments.schema import (
     validation_errors,
 )
 from endurl.metrics.stability import STABLE_RUN_STEPS
-from endurl.sim.networks import BOTTLENECK_INFLOW_VEH_PER_H, RING_LENGTH_M, RING_VEHICLES, BottleneckNetwork, RingNetwork
+from endurl.sim.networks import (
+    BOTTLENECK_INFLOW_VEH_PER_H,
+    RING_LENGTH_M,
+    RING_VEHICLES,
+    BottleneckNetwork,
+    RingNetwork,
+)
 
 PROTOCOLS = ("perturbed", "stability")
 BOTTLENECK_FILL_STEPS = 500  # docs/method.md §7: the measured window starts here
