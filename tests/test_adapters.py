@@ -49,6 +49,21 @@ def test_desired_speed_changes_from_policy_are_rllibs_unsquash_onto_flows_bounds
     assert np.allclose(d, np.clip(lo + (mean + 1) * (hi - lo) / 2, lo, hi))
 
 
+def test_centred_desired_speed_changes_leave_the_speeds_alone_at_the_policys_zero():
+    flow, centred = DesiredSpeedCells(BottleneckNetwork()), DesiredSpeedCells(BottleneckNetwork(), "centred")
+    zero = np.zeros(flow.n_actions, np.float32)
+    assert np.allclose(flow.speed_changes(flow.from_policy(zero)), -0.25)  # FLOW's box: an untrained policy brakes
+    assert np.all(centred.speed_changes(centred.from_policy(zero)) == 0.0)
+    u = np.linspace(-2, 2, centred.n_actions).astype(np.float32)
+    d = centred.speed_changes(centred.from_policy(u))
+    assert d.min() == pytest.approx(flow.ACTION_LOW) and d.max() == pytest.approx(flow.ACTION_HIGH)  # FLOW's bounds
+    assert np.all(np.diff(d) >= 0) and np.allclose(d[u < 0], 1.5 * np.clip(u[u < 0], -1, 1))
+    centred.apply(np.full(centred.n_actions, -1.0))
+    assert np.allclose(centred.desired, 17.0 - 1.5)
+    with pytest.raises(ValueError, match="global_action"):
+        DesiredSpeedCells(BottleneckNetwork(), "symmetric")
+
+
 def test_every_learned_role_has_an_adapter():
     assert set(ADAPTERS) == {"leader", "dispersed", "follower", "local", "global"}
     assert DispersedAdapter(None).observation_space.shape == LeaderAdapter(None, 260.0).observation_space.shape == (9,)
@@ -72,7 +87,7 @@ case, tmp = sys.argv[1], Path(sys.argv[2])
 torch.manual_seed(0)
 
 
-def random_policy(role, controller, obs_space, act_space):
+def random_policy(role, controller, obs_space, act_space, spec_options=None):
     """A policy directory holding an untrained PPO RLModule, its means spread past ±1 (clipping)."""
     spec = PPOConfig().get_default_rl_module_spec()
     spec.observation_space, spec.action_space, spec.model_config = obs_space, act_space, model_config(role)
@@ -83,7 +98,7 @@ def random_policy(role, controller, obs_space, act_space):
     d = tmp / role
     module.save_to_path(str(d / "checkpoint" / "learner_group" / "learner" / "rl_module" / MODULE_ID[role]))
     (d / "policy.json").write_text(json.dumps({"controller": controller, "role": role, "module_id": MODULE_ID[role],
-                                               "obs_size": int(obs_space.shape[0])}))
+                                               "obs_size": int(obs_space.shape[0]), "spec": spec_options or {}}))
     return d
 
 
@@ -198,8 +213,9 @@ elif case == "dispersed":
         tally(sc, before, rv, deployed)
 else:  # global
     from endurl.envs.bottleneck import BottleneckGlobalEnv
-    env = BottleneckGlobalEnv(penetration=0.2, horizon_steps=120)
-    pdir = random_policy("global", "rl_global", env.observation_space, env.action_space)
+    # the centred action: the deployed controller must take it from the policy's spec
+    env = BottleneckGlobalEnv(penetration=0.2, horizon_steps=120, global_action="centred")
+    pdir = random_policy("global", "rl_global", env.observation_space, env.action_space, {"global_action": "centred"})
     policy = load_policy(pdir)
     ctrl = GlobalSpeedController(pdir, env.run.network)
     obs, _ = env.reset(seed=4)

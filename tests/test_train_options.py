@@ -11,6 +11,7 @@ import pytest
 from conftest import ROOT
 from pydantic import ValidationError
 
+from endurl.envs.adapters import GLOBAL_ACTIONS
 from endurl.envs.rewards import FOLLOWER_REWARDS, FORMING_PENALTIES, REWARD_ACCELS
 from endurl.envs.rewards import RL_LOCAL_ACCEL_WEIGHT as REWARDS_LOCAL_ACCEL_WEIGHT
 from endurl.experiments.schema import PPOOptions, SweepError, TrainStage, parse_sweep
@@ -23,6 +24,7 @@ from endurl.rl.options import (
     TTC_PENALTY_BELOW_S,
     FollowerReward,
     FormingPenalty,
+    GlobalAction,
     RewardAccel,
     TrainOptions,
 )
@@ -35,7 +37,8 @@ SET = {"lr": {"lr": 1e-4}, "entropy_coeff": {"entropy_coeff": (0.01, 0.001)},
        "ttc_penalty_below_s": {"ttc_penalty": True, "ttc_penalty_below_s": 3.0},
        "ring_length_range_m": {"ring_length_range_m": (220.0, 270.0)},
        "local_accel_weight": {"local_accel_weight": 0.25},
-       "follower_reward": {"follower_reward": "headway"}, "select_seeds": {"select_seeds": (1000,)},
+       "follower_reward": {"follower_reward": "headway"}, "global_action": {"global_action": "centred"},
+       "select_seeds": {"select_seeds": (1000,)},
        "checkpoint_every": {"checkpoint_every": 5}}
 # (controller, env, penetration) → role
 POLICIES = {("endurl_safety", "ring", 0.05): "leader", ("endurl_efficiency", "ring", 0.05): "leader",
@@ -54,8 +57,8 @@ def test_defaults_and_one_row_per_option():
     assert list(ROLE_OPTIONS) == list(TrainOptions.model_fields) == list(SET)
     assert all(set(use.roles) <= set(ROLES) and set(use.env) <= set(use.roles) for use in ROLE_OPTIONS.values())
     # the enumerations are the envs' (which keep their own cheap check)
-    assert (get_args(RewardAccel), get_args(FormingPenalty), get_args(FollowerReward)) == \
-        (REWARD_ACCELS, FORMING_PENALTIES, FOLLOWER_REWARDS)
+    assert (get_args(RewardAccel), get_args(FormingPenalty), get_args(FollowerReward), get_args(GlobalAction)) == \
+        (REWARD_ACCELS, FORMING_PENALTIES, FOLLOWER_REWARDS, GLOBAL_ACTIONS)
     assert TTC_PENALTY_BELOW_S == CRITICAL_TTC_S
     assert TrainOptions().local_accel_weight == REWARDS_LOCAL_ACCEL_WEIGHT
     # TrainSpec is the options plus the structure; lists are taken for tuples

@@ -165,6 +165,15 @@ class LocalAdapter(AccelerationAdapter):
         return rl_local_observations(state, rv_indices)
 
 
+GLOBAL_ACTIONS = ("flow", "centred")  # RL+G's action spaces (DesiredSpeedCells)
+
+
+def check_global_action(which: str) -> str:
+    if which not in GLOBAL_ACTIONS:
+        raise ValueError(f"global_action: must be one of {', '.join(GLOBAL_ACTIONS)}, got {which!r}")
+    return which
+
+
 class DesiredSpeedCells:
     """RL+G's view and command of the bottleneck by cells (segment × lane; docs/method.md §3).
 
@@ -173,19 +182,26 @@ class DesiredSpeedCells:
     cell: vehicle count / 10, mean speed / 17 m/s of all vehicles and of the RVs (0 when empty),
     plus the outflow of the last 20 s / 3600 veh/h (169 numbers). Controlled cells: the approach,
     the pre-merge edge and the middle section (32 cells), whose desired speed each step changes by
-    the action (m/s, in [−1.5, 1], FLOW's bounds) within [0, 17] m/s. An RV in a controlled cell
-    drives the IDM with that desired speed (the one IDM, ``v0`` per RV); elsewhere the plain IDM.
+    the action within [0, 17] m/s. An RV in a controlled cell drives the IDM with that desired
+    speed (the one IDM, ``v0`` per RV); elsewhere the plain IDM.
+
+    ``action`` (docs/method.md §3, §8): "flow" is FLOW's action space, the change in m/s in
+    [−1.5, 1]; RLlib's normalised output 0 (an untrained policy's mean) unsquashes to −0.25 m/s
+    per step, which empties every cell's desired speed in ~34 s. "centred" is the policy's
+    normalised output u in [−1, 1] itself, mapped to 1.5·u m/s below 0 and u m/s above (the same
+    bounds), so that u = 0 leaves the desired speeds alone.
     """
 
     role = "global"
     SPLITS = (1, 2, 1, 2, 1)  # segments per edge
     CONTROLLED_EDGES = (1, 2, 3)  # approach, pre_merge, middle
-    ACTION_LOW, ACTION_HIGH = -1.5, 1.0
+    ACTION_LOW, ACTION_HIGH = -1.5, 1.0  # m/s per step, FLOW's bounds
     COUNT_SCALE = 10.0
     OUTFLOW_WINDOW_S = 20.0
 
-    def __init__(self, network: BottleneckNetwork) -> None:
+    def __init__(self, network: BottleneckNetwork, action: str = "flow") -> None:
         self.network = network
+        self.action = check_global_action(action)
         self.speed_limit = network.speed_limit_mps
         bounds, lanes, controlled = [], [], []
         x = 0.0
@@ -214,7 +230,16 @@ class DesiredSpeedCells:
         return gym.spaces.Box(0.0, 100.0, shape=(self.obs_size,), dtype=np.float32)
 
     def action_space(self) -> gym.spaces.Box:
-        return gym.spaces.Box(self.ACTION_LOW, self.ACTION_HIGH, shape=(self.n_actions,), dtype=np.float32)
+        low, high = (self.ACTION_LOW, self.ACTION_HIGH) if self.action == "flow" else (-1.0, 1.0)
+        return gym.spaces.Box(low, high, shape=(self.n_actions,), dtype=np.float32)
+
+    def speed_changes(self, action) -> np.ndarray:
+        """The desired-speed change (m/s) of each controlled cell for an ``action`` of :meth:`action_space`."""
+        a = np.asarray(action, dtype=float).reshape(-1)
+        if self.action == "flow":
+            return np.clip(a, self.ACTION_LOW, self.ACTION_HIGH)
+        u = np.clip(a, -1.0, 1.0)
+        return np.where(u < 0, -self.ACTION_LOW * u, self.ACTION_HIGH * u)
 
     def cells(self, state: VehicleState) -> np.ndarray:
         """Cell index of every vehicle of ``state`` (lanes clipped to the segment's)."""
@@ -241,15 +266,15 @@ class DesiredSpeedCells:
         return obs
 
     def from_policy(self, output: np.ndarray) -> np.ndarray:
-        """The desired-speed changes of the policy's normalised output: RLlib's own ``unsquash_action``
-        onto :meth:`action_space`."""
+        """The action of the policy's normalised output: RLlib's own ``unsquash_action`` onto
+        :meth:`action_space`, as in training."""
         from ray.rllib.utils.spaces.space_utils import unsquash_action
 
         return unsquash_action(np.asarray(output), self.action_space())
 
     def apply(self, action) -> None:
-        """Change each controlled cell's desired speed by ``action`` (m/s), within [0, 17]."""
-        d = np.clip(np.asarray(action, dtype=float).reshape(-1), self.ACTION_LOW, self.ACTION_HIGH)
+        """Change each controlled cell's desired speed by :meth:`speed_changes` of ``action``, within [0, 17] m/s."""
+        d = self.speed_changes(action)
         if d.shape != (self.n_actions,):
             raise ValueError(f"action: expected {self.n_actions} desired-speed changes, got shape {np.shape(action)}")
         self.desired = np.clip(self.desired + d, 0.0, self.speed_limit)

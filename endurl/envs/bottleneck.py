@@ -67,9 +67,9 @@ class BottleneckGlobalEnv(gym.Env):
 
     def __init__(self, penetration: float = BOTTLENECK_TRAIN_PENETRATION,
                  inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H, warmup_steps: int = BOTTLENECK_WARMUP_STEPS,
-                 horizon_steps: int = BOTTLENECK_HORIZON_STEPS) -> None:
+                 horizon_steps: int = BOTTLENECK_HORIZON_STEPS, global_action: str = "flow") -> None:
         self.run = BottleneckRun(inflow_veh_per_h, penetration, warmup_steps, horizon_steps)
-        self.cells = DesiredSpeedCells(self.run.network)
+        self.cells = DesiredSpeedCells(self.run.network, global_action)
         self.observation_space = self.cells.observation_space()
         self.action_space = self.cells.action_space()
 

@@ -266,7 +266,8 @@ class GlobalSpeedController:
     def __init__(self, policy_dir: Path, network) -> None:
         self.policy_dirs = {"global": policy_dir}
         self.policy = load_policy(policy_dir)
-        self.cells = DesiredSpeedCells(network)
+        # the action space it was trained on (policies from before the option: FLOW's)
+        self.cells = DesiredSpeedCells(network, self.policy.info.meta.get("spec", {}).get("global_action", "flow"))
         if self.policy.obs_size != self.cells.obs_size:
             raise ValueError(f"policy: {policy_dir} observes {self.policy.obs_size} numbers, the bottleneck's cells "
                              f"{self.cells.obs_size}")

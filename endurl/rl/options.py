@@ -35,6 +35,7 @@ RING_LEADER_ROLES = ("leader", "follower")
 RewardAccel = Literal["commanded", "realised", "larger"]  # endurl/envs/rewards.py REWARD_ACCELS
 FormingPenalty = Literal["always", "accelerating"]  # endurl/envs/rewards.py FORMING_PENALTIES
 FollowerReward = Literal["paper", "headway"]  # endurl/envs/rewards.py FOLLOWER_REWARDS
+GlobalAction = Literal["flow", "centred"]  # endurl/envs/adapters.py GLOBAL_ACTIONS
 Seed = Annotated[int, Field(ge=0, lt=2**31)]
 NonNegative = Annotated[float, Field(ge=0)]
 
@@ -113,6 +114,10 @@ class TrainOptions(BaseModel):
     the paper's 4 makes crawling the optimum here, docs/method.md §8)"""
     follower_reward: FollowerReward = "paper"
     """platoon followers: the reward of docs/method.md §5 ("paper") or its "headway" form (§8)"""
+    global_action: GlobalAction = "flow"
+    """RL+G: its action, FLOW's desired-speed change in [−1.5, 1] m/s ("flow") or the same bounds
+    centred on the policy's 0, so that an untrained policy leaves the desired speeds alone
+    ("centred"; endurl/envs/adapters.py DesiredSpeedCells, docs/method.md §8)"""
     select_seeds: Annotated[tuple[Seed, ...], Field(strict=False), AfterValidator(_unique)] = ()
     """ring roles: validation seeds (never the evaluation's) on which every checkpoint is evaluated
     under the perturbed protocol; the policy keeps the best one (endurl/experiments/selection.py).
@@ -169,6 +174,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "ring_length_range_m": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
     "local_accel_weight": OptionUse("RL+L", ("local",), env=("local",)),
     "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
+    "global_action": OptionUse("RL+G", ("global",), env=("global",)),
     "select_seeds": OptionUse("a ring role (leader, follower, local)", RING_ROLES),
     "checkpoint_every": OptionUse(),
 }
