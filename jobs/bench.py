@@ -9,6 +9,7 @@ measured after the road has filled. Each measurement runs in a fresh process.
     python jobs/bench.py            # readable table
     python jobs/bench.py --json     # one JSON object
     python jobs/bench.py --training 120   # + PPO training throughput of the ring leader (endurl.rl.bench)
+    python jobs/bench.py --training --env ring bottleneck --json   # + the bottleneck's RVs (120 s each)
 """
 from __future__ import annotations
 
@@ -92,17 +93,21 @@ def bench_core() -> dict:
     return out
 
 
-def _training(seconds: float, queue) -> None:
+TRAINING_KEYS = {"ring": "ring_leader_training", "bottleneck": "bottleneck_training"}
+
+
+def _training(seconds: float, env: str, queue) -> None:
     from endurl.rl.bench import bench_training, profile_env_step
 
-    queue.put({"env_step_profile": profile_env_step(), **bench_training(seconds)})
+    profile = {"env_step_profile": profile_env_step()} if env == "ring" else {}
+    queue.put({**profile, **bench_training(seconds, env=env)})
 
 
-def bench_rl_training(seconds: float) -> dict:
-    """PPO training env steps/s of the ring leader, in a fresh process."""
+def bench_rl_training(seconds: float, env: str = "ring") -> dict:
+    """PPO training env steps/s of the ring leader or of the bottleneck's RVs, in a fresh process."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_training, args=(seconds, q))
+    p = ctx.Process(target=_training, args=(seconds, env, q))
     p.start()
     out = q.get(timeout=seconds + 900)
     p.join()
@@ -119,15 +124,21 @@ def bench_csc() -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--training", type=float, metavar="SECONDS", default=None,
-                    help="also measure PPO training throughput of the ring leader for SECONDS")
+    ap.add_argument("--training", type=float, metavar="SECONDS", nargs="?", const=120.0, default=None,
+                    help="also measure PPO training throughput for SECONDS (default 120) per --env")
+    ap.add_argument("--env", nargs="+", choices=tuple(TRAINING_KEYS), default=["ring"],
+                    help="with --training: the ring leader, the bottleneck's dispersed RVs (20 %%), or both")
     ap.add_argument("--only", choices=("core", "csc"), help="run one part only")
     args = ap.parse_args(argv)
+    if args.training is not None and not args.training > 0:
+        ap.error(f"--training: SECONDS must be positive, got {args.training:g}")
+    if args.env != ["ring"] and args.training is None:
+        ap.error("--env: says which training to measure; give --training with it")
     result = bench_core() if args.only in (None, "core") else {}
     if args.only in (None, "csc"):
         result["csc"] = bench_csc()
-    if args.training:
-        result["ring_leader_training"] = bench_rl_training(args.training)
+    for env in args.env if args.training else ():
+        result[TRAINING_KEYS[env]] = bench_rl_training(args.training, env)
     if args.json:
         print(json.dumps(result))
         return 0
@@ -140,13 +151,15 @@ def main(argv: list[str] | None = None) -> int:
     print("(steps per second; vs raw = platform / raw, vs TraCI = platform / TraCI)")
     if "csc" in result:
         print("CSC inference, µs per RV-step: " + ", ".join(f"{k.split('_')[-2]} RVs {v}" for k, v in result["csc"].items()))
-    if args.training:
-        t = result["ring_leader_training"]
-        print(f"PPO training, ring leader: {t['env_steps_per_s']:.0f} env steps/s over {t['wall_s']:.0f} s "
+    for env in args.env if args.training else ():
+        t = result[TRAINING_KEYS[env]]
+        what = "ring leader" if env == "ring" else f"bottleneck RVs at {t['penetration']:.0%}"
+        print(f"PPO training, {what}: {t['env_steps_per_s']:.0f} env steps/s over {t['wall_s']:.0f} s "
               f"({t['env_steps']} steps, {t['num_envs_per_env_runner']} sub-envs, load {t['load_average_1min_before']}); "
               f"reference {t['reference_steps_per_s']:.0f} steps/s → ratio {t['ratio_to_reference']:.2f}")
-        prof = t["env_step_profile"]
-        print("  one env step (µs): " + ", ".join(f"{k[:-3]} {v}" for k, v in prof.items() if k.endswith("_us")))
+        if "env_step_profile" in t:
+            prof = t["env_step_profile"]
+            print("  one env step (µs): " + ", ".join(f"{k[:-3]} {v}" for k, v in prof.items() if k.endswith("_us")))
     return 0
 
 

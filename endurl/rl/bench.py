@@ -1,13 +1,15 @@
-"""Training throughput of the ring leader: environment steps per second of PPO
-training on this machine, and where the time goes.
+"""Training throughput: environment steps per second of PPO training on this machine, and
+where the time goes.
 
 :func:`bench_training` trains the ring safety+stability leader (the configuration of docs/method.md §5, full
 2500-step warm-up and 4500-step horizon) for about ``seconds`` and reports env steps/s over
 whole training iterations (sampling + learning, the warm-up inside ``reset`` included in the
 wall time but not counted as steps) and the learner's time per iteration, against the
-reference 11.7 M steps in 16,007 s on 6 workers (≈ 730 steps/s). :func:`profile_env_step`
-times one env's step in parts (SUMO + IDM, CSC zone + stage, observation, reward) in this
-process. ``jobs/bench.py`` calls both in fresh processes.
+reference 11.7 M steps in 16,007 s on 6 workers (≈ 730 steps/s). With ``env="bottleneck"`` it
+trains the bottleneck's dispersed safety+stability RVs instead (one multi-agent env, every RV
+an agent, at ``penetration``, default 20 %), against the reference's 4.52 M steps in 12,286 s
+(≈ 370 steps/s). :func:`profile_env_step` times one ring env's step in parts (SUMO + IDM, CSC
+zone + stage, observation, reward) in this process. ``jobs/bench.py`` calls both in fresh processes.
 """
 from __future__ import annotations
 
@@ -17,14 +19,19 @@ import time
 REFERENCE_STEPS = 11.7e6
 REFERENCE_SECONDS = 16007.0
 REFERENCE_STEPS_PER_S = REFERENCE_STEPS / REFERENCE_SECONDS  # ≈ 731
+# the reference's bottleneck training: 4.52 M env steps in 12,286 s
+REFERENCE_BOTTLENECK_STEPS_PER_S = 4.52e6 / 12286.0  # ≈ 368
+BENCH_ENVS = ("ring", "bottleneck")
 
 
 def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int | None = None, num_env_runners: int = 0,
-                   train_batch_size: int = 9000, controller: str = "endurl_safety", warmup_iterations: int = 1,
-                   csc=None) -> dict:
-    """PPO training throughput (env steps/s) of the ring leader over ``seconds`` of training
-    (after ``warmup_iterations`` untimed iterations that start the sub-envs); the training
-    defaults of :class:`endurl.rl.config.TrainSpec` (16 sub-envs) unless told otherwise."""
+                   train_batch_size: int | None = None, controller: str = "endurl_safety", warmup_iterations: int = 1,
+                   csc=None, env: str = "ring", penetration: float | None = None) -> dict:
+    """PPO training throughput (env steps/s) of the ring leader (``env="ring"``) or of the
+    bottleneck's dispersed RVs (``env="bottleneck"``) over ``seconds`` of training (after
+    ``warmup_iterations`` untimed iterations that start the sub-envs); the training defaults of
+    :class:`endurl.rl.config.TrainSpec` (ring: 16 sub-envs, batch 9000; bottleneck: one
+    multi-agent env, batch 2600) unless told otherwise."""
     import torch
 
     from endurl.rl.config import TrainSpec, ppo_config
@@ -32,12 +39,15 @@ def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int | None = 
 
     if not (isinstance(seconds, (int, float)) and seconds > 0):
         raise ValueError(f"seconds: must be a positive number, got {seconds!r}")
+    if env not in BENCH_ENVS:
+        raise ValueError(f"env: must be one of {', '.join(BENCH_ENVS)}, got {env!r}")
+    given = {"num_envs_per_env_runner": num_envs_per_env_runner, "train_batch_size": train_batch_size,
+             "penetration": penetration if penetration is not None else (0.2 if env == "bottleneck" else None)}
+    spec = TrainSpec(controller, env=env, iterations=10**6, num_env_runners=num_env_runners, csc=csc,
+                     **{k: v for k, v in given.items() if v is not None})
     torch.set_num_threads(1)
     started = _ensure_ray()
-    sub_envs = {} if num_envs_per_env_runner is None else {"num_envs_per_env_runner": num_envs_per_env_runner}
-    spec = TrainSpec(controller, iterations=10**6, num_env_runners=num_env_runners, train_batch_size=train_batch_size,
-                     csc=csc, **sub_envs)
-    num_envs_per_env_runner = spec.num_envs_per_env_runner
+    num_envs_per_env_runner = 1 if spec.multi_agent else spec.num_envs_per_env_runner
     algo = ppo_config(spec).build_algo()
     try:
         for _ in range(warmup_iterations):
@@ -59,14 +69,16 @@ def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int | None = 
 
             ray.shutdown()
     rate = steps / wall
+    reference = REFERENCE_STEPS_PER_S if env == "ring" else REFERENCE_BOTTLENECK_STEPS_PER_S
     return {
+        "env": env, "role": spec.role, "penetration": spec.penetration,
         "env_steps": int(steps), "wall_s": round(wall, 2), "iterations": iters,
         "env_steps_per_s": round(rate, 1), "learn_s_per_iteration": round(learn_s / iters, 3),
         "num_envs_per_env_runner": num_envs_per_env_runner, "num_env_runners": num_env_runners,
-        "train_batch_size": train_batch_size, "cpus": os.cpu_count(),
+        "train_batch_size": spec.train_batch_size, "cpus": os.cpu_count(),
         "load_average_1min_before": round(load0, 2), "load_average_1min_after": round(os.getloadavg()[0], 2),
-        "reference_steps_per_s": round(REFERENCE_STEPS_PER_S, 1),
-        "ratio_to_reference": round(rate / REFERENCE_STEPS_PER_S, 2),
+        "reference_steps_per_s": round(reference, 1),
+        "ratio_to_reference": round(rate / reference, 2),
     }
 
 
