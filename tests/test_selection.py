@@ -115,3 +115,33 @@ def test_the_selection_figure_draws_whatever_criterion_ran(tmp_path):
         csv = tmp_path / "selection.csv"
         pd.DataFrame(rows).to_csv(csv, index=False)
         assert selection_figure(csv, tmp_path / "s.png", None).stat().st_size > 0
+
+
+def bn(flow=1800.0, drac=2.0, collisions=0):
+    return {"throughput_veh_per_h": flow, "drac_worst": drac, "collisions": collisions}
+
+
+BN_IDM = bn(flow=1700.0, drac=3.2)  # the human baseline at 3600 veh/h on a validation seed
+
+
+def test_bottleneck_throughput_checkpoints_score_their_outflow_over_idms_when_collision_free():
+    from endurl.experiments.selection import bottleneck_selection_score as score
+
+    out = score([bn(flow=1870.0), bn(flow=2040.0)], [BN_IDM] * 2)
+    assert out["score"] == pytest.approx(1955 / 1700) and out["note"] == "eligible"
+    crash = score([bn(flow=3000.0, collisions=2), bn()], [BN_IDM] * 2)
+    assert crash["score"] is None and "2 collisions" in crash["note"]
+
+
+def test_bottleneck_safety_checkpoints_must_keep_the_road_moving_and_rank_by_drac():
+    from endurl.experiments.selection import bottleneck_selection_score as score
+
+    stopped = score([bn(flow=300.0, drac=0.5)] * 2, [BN_IDM] * 2, kind="safety")  # standing still: safe but useless
+    assert stopped["score"] is None and "throughput 0.18 × IDM's < 0.9" in stopped["note"]
+    every_seed = score([bn(drac=2.0), bn(drac=3.0)], [BN_IDM] * 2, kind="safety")
+    on_the_mean = score([bn(drac=1.0), bn(drac=3.5)], [BN_IDM] * 2, kind="safety")
+    assert every_seed["safer_every_seed"] and not on_the_mean["safer_every_seed"]
+    assert every_seed["score"] == pytest.approx(3.2 / 2.5 + 1) and on_the_mean["score"] == pytest.approx(3.2 / 2.25)
+    assert every_seed["score"] > on_the_mean["score"]
+    with pytest.raises(ValueError, match="kind"):
+        score([bn()], [BN_IDM], kind="fast")

@@ -1,9 +1,19 @@
-# The bottleneck's EnduRL RVs with a longer PPO budget than paper-small.yaml (25 minutes per
-# policy, the entropy schedule of docs/method.md §5), evaluated against IDM at 5 % and 40 % (the
-# protocol of docs/method.md §7).
-#   python jobs/launch.py tune_configs/bottleneck-rl.yaml
+# The bottleneck's learned RVs (docs/method.md §5, §3): EnduRL's dispersed safety+stability and
+# efficiency RVs (one shared policy per kind, every RV an agent) and RL+G, each trained at 20 %
+# and 3600 veh/h for a budget of env steps and kept at its best checkpoint on the validation
+# seeds 1000-1001 (never the evaluation's 0-1; endurl/experiments/selection.py: no collision,
+# safety+stability at ≥ 0.9 × IDM's throughput), then the perturbed protocol at 5-60 % against
+# IDM. Results: results/bottleneck-rl/ (a copy of one run is in docs/results/bottleneck-rl/).
+#
+#   .venv/bin/python jobs/launch.py tune_configs/bottleneck-rl.yaml
+#
+# Budgets are env steps: an iteration is 2600 steps (two 1300-step episodes), 50 iterations
+# 130 k steps, about 25 minutes of one shared core for the multi-agent RVs (docs/rl.md).
+# Where the recipe leaves the paper's settings:
+# - rl_global's global_action centred: FLOW's [−1.5, 1] m/s box brakes every cell to 0 under an
+#   untrained policy (docs/method.md §8); the centred box has the same bounds.
 name: bottleneck-rl
-description: bottleneck EnduRL RVs (safety+stability, efficiency) - 25-minute PPO, evaluation against IDM
+description: bottleneck EnduRL RVs (safety+stability, efficiency) and RL+G with checkpoint selection, against IDM at 5-60 %
 tracking:
   store: mlruns
 results_dir: results
@@ -11,20 +21,24 @@ ray:
   cpus_per_trial: 1
 stages:
   csc:
-    preset: paper
+    preset: quick              # a few minutes; reused by every sweep that asks for the same CSC
     envs: [bottleneck]
   train:
-    policies: [endurl_safety, endurl_efficiency]
+    policies: [endurl_safety, endurl_efficiency, rl_global]
     envs: [bottleneck]
     penetrations: [0.2]        # more RVs per episode: more samples for the one shared policy
-    iterations: 2000           # bounded by the time budget
-    time_budget_s: 1500
+    iterations: 50
+    checkpoint_every: 10
     num_env_runners: 0
+    select_seeds: [1000, 1001]
+    recipes:
+      rl_global: {global_action: centred, ppo: {num_envs_per_env_runner: 4}}
   evaluate:
+    protocol: perturbed
     envs:
       bottleneck: {inflows: [3600]}
-    controllers: [idm, endurl_safety, endurl_efficiency]
-    penetrations: [0.05, 0.4]
+    controllers: [idm, endurl_safety, endurl_efficiency, rl_global]
+    penetrations: [0.05, 0.2, 0.4, 0.6]
     seeds: [0, 1]
   report:
     figures: true

@@ -1,4 +1,4 @@
-"""Checkpoint selection of the ring's learned RVs on validation seeds (docs/rl.md).
+"""Checkpoint selection of the learned RVs on validation seeds (docs/rl.md).
 
 PPO's checkpoints of one run differ a lot in what the study measures (docs/rl.md: WAR swings
 between 0.3 and 0.95 from one snapshot to the next). Like the CSC keeps its best validation
@@ -29,6 +29,12 @@ frozen leader and must also be clean (no collision, SUMO overrides on < 1 % of R
 every follower ≥ 1 m behind the RV ahead. An efficiency checkpoint
 (:func:`efficiency_selection_score`) is scored by its ring throughput over IDM's, when clean; so is
 RL+L's, which must also stabilise the ring.
+
+In the bottleneck (:func:`bottleneck_selection_score`, the perturbed protocol at the inflow it
+trains at) a checkpoint with a collision is never eligible. An efficiency or RL+G checkpoint is
+scored by its throughput over IDM's; a safety+stability checkpoint must keep the throughput at
+0.9 × IDM's or more (standing still is the degenerate optimum there) and is scored by IDM's mean
+worst DRAC over its own, plus 1 when its worst DRAC is below IDM's on every validation seed.
 """
 from __future__ import annotations
 
@@ -134,6 +140,42 @@ def efficiency_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict], s
             "note": "; ".join(why) if why else "eligible"}
 
 
+MIN_SAFETY_THROUGHPUT_RATIO = 0.9  # a bottleneck safety+stability checkpoint keeps ≥ 0.9 × IDM's outflow
+BOTTLENECK_SCORES = ("throughput", "safety")
+
+
+def bottleneck_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict], kind: str = "throughput") -> dict:
+    """A bottleneck checkpoint from its perturbed-protocol runs on the validation seeds against
+    IDM's on the same seeds: ``kind`` "throughput" (EnduRL efficiency, RL+G) scores mean
+    throughput over IDM's; "safety" (EnduRL safety+stability) scores IDM's mean worst DRAC over
+    the checkpoint's (> 1: safer), + 1 when below IDM's on every seed, and needs throughput ≥
+    ``MIN_SAFETY_THROUGHPUT_RATIO`` × IDM's. A collision makes a checkpoint ineligible."""
+    if kind not in BOTTLENECK_SCORES:
+        raise ValueError(f"kind: must be one of {', '.join(BOTTLENECK_SCORES)}, got {kind!r}")
+    if not runs or len(idm_runs) != len(runs):
+        raise ValueError(f"idm_runs: need one IDM run per validation seed ({len(runs)}), got {len(idm_runs)}")
+    flow, idm_flow = _values(runs, "throughput_veh_per_h"), _values(idm_runs, "throughput_veh_per_h")
+    ratio = (sum(flow) / len(flow)) / (sum(idm_flow) / len(idm_flow))
+    dracs, idm_dracs = _values(runs, "drac_worst"), _values(idm_runs, "drac_worst")
+    drac_mean, idm_drac_mean = sum(dracs) / len(dracs), sum(idm_dracs) / len(idm_dracs)
+    crashes = sum(int(r.get("collisions") or 0) for r in runs)
+    why = [f"{crashes} collisions"] if crashes else []
+    if not math.isfinite(ratio):
+        why.append("throughput undefined")
+    out = {"throughput_ratio": ratio, "throughput_mean": sum(flow) / len(flow),
+           "idm_throughput_mean": sum(idm_flow) / len(idm_flow), "drac_worst_mean": drac_mean,
+           "idm_drac_worst_mean": idm_drac_mean, "collisions": crashes}
+    if kind == "throughput":
+        return {**out, "score": None if why else ratio, "note": "; ".join(why) if why else "eligible"}
+    if not ratio >= MIN_SAFETY_THROUGHPUT_RATIO:
+        why.append(f"throughput {ratio:.2f} × IDM's < {MIN_SAFETY_THROUGHPUT_RATIO:g}")
+    if not (math.isfinite(drac_mean) and drac_mean > 0):
+        why.append("worst DRAC undefined")
+    safer_every_seed = all(d < i for d, i in zip(dracs, idm_dracs))  # NaN compares False
+    score = idm_drac_mean / drac_mean + (1.0 if safer_every_seed else 0.0) if not why else None
+    return {**out, "score": score, "safer_every_seed": safer_every_seed, "note": "; ".join(why) if why else "eligible"}
+
+
 def _values(runs: Sequence[dict], key: str) -> list[float]:
     return [float(r[key]) if r.get(key) is not None else math.nan for r in runs]
 
@@ -149,8 +191,12 @@ def _table_mean(values: Sequence[float]) -> float:
 
 def checkpoint_validator(spec) -> Callable[[Path], dict]:
     """The scorer of ``spec``'s checkpoints (a :class:`endurl.rl.config.TrainSpec` with
-    ``select_seeds``): :func:`ring_checkpoint_validator` on its validation seeds at the penetration it
-    trains for. ``endurl.rl.train.train_policy(validator=checkpoint_validator)``."""
+    ``select_seeds``): :func:`ring_checkpoint_validator` or :func:`bottleneck_checkpoint_validator`
+    on its validation seeds at the penetration it trains for.
+    ``endurl.rl.train.train_policy(validator=checkpoint_validator)``."""
+    if spec.env == "bottleneck":
+        return bottleneck_checkpoint_validator(spec.controller, spec.select_seeds, spec.inflow_veh_per_h,
+                                               spec.trained_penetration)
     return ring_checkpoint_validator(spec.controller, spec.select_seeds, spec.ring_length_m, spec.trained_penetration)
 
 
@@ -187,22 +233,6 @@ def ring_checkpoint_validator(controller: str, seeds: Sequence[int], ring_length
     The runs are made in a child process (one per validation; ``protocol_options`` must be JSON
     values): libsumo holds one simulation per process, and a follower's training env runs its
     SUMO in the training process."""
-    seeds = [int(s) for s in seeds]
-    if not seeds:
-        raise ValueError("select_seeds: give at least one validation seed")
-
-    idm: list[dict] = []  # the baseline on the validation seeds, run at the first call
-
-    def validate(policy_dir: Path) -> dict:
-        def run(name: str, options: dict) -> list[dict]:
-            return _run_elsewhere([{"env": "ring", "controller": name, "penetration": penetration, "seed": seed,
-                                    "protocol": "perturbed", "ring_length_m": ring_length_m, **options}
-                                   for seed in seeds])
-
-        if not idm:
-            idm.extend(run("idm", protocol_options))
-        return score(run(controller, {**protocol_options, "policy": str(policy_dir)}), idm)
-
     from endurl.envs.scenario import ring_rv_count
 
     if controller == "endurl_efficiency":
@@ -211,5 +241,39 @@ def ring_checkpoint_validator(controller: str, seeds: Sequence[int], ring_length
         score = partial(efficiency_selection_score, stable=True)
     else:
         score = selection_score if ring_rv_count(penetration) == 1 else platoon_selection_score
+    return _validator(score, {"env": "ring", "ring_length_m": ring_length_m}, controller, seeds, penetration,
+                      protocol_options)
+
+
+def bottleneck_checkpoint_validator(controller: str, seeds: Sequence[int], inflow_veh_per_h: float,
+                                    penetration: float, **protocol_options) -> Callable[[Path], dict]:
+    """``validator(policy_dir)`` of a bottleneck policy: the perturbed protocol at
+    ``inflow_veh_per_h`` and ``penetration`` on each of ``seeds``, scored by
+    :func:`bottleneck_selection_score` (safety for EnduRL safety+stability, throughput otherwise);
+    runs in a child process as :func:`ring_checkpoint_validator`'s."""
+    kind = "safety" if controller == "endurl_safety" else "throughput"
+    return _validator(partial(bottleneck_selection_score, kind=kind),
+                      {"env": "bottleneck", "inflow": inflow_veh_per_h}, controller, seeds, penetration,
+                      protocol_options)
+
+
+def _validator(score, network: dict, controller: str, seeds: Sequence[int], penetration: float,
+               protocol_options: dict) -> Callable[[Path], dict]:
+    """``validate(policy_dir)``: ``score`` of the checkpoint's runs on ``seeds`` against IDM's
+    (run at the first call) in the ``network`` options of ``evaluate``."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("select_seeds: give at least one validation seed")
+
+    idm: list[dict] = []  # the baseline on the validation seeds, run at the first call
+
+    def validate(policy_dir: Path) -> dict:
+        def run(name: str, options: dict) -> list[dict]:
+            return _run_elsewhere([{**network, "controller": name, "penetration": penetration, "seed": seed,
+                                    "protocol": "perturbed", **options} for seed in seeds])
+
+        if not idm:
+            idm.extend(run("idm", protocol_options))
+        return score(run(controller, {**protocol_options, "policy": str(policy_dir)}), idm)
 
     return validate

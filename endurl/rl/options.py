@@ -119,9 +119,9 @@ class TrainOptions(BaseModel):
     centred on the policy's 0, so that an untrained policy leaves the desired speeds alone
     ("centred"; endurl/envs/adapters.py DesiredSpeedCells, docs/method.md §8)"""
     select_seeds: Annotated[tuple[Seed, ...], Field(strict=False), AfterValidator(_unique)] = ()
-    """ring roles: validation seeds (never the evaluation's) on which every checkpoint is evaluated
-    under the perturbed protocol; the policy keeps the best one (endurl/experiments/selection.py).
-    Empty: the last iteration"""
+    """validation seeds (never the evaluation's) on which every checkpoint is evaluated under the
+    perturbed protocol; the policy keeps the best one (endurl/experiments/selection.py). Empty:
+    the last iteration"""
     checkpoint_every: Annotated[int, Field(ge=1), KeyRule(at_default=True, only_with="select_seeds")] = \
         CHECKPOINT_EVERY
     """iterations between checkpoints; with select_seeds each one is validated"""
@@ -175,7 +175,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "local_accel_weight": OptionUse("RL+L", ("local",), env=("local",)),
     "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
     "global_action": OptionUse("RL+G", ("global",), env=("global",)),
-    "select_seeds": OptionUse("a ring role (leader, follower, local)", RING_ROLES),
+    "select_seeds": OptionUse(),
     "checkpoint_every": OptionUse(),
 }
 
