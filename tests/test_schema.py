@@ -308,6 +308,27 @@ def test_each_policy_can_have_its_own_recipe():
         with_("stages.train", {"policies": ["endurl_safety"], "recipes": {"endurl_safety": {"iterations": 0}}}))
 
 
+def test_a_policy_trained_in_both_networks_can_have_a_bottleneck_recipe():
+    data = copy.deepcopy(BASE)
+    data["stages"]["train"] = {
+        "policies": ["endurl_safety", "rl_global"], "envs": ["ring", "bottleneck"], "penetrations": [0.05],
+        "bottleneck_penetrations": [0.2], "iterations": 50,
+        "recipes": {"endurl_safety": {"select_seeds": [1000, 1001, 1002, 1003], "ppo": {"initial_action_std": 0.3,
+                                                                                     "lr": 1e-4}},
+                    "rl_global": {"global_action": "centred"}},
+        "bottleneck_recipes": {"endurl_safety": {"select_seeds": [1000], "iterations": 40,
+                                                 "ppo": {"lr": 2e-4}}}}
+    plan = {sp.name: sp for sp in build_plan(parse_sweep(data), check_available=False)}
+    trials = {(t.params["policy"], t.params["env"]): t.params for t in plan["train"].trials}
+    ring, bn = trials[("endurl_safety", "ring")], trials[("endurl_safety", "bottleneck")]
+    assert (ring["select_seeds"], ring["iterations"], ring["lr"]) == ([1000, 1001, 1002, 1003], 50, 1e-4)
+    assert (bn["select_seeds"], bn["iterations"], bn["lr"]) == ([1000], 40, 2e-4)
+    assert bn["initial_action_std"] == 0.3  # the recipe's, where the bottleneck recipe is silent
+    assert trials[("rl_global", "bottleneck")]["global_action"] == "centred"
+    msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "bottleneck_recipes": {"rl_global": {}}}))
+    assert "stages.train.bottleneck_recipes.rl_global" in msg and "not one of this stage's policies" in msg
+
+
 def test_a_network_may_run_fewer_controllers_than_the_stage():
     grid = {"ring": {"densities": [85]}, "bottleneck": {"inflows": [3600], "controllers": ["idm"]}}
     sweep = parse_sweep(with_("stages.evaluate.envs", grid), "s.yaml")

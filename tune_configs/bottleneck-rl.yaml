@@ -9,7 +9,9 @@
 #
 # Budgets are env steps: an iteration is 2600 steps (two 1300-step episodes), 50 iterations
 # 130 k steps, about 25 minutes of one shared core for the multi-agent RVs (docs/rl.md).
-# Where the recipe leaves the paper's settings:
+# Where the recipe leaves the paper's settings (as tune_configs/ring-rl.yaml does):
+# - initial_action_std 0.3 (RLlib starts at 3 m/s² on ±3 m/s²) and entropy 0.01 → 0.001 (the
+#   paper's 0.1 → 0.01 is for millions of steps);
 # - rl_global's global_action centred: FLOW's [−1.5, 1] m/s box brakes every cell to 0 under an
 #   untrained policy (docs/method.md §8); the centred box has the same bounds.
 name: bottleneck-rl
@@ -31,6 +33,9 @@ stages:
     checkpoint_every: 10
     num_env_runners: 0
     select_seeds: [1000, 1001]
+    ppo:
+      entropy_coeff: [0.01, 0.001]
+      initial_action_std: 0.3
     recipes:
       rl_global: {global_action: centred, ppo: {num_envs_per_env_runner: 4}}
   evaluate:

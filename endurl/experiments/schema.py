@@ -254,13 +254,29 @@ class _TrainStage(Stage):
     ppo: PPOOptions | None = None
     # per policy: what its recipe sets differently from the stage (budget, options)
     recipes: dict[TrainableName, TrainRecipe] = {}
+    # per policy, in the bottleneck only: what differs there from its recipe (a policy trained in
+    # both networks, e.g. endurl_safety, needs other validation seeds or budgets in each)
+    bottleneck_recipes: dict[TrainableName, TrainRecipe] = {}
 
     @model_validator(mode="after")
     def _recipes_of_trained_policies(self) -> _TrainStage:
-        for name in self.recipes:
-            if name not in self.policies:
-                raise _FieldError(("stages", "train", "recipes", name), f"{name} is not one of this stage's policies")
+        for field in ("recipes", "bottleneck_recipes"):
+            for name in getattr(self, field):
+                if name not in self.policies:
+                    raise _FieldError(("stages", "train", field, name), f"{name} is not one of this stage's policies")
         return self
+
+    def recipe(self, policy: str, env: str) -> TrainRecipe | None:
+        """``policy``'s recipe in ``env``: its ``recipes`` entry, overridden key by key in the
+        bottleneck by its ``bottleneck_recipes`` entry."""
+        base, own = self.recipes.get(policy), self.bottleneck_recipes.get(policy) if env == "bottleneck" else None
+        if own is None or base is None:
+            return own or base
+        ppo = {**(base.ppo.model_dump(exclude_none=True) if base.ppo else {}),
+               **(own.ppo.model_dump(exclude_none=True) if own.ppo else {})}
+        merged = {**base.model_dump(exclude_none=True, exclude={"ppo"}),
+                  **own.model_dump(exclude_none=True, exclude={"ppo"})}
+        return type(base)(**merged, **({"ppo": ppo} if ppo else {}))
 
     def options(self) -> dict:
         """The training options not at their defaults (``ppo``'s included), as JSON values."""

@@ -269,12 +269,12 @@ def plan_train(sweep: Sweep) -> list[Phase]:
     options = cfg.options()
     trials: list[Trial] = []
     for policy in cfg.policies:
-        recipe = cfg.recipes.get(policy)
-        own_options, own_batch = recipe.overrides() if recipe is not None else ({}, {})
-        iterations = recipe.iterations if recipe is not None and recipe.iterations else cfg.iterations
         for env in cfg.envs:
             if env not in controller_envs(policy):
                 continue
+            recipe = cfg.recipe(policy, env)
+            own_options, own_batch = recipe.overrides() if recipe is not None else ({}, {})
+            iterations = recipe.iterations if recipe is not None and recipe.iterations else cfg.iterations
             rates = cfg.bottleneck_penetrations if env == "bottleneck" and cfg.bottleneck_penetrations else cfg.penetrations
             if recipe is not None and recipe.penetrations:
                 rates = recipe.penetrations

@@ -138,6 +138,36 @@ def simulation_runs(plan: list[StagePlan]) -> dict[str, int]:
     return out
 
 
+def training_env_steps(plan: list[StagePlan]) -> dict[str, int]:
+    """PPO env steps the plan's train stage asks for, by role (each distinct policy once; a
+    follower's 5 % leader is one of the plan's leaders or trained with it, and not counted again)."""
+    from endurl.rl.config import TrainSpec
+
+    policies: dict[str, tuple[str, int]] = {}
+    for sp in plan:
+        if sp.name != "train" or sp.status in ("absent", "disabled"):
+            continue
+        for t in (t for ph in sp.phases for t in ph.trials):
+            p = t.params
+            spec = TrainSpec(controller=p["policy"], env=p["env"], penetration=p["penetration"],
+                             iterations=p["iterations"], seed=p["seed"],
+                             **{k: p[k] for k in ("train_batch_size",) if k in p})
+            policies[spec.key()] = (spec.role, spec.iterations * spec.train_batch_size)
+    out: dict[str, int] = {}
+    for role, steps in policies.values():
+        out[role] = out.get(role, 0) + steps
+    return out
+
+
+def _training_line(steps: dict[str, int]) -> str:
+    from endurl.rl.bench import MEASURED_TRAINING_STEPS_PER_S as rate
+
+    core_h = sum(n / rate[role] for role, n in steps.items()) / 3600.0
+    parts = ", ".join(f"{role} {n / 1e6:.2f} M at {rate[role]:g}/s" for role, n in steps.items())
+    return (f"  PPO training: {sum(steps.values()) / 1e6:.2f} M env steps ({parts}: the env steps/s of one training "
+            f"trial measured on one core of a 2-core machine) ≈ {core_h:,.1f} core-hours")
+
+
 def _span(lo: int, hi: int) -> str:
     return f"{lo:,}" if lo == hi else f"{lo:,}–{hi:,}"
 
@@ -184,6 +214,9 @@ def describe_plan(sweep: Sweep, plan: list[StagePlan], done: set[str], cpus: flo
     runs = simulation_runs(plan)
     if any(runs.values()):
         lines.append(_runs_line(runs))
+    steps = training_env_steps(plan)
+    if steps:
+        lines.append(_training_line(steps))
     blocked = [sp for sp in plan if sp.status == "unavailable"]
     if blocked:
         lines.append("  this sweep cannot start yet: " + "; ".join(f"stages.{sp.name}: {sp.note}" for sp in blocked))
