@@ -135,7 +135,8 @@ def test_quick_and_paper_validate_and_quick_has_every_stage():
 
 
 def test_paper_grid_has_the_papers_cells():
-    """docs/method.md §7: 2 envs × 7 controllers × 4 rates × 5 seeds, plus IDM, plus Table I."""
+    """docs/method.md §7: 2 envs × 7 controllers × 4 rates × 5 seeds, plus IDM, plus Table I; the
+    ring also has the shielded EnduRL leader as a row of its own."""
     paper = load_sweep(ROOT / "tune_configs" / "paper.yaml")
     plan = {sp.name: sp for sp in build_plan(paper, check_available=False)}
     ev = plan["evaluate"].trials
@@ -145,9 +146,10 @@ def test_paper_grid_has_the_papers_cells():
     assert {p for _, _, p in cells} == {0.05, 0.2, 0.4, 0.6}
     for env, rl in (("ring", "rl_local"), ("bottleneck", "rl_global")):
         ctrl = {c for e, c, _ in cells if e == env}
-        assert ctrl - {"idm"} == {"fs", "piws", "bcm", "lacc", rl, "endurl_safety", "endurl_efficiency"}
+        shielded = {"endurl_safety_shielded"} if env == "ring" else set()
+        assert ctrl - {"idm"} == {"fs", "piws", "bcm", "lacc", rl, "endurl_safety", "endurl_efficiency", *shielded}
         assert "idm" in ctrl
-    assert len(ev) == 2 * 7 * 4 * 5 + 2 * 4 * 5
+    assert len(ev) == 2 * 7 * 4 * 5 + 2 * 4 * 5 + 4 * 5
     assert len({t.key for t in ev}) == len(ev)
     st = plan["stability"].trials
     assert {t.params["density"] for t in st} == {81.0}
@@ -215,14 +217,18 @@ def test_launcher_rejects_bad_sweeps_fast_with_one_line(tmp_path, edit, field):
 def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_grids():
     """docs/method.md §7: CSC collection + evaluation + stabilisation (+ PPO training episodes, each a
     full SUMO run, counted once per distinct policy) ≥ 1500."""
-    from endurl.experiments.sweep import simulation_runs
+    from endurl.experiments.sweep import simulation_runs, training_env_steps
 
     paper = load_sweep(ROOT / "tune_configs" / "paper.yaml")
     runs = simulation_runs(build_plan(paper, check_available=False))
-    assert runs["csc_collection"] == 8 * 3 + 4 * 4 and runs["evaluation"] == 320
+    assert runs["csc_collection"] == 8 * 3 + 4 * 4 and runs["evaluation"] == 340
     assert runs["stabilisation_min"] == 30 and runs["stabilisation_max"] == 5 * 13 * 5 + 5  # IDM runs once
-    # ring: 2 leaders + 2 followers + RL+L at 9000/4500; bottleneck: 2 kinds × 4 rates + 4 RL+G at 2600/1300
-    assert runs["training_episodes"] == 5 * 1000 * 2 + 12 * 1000 * 2
+    # ring: 2 leaders + RL+L of 1300 iterations and 2 followers of 300, 9000/4500 episodes each;
+    # bottleneck: 2 kinds × 4 rates + 4 RL+G of 1740 iterations, 2600/1300
+    assert runs["training_episodes"] == (3 * 1300 + 2 * 300) * 2 + 12 * 1740 * 2
+    steps = training_env_steps(build_plan(paper, check_available=False))
+    assert steps == {"leader": 2 * 1300 * 9000, "follower": 2 * 300 * 9000, "local": 1300 * 9000,
+                     "dispersed": 8 * 1740 * 2600, "global": 4 * 1740 * 2600}
     total = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_min"] + runs["training_episodes"]
     assert total >= 1500 and not runs["training_time_bounded"]
 

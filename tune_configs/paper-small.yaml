@@ -1,5 +1,7 @@
-# The paper's study at laptop scale (docs/method.md §7): the grids of paper.yaml with 2 seeds, and PPO
-# budgets of 10 minutes per policy, so that the whole study finishes within 2 hours on 2 cores.
+# The paper's study at laptop scale (docs/method.md §7): the grids of paper.yaml with 2 seeds, and
+# the recipes of tune_configs/ring-rl.yaml and tune_configs/bottleneck-rl.yaml (budgets in env
+# steps, each policy under 30 minutes of one core, checkpoints selected on validation seeds), so
+# that the whole study fits in about 2.5 hours on 2 cores.
 #   python jobs/launch.py tune_configs/paper-small.yaml        # resumable: rerun after an interruption
 # The CSC is paper.yaml's (preset paper); a CSC trained by paper-csc.yaml or paper.yaml is reused.
 # Policies: ring leaders at 5 % (both kinds), the shared platoon followers at 20 % (they also drive
@@ -7,7 +9,7 @@
 # RL+G, trained at 20 % and used at every rate. Results: results/paper-small/; what to expect:
 # docs/results/paper-small/.
 name: paper-small
-description: EnduRL paper study, small - the paper's grids with 2 seeds and 10-minute PPO budgets
+description: EnduRL paper study, small - the paper's grids with 2 seeds and the 2-core recipes
 tracking:
   store: mlruns
 results_dir: results
@@ -20,18 +22,34 @@ stages:
   train:
     policies: [endurl_safety, endurl_efficiency, rl_local, rl_global]
     envs: [ring, bottleneck]
-    penetrations: [0.05, 0.2]         # ring: the 5 % leader, the followers at 20 %; RL+L at 5 %
+    penetrations: [0.05, 0.2]         # ring: the 5 % leaders, the followers at 20 %; RL+L at 5 %
     bottleneck_penetrations: [0.2]    # one dispersed-RV policy per kind, and RL+G
-    iterations: 2000                  # bounded by the time budget
-    time_budget_s: 600
+    iterations: 50                    # ring 450 k env steps (9000 per iteration), bottleneck 130 k (2600)
+    checkpoint_every: 5
     num_env_runners: 0
+    perturb: true                     # the ring recipes (tune_configs/ring-rl.yaml says why each)
+    reward_accel: larger
+    follower_reward: headway
+    select_seeds: [1000, 1001, 1002, 1003, 1004, 1005]
     ppo:
       entropy_coeff: [0.01, 0.001]
+      initial_action_std: 0.3
+    recipes:
+      endurl_safety: {follower_iterations: 10}
+      endurl_efficiency: {iterations: 80, checkpoint_every: 10, follower_iterations: 10,
+                          select_seeds: [1000, 1001, 1002, 1003]}
+      rl_local: {iterations: 100, select_seeds: [], reward_accel: commanded}
+      rl_global: {global_action: centred, checkpoint_every: 10, select_seeds: [1000, 1001],
+                  ppo: {num_envs_per_env_runner: 4}}
+    bottleneck_recipes:               # tune_configs/bottleneck-rl.yaml's
+      endurl_safety: {checkpoint_every: 10, select_seeds: [1000, 1001]}
+      endurl_efficiency: {iterations: 50, select_seeds: [1000, 1001]}
   evaluate:
     envs:
       ring: {densities: [84.615]}      # 22000 / 84.615 = 260 m (docs/method.md §1.1)
       bottleneck: {inflows: [3600]}
-    controllers: [idm, fs, piws, bcm, lacc, rl_local, rl_global, endurl_safety, endurl_efficiency]
+    controllers: [idm, fs, piws, bcm, lacc, rl_local, rl_global, endurl_safety, endurl_safety_shielded,
+                  endurl_efficiency]
     penetrations: [0.05, 0.2, 0.4, 0.6]
     seeds: [0, 1]
   stability:

@@ -20,13 +20,30 @@ stages:
     envs: [ring, bottleneck]
     penetrations: [0.05, 0.2]             # ring: 5 % leaders; one follower policy (20 %) drives 20/40/60 % platoons
     bottleneck_penetrations: [0.05, 0.2, 0.4, 0.6]   # a dispersed-RV policy and RL+G per rate
-    iterations: 1000                      # ring 9 M, bottleneck 2.6 M env steps per policy (the reference: 8-12 M)
+    iterations: 1300                      # ring 11.7 M env steps per policy, the reference's leader budget
+    checkpoint_every: 50
     num_env_runners: 4                    # remote env runners per policy (1 CPU each), placed on any node of the cluster
+    perturb: true                         # the recipes of tune_configs/ring-rl.yaml and bottleneck-rl.yaml
+    reward_accel: larger
+    follower_reward: headway
+    select_seeds: [1000, 1001, 1002, 1003, 1004, 1005]
+    ppo:
+      entropy_coeff: [0.01, 0.001]
+      initial_action_std: 0.3
+    recipes:
+      endurl_safety: {follower_iterations: 300}
+      endurl_efficiency: {follower_iterations: 300, select_seeds: [1000, 1001, 1002, 1003]}
+      rl_local: {reward_accel: commanded}
+      rl_global: {iterations: 1740, global_action: centred, select_seeds: [1000, 1001, 1002, 1003]}
+    bottleneck_recipes:                   # 1740 iterations: 4.52 M env steps, the reference's bottleneck budget
+      endurl_safety: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003]}
+      endurl_efficiency: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003]}
   evaluate:
     envs:
       ring: {densities: [84.615]}      # 22000 / 84.615 = 260 m (docs/method.md §1.1)
       bottleneck: {inflows: [3600]}
-    controllers: [idm, fs, piws, bcm, lacc, rl_local, rl_global, endurl_safety, endurl_efficiency]
+    controllers: [idm, fs, piws, bcm, lacc, rl_local, rl_global, endurl_safety, endurl_safety_shielded,
+                  endurl_efficiency]
     penetrations: [0.05, 0.2, 0.4, 0.6]
     seeds: [0, 1, 2, 3, 4]
   stability:
