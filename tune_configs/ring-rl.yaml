@@ -17,6 +17,8 @@
 #   cannot follow;
 # - follower_reward headway: followers are rewarded for the gap 2 m + 1.2 s·v instead of for
 #   closing to the bumper, and pay for SUMO's braking (docs/method.md §8);
+# - RL+L's local_accel_weight 0.5 instead of 4: at 4 a stopped ring is its best policy, at 0.25
+#   it tailgates and never stabilises the ring (docs/rl.md);
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
 name: ring-rl
 description: EnduRL leaders and platoons, RL+L, IDM and FS on the 260 m ring at 5-60 % with Table I
@@ -47,7 +49,8 @@ stages:
       endurl_safety: {follower_iterations: 10}
       endurl_efficiency: {iterations: 80, checkpoint_every: 10, penetrations: [0.05],
                           select_seeds: [1000, 1001, 1002, 1003]}
-      rl_local: {iterations: 100, select_seeds: [], reward_accel: commanded}   # the paper's: the leader's "larger" is not RL+L's
+      rl_local: {iterations: 50, checkpoint_every: 10, select_seeds: [1000, 1001, 1002, 1003],
+                 local_accel_weight: 0.5}   # the paper's 4 makes standing still its optimum (docs/rl.md)
   evaluate:
     protocol: perturbed
     envs:
