@@ -3,7 +3,7 @@
 
     python jobs/train_policy.py --policy endurl_safety --iterations 200
     python jobs/train_policy.py --policy endurl_efficiency --penetration 0.2 --iterations 100   # followers
-    python jobs/train_policy.py --policy rl_local --iterations 200 --time-budget-s 1800
+    python jobs/train_policy.py --policy rl_local --iterations 100
 
 The policy directory lands in ``--out`` (default ``results/policies/<key>``); the same
 configuration trained before is reused from the policy cache unless ``--no-reuse``. A
@@ -72,7 +72,6 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--csc", default=None, help="trained CSC (path or MLflow URI); default: ground-truth labels")
     p.add_argument("--warmup-steps", type=int, default=2500)
     p.add_argument("--horizon-steps", type=int, default=4500)
-    p.add_argument("--time-budget-s", type=float, default=None, help="stop training after this many seconds")
     p.add_argument("--no-reuse", action="store_true", help="train even if the same policy is in the cache")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--cache-dir", type=Path, default=None)
@@ -115,7 +114,7 @@ def main(argv=None) -> int:
         (ROOT / "mlruns").mkdir(exist_ok=True)
     result = train_policy(args.policy, env=args.env, penetration=args.penetration, iterations=args.iterations,
                           num_env_runners=args.num_env_runners, seed=args.seed, reuse=not args.no_reuse,
-                          out_dir=out, cache_dir=args.cache_dir, time_budget_s=args.time_budget_s,
+                          out_dir=out, cache_dir=args.cache_dir,
                           mlflow_tracking_uri=uri, mlflow_experiment=args.experiment,
                           mlflow_artifact_root=(ROOT / "mlruns" / "artifacts") if uri and not args.tracking_uri else None,
                           echo=lambda m: print(m, flush=True), **options)

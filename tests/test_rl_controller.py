@@ -70,8 +70,8 @@ def test_learned_controllers_are_registered():
 def test_train_policy_validates_before_training(tmp_path):
     with pytest.raises(ValueError, match="colour"):
         train_policy("endurl_safety", out_dir=tmp_path, colour="red")
-    with pytest.raises(ValueError, match="time_budget_s"):
-        train_policy("endurl_safety", out_dir=tmp_path, time_budget_s=-1)
+    with pytest.raises(ValueError, match="time_budget_s: unknown training option"):  # budgets are env steps
+        train_policy("endurl_safety", out_dir=tmp_path, time_budget_s=600)
     with pytest.raises(ValueError, match="penetration"):
         train_policy("endurl_safety", penetration=1.5, out_dir=tmp_path)
 

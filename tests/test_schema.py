@@ -230,7 +230,7 @@ def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_gri
     assert steps == {"leader": 2 * 1300 * 9000, "follower": 2 * 300 * 9000, "local": 1300 * 9000,
                      "dispersed": 8 * 1740 * 2600, "global": 4 * 1740 * 2600}
     total = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_min"] + runs["training_episodes"]
-    assert total >= 1500 and not runs["training_time_bounded"]
+    assert total >= 1500
 
     small = load_sweep(ROOT / "tune_configs" / "paper-small.yaml")
     plans = {sp.name: sp for sp in build_plan(small, check_available=False)}
@@ -312,6 +312,11 @@ def test_each_policy_can_have_its_own_recipe():
     assert "stages.train.recipes.rl_local" in msg and "not one of this stage's policies" in msg
     assert "stages.train.recipes.endurl_safety.iterations" in error_of(
         with_("stages.train", {"policies": ["endurl_safety"], "recipes": {"endurl_safety": {"iterations": 0}}}))
+
+
+def test_training_budgets_are_iterations_never_wall_time():
+    msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "time_budget_s": 600}))
+    assert "stages.train.time_budget_s" in msg
 
 
 def test_a_policy_trained_in_both_networks_can_have_a_bottleneck_recipe():

@@ -250,7 +250,6 @@ class _TrainStage(Stage):
     cpus_per_env_runner: Annotated[float, Field(gt=0)] = 1.0
     seed: Seed = 0
     reuse: bool = True  # reuse a policy trained earlier with the same configuration
-    time_budget_s: Annotated[float, Field(gt=0)] | None = None  # stop a policy's training after this wall time
     ppo: PPOOptions | None = None
     # per policy: what its recipe sets differently from the stage (budget, options)
     recipes: dict[TrainableName, TrainRecipe] = {}

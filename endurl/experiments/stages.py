@@ -285,8 +285,6 @@ def plan_train(sweep: Sweep) -> list[Phase]:
                     params["cpus_per_env_runner"] = cfg.cpus_per_env_runner
                 if recipe is not None and recipe.follower_iterations and role_of(policy, env, p) == "follower":
                     params.update(iterations=recipe.follower_iterations, leader_iterations=iterations)
-                if cfg.time_budget_s is not None:  # only when given: other sweeps keep their trial keys
-                    params["time_budget_s"] = cfg.time_budget_s
                 if cfg.ppo is not None:  # the batch and runner overrides (its options are in options below)
                     params.update({k: v for k, v in cfg.ppo.model_dump(exclude=set(PPO_OPTIONS)).items()
                                    if v is not None})

@@ -108,10 +108,10 @@ def simulation_runs(plan: list[StagePlan]) -> dict[str, int]:
     """SUMO runs the plan makes, by kind (the paper's "1500+ simulation runs", docs/method.md §7):
     one per CSC collection and evaluation trial; per stabilisation trial up to one per RV count
     searched (one for IDM); per trained policy up to ``iterations × batch / horizon`` PPO training
-    episodes (each a full SUMO run; fewer when a time budget stops the training), counted once
-    per distinct policy (RL+L at any rate is the one-RV policy)."""
+    episodes (each a full SUMO run), counted once per distinct policy (RL+L at any rate is the
+    one-RV policy)."""
     out = {"csc_collection": 0, "evaluation": 0, "stabilisation_min": 0, "stabilisation_max": 0,
-           "training_episodes": 0, "training_time_bounded": 0}
+           "training_episodes": 0}
     policies: dict[str, int] = {}
     for sp in plan:
         if sp.status in ("absent", "disabled") or sp.name == "report":
@@ -133,7 +133,6 @@ def simulation_runs(plan: list[StagePlan]) -> dict[str, int]:
                                      iterations=p["iterations"], seed=p["seed"],
                                      **{k: p[k] for k in ("train_batch_size",) if k in p})
                     policies[spec.key()] = spec.iterations * spec.train_batch_size // spec.horizon_steps
-                    out["training_time_bounded"] |= int("time_budget_s" in p)
     out["training_episodes"] = sum(policies.values())
     return out
 
@@ -175,11 +174,10 @@ def _span(lo: int, hi: int) -> str:
 def _runs_line(runs: dict[str, int]) -> str:
     lo = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_min"]
     hi = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_max"]
-    bound = "≤ " if runs["training_time_bounded"] else ""
     ep = runs["training_episodes"]
     return (f"  simulation runs: CSC collection {runs['csc_collection']} + evaluation {runs['evaluation']} + "
             f"stabilisation {_span(runs['stabilisation_min'], runs['stabilisation_max'])} (RV counts searched) = "
-            f"{_span(lo, hi)}; PPO training episodes {bound}{ep:,} → {bound}{_span(lo + ep, hi + ep)} in all")
+            f"{_span(lo, hi)}; PPO training episodes {ep:,} → {_span(lo + ep, hi + ep)} in all")
 
 
 def describe_plan(sweep: Sweep, plan: list[StagePlan], done: set[str], cpus: float | None,

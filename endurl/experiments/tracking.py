@@ -605,7 +605,7 @@ class Registry:
                 "penetration": f"{float(m['trained_penetration']):g}", "policy_key": m["policy_key"],
                 "budget.iterations": spec.get("iterations", params.get("iterations")),
                 "budget.train_batch_size": spec.get("train_batch_size", params.get("train_batch_size")),
-                "budget.time_budget_s": params.get("time_budget_s"), "iterations_done": m.get("iterations_done"),
+"iterations_done": m.get("iterations_done"),
                 "env_steps": m.get("env_steps"), "train_time_s": m.get("train_time_s"),
                 "selection": (f"validation seeds {params['select_seeds']}, kept iteration {m.get('selected_iteration')}"
                               if params.get("select_seeds") and role == "leader" else "last checkpoint"),

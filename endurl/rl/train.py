@@ -12,7 +12,8 @@ What it does, in order:
    policy (a follower trial needs the 5 % leader) wait for the first instead of training it twice;
 3. **followers** first get their frozen 5 % leader (the same way: reused or trained), copied
    into ``<policy_dir>/leader`` so a follower policy directory is self-contained;
-4. trains ``iterations`` PPO iterations (or until ``time_budget_s``), checkpointing every
+4. trains ``iterations`` PPO iterations (a budget of env steps, never of wall time: the policy
+   must not depend on the machine's load), checkpointing every
    ``checkpoint_every`` iterations; rerun on the same ``out_dir`` it **resumes** from the last
    checkpoint (``Algorithm.restore_from_path``);
 5. writes the policy directory (:mod:`endurl.rl.policy`), ``training.csv`` (one row per
@@ -277,7 +278,7 @@ class Selection:
                 "validation_time_s": self.validation_s, "checkpoint": SELECTED_DIR}
 
 
-def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget_s: float | None,
+def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None,
          echo, tracking_uri: str | None = None, validator=None, on_iteration=None) -> dict:
     """Train (or resume) ``spec`` into ``policy_dir``; returns the summary of the run. With
     ``spec.select_seeds``, every checkpoint goes through ``validator(spec)`` (:class:`Selection`);
@@ -321,15 +322,13 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
         if done == 0 and spec.initial_action_std is not None:
             set_initial_action_std(algo, MODULE_ID[spec.role], spec.initial_action_std)
         t0 = time.perf_counter()
-        stopped_early = False
         for it in range(done, spec.iterations):
             t_it = time.perf_counter()
             result = algo.train()
             now = time.perf_counter()
             rows.append(_row(result, it + 1, elapsed_before + now - t0, now - t_it, spec.effective_reward_scale))
             done = it + 1
-            out_of_time = time_budget_s is not None and elapsed_before + now - t0 >= time_budget_s
-            last = done == spec.iterations or out_of_time
+            last = done == spec.iterations
             if done % spec.checkpoint_every == 0 or last:
                 tmp = policy_dir / f".{CHECKPOINT_DIR}.tmp"
                 shutil.rmtree(tmp, ignore_errors=True)
@@ -348,9 +347,6 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
             echo(f"  iter {done}/{spec.iterations}: steps {r['env_steps']:.0f}, return {r['return_mean_unscaled']:.1f}, "
                  f"vf explained var {r['vf_explained_var']:.2f}, action std {r['action_std_mps2']:.2f} m/s², "
                  f"kl {r['mean_kl']:.4f}, {r['steps_per_s']:.0f} steps/s")
-            if out_of_time and done != spec.iterations:
-                stopped_early = True
-                break
         train_time = elapsed_before + time.perf_counter() - t0
     finally:
         algo.stop()
@@ -366,7 +362,7 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None, time_budget
                                                if math.isfinite(r["return_mean_unscaled"])), float("nan")),
             # the critic's fit over the last 10 iterations (explained variance of the value targets)
             "vf_explained_var_last10": _mean_finite(r["vf_explained_var"] for r in rows[-10:]),
-            "stopped_by_time_budget": stopped_early, **nodes, **(selection.summary() if selection else {})}
+            **nodes, **(selection.summary() if selection else {})}
 
 
 def iteration_progress(spec: TrainSpec, iterations_done: int, env_steps: float) -> dict:
@@ -438,7 +434,7 @@ def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Pa
 
 
 def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = True,
-                  time_budget_s: float | None = None, echo=print, tracking_uri: str | None = None,
+                  echo=print, tracking_uri: str | None = None,
                   validator=None, on_iteration=None) -> tuple[dict, bool]:
     """``target`` holds the policy of ``spec`` afterwards: copied from the cache (reused) or
     trained (resuming a partial run in ``target``) and published to the cache. Returns the
@@ -459,7 +455,7 @@ def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = 
             leader_dir = target / "leader"
             target.mkdir(parents=True, exist_ok=True)
             _copy_dir(cache_dir / spec.leader_spec().key(), leader_dir)
-        summary = _fit(spec, target, leader_dir, time_budget_s, echo, tracking_uri, validator, on_iteration)
+        summary = _fit(spec, target, leader_dir, echo, tracking_uri, validator, on_iteration)
         meta = _write_meta(spec, target, summary, leader_dir)
         if target.resolve() != cached.resolve():
             _copy_dir(target, cached)
@@ -584,7 +580,7 @@ def log_to_mlflow(result: TrainResult, spec: TrainSpec, tracking_uri: str, exper
 
 def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PENETRATION, iterations: int = 100,
                  num_env_runners: int = 0, seed: int = 0, reuse: bool = True, out_dir=None, cache_dir=None,
-                 time_budget_s: float | None = None, mlflow_tracking_uri: str | None = None,
+                 mlflow_tracking_uri: str | None = None,
                  mlflow_experiment: str = "train", mlflow_artifact_root=None, mlflow_tags: dict | None = None,
                  echo=print, validator=None, on_iteration=None, **options) -> TrainResult:
     """Train (or reuse) the policy of learned controller ``policy`` for ``env`` at
@@ -602,8 +598,6 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
     unknown = [k for k in options if k not in TRAINING_OPTIONS]
     if unknown:
         raise ValueError(f"{unknown[0]}: unknown training option (choose from {', '.join(TRAINING_OPTIONS)})")
-    if time_budget_s is not None and not (isinstance(time_budget_s, (int, float)) and time_budget_s > 0):
-        raise ValueError(f"time_budget_s: must be a positive number of seconds, got {time_budget_s!r}")
     spec = TrainSpec(controller=policy, env=env, penetration=penetration, iterations=iterations, seed=seed,
                      num_env_runners=num_env_runners, **options)
     if spec.role == "local" and spec.penetration != LEADER_PENETRATION:
@@ -613,7 +607,7 @@ def train_policy(policy: str, env: str = "ring", penetration: float = LEADER_PEN
     cache = Path(cache_dir).resolve() if cache_dir is not None else default_cache_dir(out)
     policy_dir = out / "policy"
     t0 = time.perf_counter()
-    meta, reused = ensure_policy(spec, cache, policy_dir, reuse=reuse, time_budget_s=time_budget_s, echo=echo,
+    meta, reused = ensure_policy(spec, cache, policy_dir, reuse=reuse, echo=echo,
                                  tracking_uri=mlflow_tracking_uri, validator=validator, on_iteration=on_iteration)
     figures = {}
     if (policy_dir / PROGRESS_FILE).is_file():
