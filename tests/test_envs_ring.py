@@ -84,6 +84,18 @@ for _ in range(60):
     local.append({"a": a, "ok": abs(r - rl_local_reward(env.run.state.speed_mps, [a])) < 1e-9})
 env.close()
 out["local_realised"] = local
+env = RingLeaderEnv(warmup_steps=30, horizon_steps=200, override_penalty=2.0)
+env.reset(seed=2)
+charged = []
+for k in range(200):
+    stage = int(env._stage[0])
+    a = -1.0 if k < 100 else 3.0  # brakes to a stop, then drives into its leader: SUMO's safe speed caps it
+    _, r, *_ = env.step(np.array([a], np.float32))
+    rv = env.run.rv_indices[0]
+    charged.append({"overridden": bool(env.run.state.overridden[rv]),
+                    "extra": r - float(ring_leader_reward("safety", env.run.state.speed_mps, a, stage))})
+env.close()
+out["override_penalty"] = charged
 s1, a1 = episode(True, 5)
 s2, a2 = episode(True, 5)
 s0, _ = episode(False, 5)
@@ -145,6 +157,13 @@ def test_leader_reward_can_charge_the_realised_acceleration(checked):
 
 
 @pytest.mark.integration
+def test_leader_reward_can_charge_each_step_sumo_corrects_it(checked):
+    steps = checked["override_penalty"]
+    assert any(s["overridden"] for s in steps) and not all(s["overridden"] for s in steps)
+    assert all(s["extra"] == pytest.approx(-2.0 if s["overridden"] else 0.0, abs=1e-9) for s in steps)
+
+
+@pytest.mark.integration
 def test_rl_local_reward_can_charge_the_realised_acceleration(checked):
     steps = checked["local_realised"]
     assert all(s["ok"] for s in steps)
@@ -172,6 +191,8 @@ def test_bad_configuration_is_a_clear_error_before_sumo_starts():
         RingLeaderEnv(forming_penalty="never")
     with pytest.raises(ValueError, match="ttc_penalty"):
         RingLeaderEnv(ttc_penalty="yes")
+    with pytest.raises(ValueError, match="override_penalty"):
+        RingLeaderEnv(override_penalty=-1.0)
     with pytest.raises(ValueError, match="density"):
         RingLeaderEnv(ring_length_m=100.0)  # 220 veh/km: at or above the jam density
 

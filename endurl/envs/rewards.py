@@ -94,6 +94,13 @@ def ttc_penalty(gap_m, speed_mps, leader_speed_mps, below_s: float = CRITICAL_TT
     return -np.maximum(0.0, below_s - ttc_s(gap_m, speed_mps, leader_speed_mps))
 
 
+def check_override_penalty(weight) -> float:
+    """The ring leader's charge per step on which SUMO's safe-speed check corrects it (≥ 0; 0: none)."""
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
+        raise ValueError(f"override_penalty: must be a number ≥ 0, got {weight!r}")
+    return float(weight)
+
+
 def check_ttc_penalty_below(below_s) -> float:
     if isinstance(below_s, bool) or not isinstance(below_s, (int, float)) or not 0 < below_s <= 60:
         raise ValueError(f"ttc_penalty_below_s: must be a number of seconds in (0, 60], got {below_s!r}")

@@ -34,6 +34,7 @@ from endurl.envs.rewards import (
     RL_LOCAL_ACCEL_WEIGHT,
     charged_accel,
     check_forming_penalty,
+    check_override_penalty,
     check_reward_accel,
     check_reward_kind,
     check_ttc_penalty_below,
@@ -117,8 +118,9 @@ class RingLeaderEnv(gym.Env):
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
                  perturb: bool = False, reward_accel: str = "commanded", forming_penalty: str = "always",
                  ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S,
-                 ring_length_range_m: tuple[float, float] | None = None) -> None:
+                 ring_length_range_m: tuple[float, float] | None = None, override_penalty: float = 0.0) -> None:
         self.reward_kind = check_reward_kind(reward)
+        self.override_penalty = check_override_penalty(override_penalty)
         self.reward_accel = check_reward_accel(reward_accel)
         self.forming_penalty = check_forming_penalty(forming_penalty)
         if not isinstance(ttc_penalty, bool):
@@ -155,6 +157,8 @@ class RingLeaderEnv(gym.Env):
             rv = self.run.rv_indices[0]
             reward += float(ttc_penalty(state.gap_m[rv], state.speed_mps[rv], state.leader_speed_mps[rv],
                                         self.ttc_penalty_below_s))
+        if self.override_penalty and state.overridden is not None and state.overridden[self.run.rv_indices[0]]:
+            reward -= self.override_penalty
         obs = self._observe(state)
         truncated = self.run.truncated
         return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})

@@ -104,6 +104,10 @@ class TrainOptions(BaseModel):
     ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60),
                                    AfterValidator(_needs_ttc_penalty)] = TTC_PENALTY_BELOW_S
     """the TTC penalty's threshold in seconds (the default is the critical TTC of docs/method.md §6.1)"""
+    override_penalty: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    """ring leader: subtract this from its reward on every step SUMO's safe-speed check corrects
+    the RV (not in the paper; docs/method.md §5.1): charging the acceleration does not stop a policy
+    from commanding more than is safe and letting SUMO cap it"""
     ring_length_range_m: Annotated[tuple[Annotated[float, Field(gt=0, allow_inf_nan=False)], ...],
                                    Field(min_length=2, max_length=2, strict=False),
                                    AfterValidator(_increasing)] | None = None
@@ -171,6 +175,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
                                  env=("leader",), controllers=("endurl_safety",)),
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
+    "override_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ring_length_range_m": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
     "local_accel_weight": OptionUse("RL+L", ("local",), env=("local",)),
     "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
