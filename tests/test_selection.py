@@ -145,3 +145,23 @@ def test_bottleneck_safety_checkpoints_must_keep_the_road_moving_and_rank_by_dra
     assert every_seed["score"] > on_the_mean["score"]
     with pytest.raises(ValueError, match="kind"):
         score([bn()], [BN_IDM], kind="fast")
+
+
+def test_bottleneck_policies_select_on_validation_seeds_with_the_bottleneck_protocol(monkeypatch):
+    from endurl.experiments import selection
+    from endurl.rl.config import TrainSpec
+
+    jobs = []
+
+    def fake_runs(batch):  # the child-process runs, recorded instead of simulated
+        jobs.append(batch)
+        return [bn(flow=1700.0 if b["controller"] == "idm" else 1870.0) for b in batch]
+
+    monkeypatch.setattr(selection, "_run_elsewhere", fake_runs)
+    spec = TrainSpec("endurl_efficiency", env="bottleneck", penetration=0.2, select_seeds=[1000, 1001])
+    out = selection.checkpoint_validator(spec)("/tmp/ckpt")
+    assert out["score"] == pytest.approx(1.1)
+    idm, policy = jobs
+    assert [j["seed"] for j in policy] == [1000, 1001] and {j["env"] for j in idm + policy} == {"bottleneck"}
+    assert {j["inflow"] for j in policy} == {3600.0} and {j["penetration"] for j in policy} == {0.2}
+    assert policy[0]["policy"] == "/tmp/ckpt" and "policy" not in idm[0] and policy[0]["protocol"] == "perturbed"
