@@ -1,7 +1,9 @@
 # The paper's study at laptop scale (docs/method.md §7): the grids of paper.yaml with 2 seeds, and
 # the recipes of tune_configs/ring-rl.yaml and tune_configs/bottleneck-rl.yaml (budgets in env
-# steps, each policy under 30 minutes of one core, checkpoints selected on validation seeds), so
-# that the whole study fits in about 2.5 hours on 2 cores.
+# steps, checkpoints selected on validation seeds). Its dry run: 2.19 M PPO env steps, ≈ 3.9
+# core-hours at the throughputs measured on 2 cores (the bottleneck's multi-agent RVs, 33 env
+# steps/s, are 2.2 of them), so about 2 hours of training on 2 cores before the validation runs,
+# the CSC and the ~190 evaluation and stability runs.
 #   python jobs/launch.py tune_configs/paper-small.yaml        # resumable: rerun after an interruption
 # The CSC is paper.yaml's (preset paper); a CSC trained by paper-csc.yaml or paper.yaml is reused.
 # Policies: ring leaders at 5 % (both kinds), the shared platoon followers at 20 % (they also drive
