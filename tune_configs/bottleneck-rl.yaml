@@ -8,7 +8,8 @@
 #   .venv/bin/python jobs/launch.py tune_configs/bottleneck-rl.yaml
 #
 # Budgets are env steps: an iteration is 2600 steps (two 1300-step episodes), 50 iterations
-# 130 k steps, about 25 minutes of one shared core for the multi-agent RVs (docs/rl.md).
+# 130 k steps: 71-74 minutes per dispersed-RV policy on 2 cores shared by two trials (29-30
+# env steps/s, docs/rl.md), about 15 minutes for RL+G.
 # Where the recipe leaves the paper's settings (as tune_configs/ring-rl.yaml does):
 # - initial_action_std 0.3 (RLlib starts at 3 m/s² on ±3 m/s²) and entropy 0.01 → 0.001 (the
 #   paper's 0.1 → 0.01 is for millions of steps);
