@@ -111,10 +111,10 @@ def simulation_runs(plan: list[StagePlan]) -> dict[str, int]:
     episodes (each a full SUMO run), counted once per distinct policy (RL+L at any rate is the
     one-RV policy)."""
     out = {"csc_collection": 0, "evaluation": 0, "stabilisation_min": 0, "stabilisation_max": 0,
-           "training_episodes": 0}
-    policies: dict[str, int] = {}
+           "training_episodes": sum(s.iterations * s.train_batch_size // s.horizon_steps
+                                    for s in _trained_policies(plan))}
     for sp in plan:
-        if sp.status in ("absent", "disabled") or sp.name == "report":
+        if sp.status in ("absent", "disabled") or sp.name in ("report", "train"):
             continue
         for ph in sp.phases:
             for t in ph.trials:
@@ -126,23 +126,15 @@ def simulation_runs(plan: list[StagePlan]) -> dict[str, int]:
                 elif sp.name == "stability":
                     out["stabilisation_min"] += 1
                     out["stabilisation_max"] += 1 if p["controller"] == "idm" else p["rvs_to"] - p["rvs_from"] + 1
-                elif sp.name == "train":
-                    from endurl.rl.config import TrainSpec
-
-                    spec = TrainSpec(controller=p["policy"], env=p["env"], penetration=p["penetration"],
-                                     iterations=p["iterations"], seed=p["seed"],
-                                     **{k: p[k] for k in ("train_batch_size",) if k in p})
-                    policies[spec.key()] = spec.iterations * spec.train_batch_size // spec.horizon_steps
-    out["training_episodes"] = sum(policies.values())
     return out
 
 
-def training_env_steps(plan: list[StagePlan]) -> dict[str, int]:
-    """PPO env steps the plan's train stage asks for, by role (each distinct policy once; a
-    follower's 5 % leader is one of the plan's leaders or trained with it, and not counted again)."""
+def _trained_policies(plan: list[StagePlan]) -> list:
+    """The distinct policies (:class:`endurl.rl.config.TrainSpec`, one per policy key) the plan's
+    train stage trains; several trials may share one (RL+L at any rate is the one-RV policy)."""
     from endurl.rl.config import TrainSpec
 
-    policies: dict[str, tuple[str, int]] = {}
+    specs: dict[str, TrainSpec] = {}
     for sp in plan:
         if sp.name != "train" or sp.status in ("absent", "disabled"):
             continue
@@ -151,10 +143,16 @@ def training_env_steps(plan: list[StagePlan]) -> dict[str, int]:
             spec = TrainSpec(controller=p["policy"], env=p["env"], penetration=p["penetration"],
                              iterations=p["iterations"], seed=p["seed"],
                              **{k: p[k] for k in ("train_batch_size",) if k in p})
-            policies[spec.key()] = (spec.role, spec.iterations * spec.train_batch_size)
+            specs[spec.key()] = spec
+    return list(specs.values())
+
+
+def training_env_steps(plan: list[StagePlan]) -> dict[str, int]:
+    """PPO env steps the plan's train stage asks for, by role (each distinct policy once; a
+    follower's 5 % leader is one of the plan's leaders or trained with it, and not counted again)."""
     out: dict[str, int] = {}
-    for role, steps in policies.values():
-        out[role] = out.get(role, 0) + steps
+    for spec in _trained_policies(plan):
+        out[spec.role] = out.get(spec.role, 0) + spec.iterations * spec.train_batch_size
     return out
 
 
@@ -164,7 +162,7 @@ def _training_line(steps: dict[str, int]) -> str:
     core_h = sum(n / rate[role] for role, n in steps.items()) / 3600.0
     parts = ", ".join(f"{role} {n / 1e6:.2f} M at {rate[role]:g}/s" for role, n in steps.items())
     return (f"  PPO training: {sum(steps.values()) / 1e6:.2f} M env steps ({parts}: the env steps/s of one training "
-            f"trial measured on one core of a 2-core machine) ≈ {core_h:,.1f} core-hours")
+            f"trial measured on a 2-core machine beside a second trial) ≈ {core_h:,.1f} core-hours")
 
 
 def _span(lo: int, hi: int) -> str:
