@@ -64,6 +64,24 @@ def test_centred_desired_speed_changes_leave_the_speeds_alone_at_the_policys_zer
         DesiredSpeedCells(BottleneckNetwork(), "symmetric")
 
 
+def test_speed_form_sets_the_desired_speeds_so_a_biased_output_does_not_add_up():
+    speed, centred = DesiredSpeedCells(BottleneckNetwork(), "speed"), DesiredSpeedCells(BottleneckNetwork(), "centred")
+    n = speed.n_actions
+    speed.apply(speed.from_policy(np.zeros(n, np.float32)))
+    assert np.all(speed.desired == 17.0)  # the policy's 0 keeps the speed limit
+    bias = np.full(n, -0.1, np.float32)  # a small negative mean, held for 100 steps
+    for _ in range(100):
+        speed.apply(speed.from_policy(bias))
+        centred.apply(centred.from_policy(bias))
+    assert np.allclose(speed.desired, 0.9 * 17.0)  # 10 % slower, not 100 × 0.15 m/s
+    assert np.allclose(centred.desired, 2.0, atol=1e-4)  # the centred form drifts: 17 − 100 · 0.15
+    u = np.linspace(-1.5, 1.5, n).astype(np.float32)
+    speed.apply(speed.from_policy(u))
+    assert np.all(np.diff(speed.desired) >= 0) and speed.desired.min() == 0.0 and speed.desired.max() == 17.0
+    with pytest.raises(ValueError, match="desired-speed changes"):
+        speed.apply(np.zeros(n - 1))
+
+
 def test_every_learned_role_has_an_adapter():
     assert set(ADAPTERS) == {"leader", "dispersed", "follower", "local", "global"}
     assert DispersedAdapter(None).observation_space.shape == LeaderAdapter(None, 260.0).observation_space.shape == (9,)

@@ -165,7 +165,7 @@ class LocalAdapter(AccelerationAdapter):
         return rl_local_observations(state, rv_indices)
 
 
-GLOBAL_ACTIONS = ("flow", "centred")  # RL+G's action spaces (DesiredSpeedCells)
+GLOBAL_ACTIONS = ("flow", "centred", "speed")  # RL+G's action spaces (DesiredSpeedCells)
 
 
 def check_global_action(which: str) -> str:
@@ -189,7 +189,9 @@ class DesiredSpeedCells:
     [−1.5, 1]; RLlib's normalised output 0 (an untrained policy's mean) unsquashes to −0.25 m/s
     per step, which empties every cell's desired speed in ~34 s. "centred" is the policy's
     normalised output u in [−1, 1] itself, mapped to 1.5·u m/s below 0 and u m/s above (the same
-    bounds), so that u = 0 leaves the desired speeds alone.
+    bounds), so that u = 0 leaves the desired speeds alone. "speed" is no change at all: u sets
+    the desired speed itself, 17·(1 + u) m/s within [0, 17] (u ≥ 0 the speed limit), so a bias
+    of the policy's mean slows the cells by that share and does not add up step after step.
     """
 
     role = "global"
@@ -236,10 +238,17 @@ class DesiredSpeedCells:
     def speed_changes(self, action) -> np.ndarray:
         """The desired-speed change (m/s) of each controlled cell for an ``action`` of :meth:`action_space`."""
         a = np.asarray(action, dtype=float).reshape(-1)
+        if self.action == "speed":
+            return self.desired_speeds(a) - self.desired
         if self.action == "flow":
             return np.clip(a, self.ACTION_LOW, self.ACTION_HIGH)
         u = np.clip(a, -1.0, 1.0)
         return np.where(u < 0, -self.ACTION_LOW * u, self.ACTION_HIGH * u)
+
+    def desired_speeds(self, action) -> np.ndarray:
+        """The "speed" form: each controlled cell's desired speed 17·(1 + u) m/s within [0, 17]."""
+        u = np.asarray(action, dtype=float).reshape(-1)
+        return self.speed_limit * np.clip(1.0 + u, 0.0, 1.0)
 
     def cells(self, state: VehicleState) -> np.ndarray:
         """Cell index of every vehicle of ``state`` (lanes clipped to the segment's)."""
@@ -273,11 +282,15 @@ class DesiredSpeedCells:
         return unsquash_action(np.asarray(output), self.action_space())
 
     def apply(self, action) -> None:
-        """Change each controlled cell's desired speed by :meth:`speed_changes` of ``action``, within [0, 17] m/s."""
-        d = self.speed_changes(action)
-        if d.shape != (self.n_actions,):
+        """Change each controlled cell's desired speed by :meth:`speed_changes` of ``action``, within
+        [0, 17] m/s; in the "speed" form set it to :meth:`desired_speeds`."""
+        a = np.asarray(action, dtype=float).reshape(-1)
+        if a.shape != (self.n_actions,):
             raise ValueError(f"action: expected {self.n_actions} desired-speed changes, got shape {np.shape(action)}")
-        self.desired = np.clip(self.desired + d, 0.0, self.speed_limit)
+        if self.action == "speed":
+            self.desired = self.desired_speeds(a)
+        else:
+            self.desired = np.clip(self.desired + self.speed_changes(a), 0.0, self.speed_limit)
 
     def rv_accelerations(self, state: VehicleState, rv_indices: np.ndarray, idm: IDMParams | None = None) -> np.ndarray:
         """IDM acceleration of each RV with its cell's desired speed as ``v0`` (speed limit outside)."""

@@ -35,7 +35,7 @@ RING_LEADER_ROLES = ("leader", "follower")
 RewardAccel = Literal["commanded", "realised", "larger"]  # endurl/envs/rewards.py REWARD_ACCELS
 FormingPenalty = Literal["always", "accelerating"]  # endurl/envs/rewards.py FORMING_PENALTIES
 FollowerReward = Literal["paper", "headway"]  # endurl/envs/rewards.py FOLLOWER_REWARDS
-GlobalAction = Literal["flow", "centred"]  # endurl/envs/adapters.py GLOBAL_ACTIONS
+GlobalAction = Literal["flow", "centred", "speed"]  # endurl/envs/adapters.py GLOBAL_ACTIONS
 Seed = Annotated[int, Field(ge=0, lt=2**31)]
 NonNegative = Annotated[float, Field(ge=0)]
 
@@ -121,7 +121,8 @@ class TrainOptions(BaseModel):
     global_action: GlobalAction = "flow"
     """RL+G: its action, FLOW's desired-speed change in [−1.5, 1] m/s ("flow") or the same bounds
     centred on the policy's 0, so that an untrained policy leaves the desired speeds alone
-    ("centred"; endurl/envs/adapters.py DesiredSpeedCells, docs/method.md §8)"""
+    ("centred"), or the desired speed itself, the speed limit at the policy's 0 and above ("speed";
+    endurl/envs/adapters.py DesiredSpeedCells, docs/method.md §8)"""
     select_seeds: Annotated[tuple[Seed, ...], Field(strict=False), AfterValidator(_unique)] = ()
     """validation seeds (never the evaluation's) on which every checkpoint is evaluated under the
     perturbed protocol; the policy keeps the best one (endurl/experiments/selection.py). Empty:
