@@ -212,8 +212,46 @@ def test_write_report_lists_failures(tmp_path):
     md = (tmp_path / "table.md").read_text()
     assert "| 5 % | FS |" in md
     assert "1 failed trial(s)" in md and "`ring-b`: FloatingPointError" in md
+    assert "| Ring 85 veh/km | 5 % | FS | FE (mpg) | 10.00 (1) |" in (tmp_path / "vs_paper.md").read_text()
     assert out["summary"] == {"evaluate_finished": 1, "evaluate_failed": 1, "stability_finished": 0,
                               "stability_failed": 0}
+
+
+def test_vs_paper_sets_each_cell_beside_idm_and_the_paper():
+    from endurl.experiments.published import direction, main_comparison, published_cell, table_i_comparison
+    from endurl.experiments.reports import LABELS, ROW_NAMES, TABLE_METRICS
+
+    df = _frame([
+        {"env": "bottleneck", "inflow": 3600.0, "controller": "idm", "penetration": 0.05, "seed": 0,
+         "throughput_veh_per_h": 1600.0, "drac_worst": 4.0},
+        {"env": "bottleneck", "inflow": 3600.0, "controller": "endurl_safety", "penetration": 0.05, "seed": 0,
+         "drac_worst": 2.0, "drac_worst_all": 5.0},
+        {"env": "bottleneck", "inflow": 3600.0, "controller": "endurl_efficiency", "penetration": 0.05, "seed": 0,
+         "throughput_veh_per_h": 1200.0},
+        {"env": "bottleneck", "inflow": 3000.0, "controller": "idm", "penetration": 0.05, "seed": 0},
+    ])
+    _, long = main_table(df)
+    _, companion = main_table(df, {"drac_worst_all": ("DRAC all", 3)}, merge_rows=False)
+    out = main_comparison(long, companion, ROW_NAMES,
+                          lambda s, m: format_cell(s, m, TABLE_METRICS[m][1]))
+    cell = out[(out["Environment"] == "Bottleneck 3600 veh/h") & (out["Row"] == "EnduRL")].set_index("Metric")
+    assert cell.loc["DRAC (m/s²)", "Ours vs IDM"] == "-50% (better)"  # lower DRAC is safer
+    assert cell.loc["DRAC (m/s²)", "Ours network-wide"] == "5.000 (1)"
+    assert cell.loc["DRAC (m/s²)", "Paper"] == "-55% vs IDM" and cell.loc["DRAC (m/s²)", "Paper vs IDM"] == "-55% (better)"
+    assert cell.loc["Throughput (veh/h)", "Ours vs IDM"] == "-25% (worse)"
+    assert cell.loc["Throughput (veh/h)", "Paper"] == "+26% vs IDM"
+    # the paper's values belong to its conditions only: none at 3000 veh/h
+    assert set(out[out["Environment"] == "Bottleneck 3000 veh/h"]["Paper"]) == {"—"}
+    assert published_cell("bottleneck", "idm", 0.6, "throughput_veh_per_h").value == 1652.0  # IDM: every rate
+    assert published_cell("ring", "fs", 0.05, "war") is None
+    assert direction(float("inf"), 1.5, "ttc_worst_s") == "better (∞)"
+    stab = pd.DataFrame([{"Controller": "EnduRL safety+stability, 20 % platoon", "Min. RVs": "4",
+                          "Time to stabilise (s)": "24.0 (1)", "Avg. speed once stable (m/s)": "3.54 (1)"},
+                         {"Controller": "FS", "Min. RVs": "1", "Time to stabilise (s)": "50.0 (1)",
+                          "Avg. speed once stable (m/s)": "5.0 (1)"}])
+    t1 = table_i_comparison(stab, LABELS).set_index("Controller")
+    assert t1.loc["EnduRL safety+stability, 20 % platoon", "Paper time (s)"] == "59"
+    assert t1.loc["FS", "Paper min. RVs"] == "—"
 
 
 # -- trials -------------------------------------------------------------------------------------

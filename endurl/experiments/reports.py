@@ -14,6 +14,8 @@
 - ``stabilization.md`` / ``.csv``: paper Table I. For each controller and seed the minimum RV
   count that stabilised the ring (searched upwards), then the time to stabilise and the
   average speed once stable at that count; mean ± std over the seeds that stabilised.
+- ``vs_paper.md``: every main-table and Table I cell beside the paper's published value where it
+  is known, with its direction against IDM (endurl/experiments/published.py).
 - ``figures/``: each metric against penetration per environment, the stabilisation times
   against RV count, and a copy of every per-run figure of the lowest seed.
 
@@ -32,6 +34,7 @@ import numpy as np
 import pandas as pd
 
 from endurl.drivers.registry import CONTROLLER_NAMES, CONTROLLERS, Controller, policy_of
+from endurl.experiments import published
 from endurl.experiments.tracking import atomic_write_text
 from endurl.metrics.stability import HALTED_RING_SPEED_MPS
 
@@ -425,6 +428,14 @@ def write_report(sweep_name: str, records: list[dict], results_dir: Path, trials
     atomic_write_text(results_dir / "stabilization.md", head + markdown(stab) + failures_md(st))
     atomic_write_text(results_dir / "stabilization.csv", stab.to_csv(index=False))
     files += [results_dir / "stabilization.md", results_dir / "stabilization.csv"]
+
+    def cell_text(s: dict, metric: str) -> str:
+        return _with_collisions(format_cell(s, metric, TABLE_METRICS[metric][1]), s)
+
+    versus = published.main_comparison(long, companion_long, ROW_NAMES, cell_text)
+    atomic_write_text(results_dir / "vs_paper.md", published.vs_paper_markdown(
+        sweep_name, versus, published.table_i_comparison(stab, LABELS), markdown))
+    files.append(results_dir / "vs_paper.md")
 
     if figures:
         fig_dir = results_dir / "figures"
