@@ -13,8 +13,9 @@
 # Where the recipe leaves the paper's settings (as tune_configs/ring-rl.yaml does):
 # - initial_action_std 0.3 (RLlib starts at 3 m/s² on ±3 m/s²) and entropy 0.01 → 0.001 (the
 #   paper's 0.1 → 0.01 is for millions of steps);
-# - rl_global's global_action centred: FLOW's [−1.5, 1] m/s box brakes every cell to 0 under an
-#   untrained policy (docs/method.md §8); the centred box has the same bounds.
+# - rl_global's global_action speed: the policy's output is each cell's desired speed (the speed
+#   limit at 0). FLOW's [−1.5, 1] m/s changes brake every cell to 0 under an untrained policy, and
+#   centred changes add a trained policy's small bias up into a jam (docs/method.md §8).
 name: bottleneck-rl
 description: bottleneck EnduRL RVs (safety+stability, efficiency) and RL+G with checkpoint selection, against IDM at 5-60 %
 tracking:
@@ -38,7 +39,7 @@ stages:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3
     recipes:
-      rl_global: {global_action: centred, ppo: {num_envs_per_env_runner: 4}}
+      rl_global: {global_action: speed, ppo: {num_envs_per_env_runner: 4}}
   evaluate:
     protocol: perturbed
     envs:

@@ -5,7 +5,10 @@
 # steps/s, are 2.2 of them), so about 2 hours of training on 2 cores before the validation runs,
 # the CSC and the ~190 evaluation and stability runs.
 #   python jobs/launch.py tune_configs/paper-small.yaml        # resumable: rerun after an interruption
-# The CSC is paper.yaml's (preset paper); a CSC trained by paper-csc.yaml or paper.yaml is reused.
+# The CSC is the quick preset that ring-rl.yaml and bottleneck-rl.yaml train with (held-out
+# accuracy ring 0.92, bottleneck 0.76; paper.yaml's preset paper: 0.963 / 0.885 and ~7 more
+# minutes), so every policy here has the key of one of theirs and a policy either trained is
+# reused; only the efficiency platoon followers are this sweep's own.
 # Policies: ring leaders at 5 % (both kinds), the shared platoon followers at 20 % (they also drive
 # the 40 % and 60 % platoons), RL+L; in the bottleneck one shared dispersed-RV policy per kind and
 # RL+G, trained at 20 % and used at every rate. Results: results/paper-small/; what to expect:
@@ -19,7 +22,7 @@ ray:
   cpus_per_trial: 1
 stages:
   csc:
-    preset: paper
+    preset: quick
     envs: [ring, bottleneck]
   train:
     policies: [endurl_safety, endurl_efficiency, rl_local, rl_global]
@@ -41,7 +44,7 @@ stages:
       endurl_efficiency: {iterations: 80, checkpoint_every: 10, follower_iterations: 10,
                           select_seeds: [1000, 1001, 1002, 1003]}
       rl_local: {iterations: 50, checkpoint_every: 10, select_seeds: [1000, 1001, 1002, 1003], local_accel_weight: 0.5}
-      rl_global: {global_action: centred, checkpoint_every: 10, select_seeds: [1000, 1001],
+      rl_global: {global_action: speed, checkpoint_every: 10, select_seeds: [1000, 1001],
                   ppo: {num_envs_per_env_runner: 4}}
     bottleneck_recipes:               # tune_configs/bottleneck-rl.yaml's
       endurl_safety: {checkpoint_every: 10, select_seeds: [1000, 1001]}
@@ -56,8 +59,9 @@ stages:
     seeds: [0, 1]
   stability:
     density: 81
-    controllers: [idm, fs, piws, bcm, lacc, endurl_safety]
+    controllers: [idm, fs, piws, bcm, lacc, rl_local, endurl_safety]
     max_rvs: 13
+    platoons: [0.2, 0.4]             # Table I's "Ours 20 %" and "Ours 40 %": EnduRL's platoons
     seeds: [0, 1]
   report:
     figures: true

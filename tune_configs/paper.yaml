@@ -34,7 +34,7 @@ stages:
       endurl_safety: {follower_iterations: 300}
       endurl_efficiency: {follower_iterations: 300, select_seeds: [1000, 1001, 1002, 1003]}
       rl_local: {local_accel_weight: 0.5, select_seeds: [1000, 1001, 1002, 1003]}
-      rl_global: {iterations: 1740, global_action: centred, select_seeds: [1000, 1001, 1002, 1003]}
+      rl_global: {iterations: 1740, global_action: speed, select_seeds: [1000, 1001, 1002, 1003]}
     bottleneck_recipes:                   # 1740 iterations: 4.52 M env steps, the reference's bottleneck budget
       endurl_safety: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003]}
       endurl_efficiency: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003]}
