@@ -17,6 +17,8 @@
 #   cannot follow;
 # - follower_reward headway: followers are rewarded for the gap 2 m + 1.2 s·v instead of for
 #   closing to the bumper, and pay for SUMO's braking (docs/method.md §8);
+# - the efficiency leader's override_penalty 10: without it the fastest checkpoints lean on SUMO's
+#   safe-speed check on 6-28 % of their steps; at 2 they still do (docs/rl.md);
 # - RL+L's local_accel_weight 0.5 instead of 4: at 4 a stopped ring is its best policy, at 0.25
 #   it tailgates and never stabilises the ring (docs/rl.md);
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
@@ -48,7 +50,8 @@ stages:
     recipes:
       endurl_safety: {follower_iterations: 10}
       endurl_efficiency: {iterations: 80, checkpoint_every: 10, penetrations: [0.05],
-                          select_seeds: [1000, 1001, 1002, 1003]}
+                          select_seeds: [1000, 1001, 1002, 1003],
+                          override_penalty: 10}   # SUMO's corrections cost more than the speed they buy (docs/rl.md)
       rl_local: {iterations: 50, checkpoint_every: 10, select_seeds: [1000, 1001, 1002, 1003],
                  local_accel_weight: 0.5}   # the paper's 4 makes standing still its optimum (docs/rl.md)
   evaluate:
