@@ -2,8 +2,9 @@
 # the recipes of tune_configs/ring-rl.yaml and tune_configs/bottleneck-rl.yaml (budgets in env
 # steps, checkpoints selected on validation seeds). Its dry run: 2.19 M PPO env steps, ≈ 3.9
 # core-hours at the throughputs measured on 2 cores (the bottleneck's multi-agent RVs, 33 env
-# steps/s, are 2.2 of them), so about 2 hours of training on 2 cores before the validation runs,
-# the CSC and the ~190 evaluation and stability runs.
+# steps/s, are 2.2 of them). Measured: about 3 hours of training and validation on 2 cores from an
+# empty policy cache, then ~35 minutes of evaluation and stability runs; 63 minutes when the
+# policies are cached (docs/results/paper-small/README.md).
 #   python jobs/launch.py tune_configs/paper-small.yaml        # resumable: rerun after an interruption
 # The CSC is the quick preset that ring-rl.yaml and bottleneck-rl.yaml train with (held-out
 # accuracy ring 0.92, bottleneck 0.76; paper.yaml's preset paper: 0.963 / 0.885 and ~7 more
