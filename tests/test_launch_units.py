@@ -232,7 +232,7 @@ def test_vs_paper_sets_each_cell_beside_idm_and_the_paper():
     ])
     _, long = main_table(df)
     _, companion = main_table(df, {"drac_worst_all": ("DRAC all", 3)}, merge_rows=False)
-    out = main_comparison(long, companion, ROW_NAMES,
+    out = main_comparison(long, companion, ROW_NAMES, {m: col for m, (col, _) in TABLE_METRICS.items()},
                           lambda s, m: format_cell(s, m, TABLE_METRICS[m][1]))
     cell = out[(out["Environment"] == "Bottleneck 3600 veh/h") & (out["Row"] == "EnduRL")].set_index("Metric")
     assert cell.loc["DRAC (m/s²)", "Ours vs IDM"] == "-50% (better)"  # lower DRAC is safer

@@ -23,8 +23,6 @@ Form = Literal["absolute", "times_idm", "change_vs_idm", "range"]
 # metric → True when higher is better (docs/method.md §6)
 HIGHER_IS_BETTER = {"ttc_worst_s": True, "drac_worst": False, "fuel_mpg": True, "throughput_veh_per_h": True,
                     "cav": False, "war": True}
-METRIC_NAMES = {"ttc_worst_s": "TTC (s)", "drac_worst": "DRAC (m/s²)", "fuel_mpg": "FE (mpg)",
-                "throughput_veh_per_h": "Throughput (veh/h)", "cav": "CAV (m/s²)", "war": "WAR"}
 NETWORK_WIDE = {"ttc_worst_s": "ttc_worst_all_s", "drac_worst": "drac_worst_all"}
 PAPER_RING_DENSITIES = (84.0, 86.0)  # the paper's 85 veh/km; the 260 m ring is 84.6
 PAPER_INFLOW_VEH_PER_H = 3600.0
@@ -172,10 +170,11 @@ def _war_direction(long: pd.DataFrame, env: str, penetration: float, ours: pd.Se
 
 
 def main_comparison(long: pd.DataFrame, companion_long: pd.DataFrame, row_names: dict[str, str],
-                    cell_text) -> pd.DataFrame:
+                    metric_names: dict[str, str], cell_text) -> pd.DataFrame:
     """Every cell of the main table (``long``, reports.main_table's long form) beside IDM's and the paper's.
 
-    ``cell_text(summary_row, metric)`` formats one of our cells as the main table does.
+    ``row_names`` / ``metric_names``: the main table's row and column names; ``cell_text(summary_row,
+    metric)`` formats one of our cells as the main table does.
     """
     rows = []
     if long.empty:
@@ -198,7 +197,7 @@ def main_comparison(long: pd.DataFrame, companion_long: pd.DataFrame, row_names:
             wide_text = cell_text(sel.iloc[0].to_dict(), metric) if len(sel) else ""
         cell = published_cell(env, row, p, metric) if is_paper_condition(env_label) else None
         rows.append({"Environment": env_label, "Penetration": f"{p * 100:g} %", "Row": row_names.get(row, row),
-                     "Metric": METRIC_NAMES[metric], "Ours": cell_text(s.to_dict(), metric),
+                     "Metric": metric_names[metric], "Ours": cell_text(s.to_dict(), metric),
                      "Ours vs IDM": "" if row == "idm" else _war_direction(long, env_label, p, s) if metric == "war"
                      else direction(ours, idm, metric),
                      "Ours network-wide": wide_text,

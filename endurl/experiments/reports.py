@@ -432,7 +432,8 @@ def write_report(sweep_name: str, records: list[dict], results_dir: Path, trials
     def cell_text(s: dict, metric: str) -> str:
         return _with_collisions(format_cell(s, metric, TABLE_METRICS[metric][1]), s)
 
-    versus = published.main_comparison(long, companion_long, ROW_NAMES, cell_text)
+    versus = published.main_comparison(long, companion_long, ROW_NAMES,
+                                       {m: col for m, (col, _) in TABLE_METRICS.items()}, cell_text)
     atomic_write_text(results_dir / "vs_paper.md", published.vs_paper_markdown(
         sweep_name, versus, published.table_i_comparison(stab, LABELS), markdown))
     files.append(results_dir / "vs_paper.md")

@@ -24,10 +24,10 @@ REFERENCE_BOTTLENECK_STEPS_PER_S = 4.52e6 / 12286.0  # ≈ 368
 BENCH_ENVS = ("ring", "bottleneck")
 # Env steps/s of one training trial per role on this 2-core machine with a second trial beside
 # it (``steps_per_s`` of the policies: leader, follower and RL+L in docs/results/ring-rl/, the
-# dispersed RVs in docs/results/bottleneck-rl/, RL+G's 179,952 steps in 10 minutes in
-# docs/results/paper-small/): what a sweep's dry run turns a budget into core-hours with.
+# dispersed RVs and RL+G in docs/results/bottleneck-rl/): what a sweep's dry run turns a budget
+# into core-hours with.
 MEASURED_TRAINING_STEPS_PER_S = {"leader": 470.0, "follower": 85.0, "local": 350.0, "dispersed": 33.0,
-                                 "global": 300.0}
+                                 "global": 159.0}
 
 
 def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int | None = None, num_env_runners: int = 0,
