@@ -370,7 +370,7 @@ def copy_run_figures(records: list[dict], trials_dir: Path, out_dir: Path) -> li
     for r in fin:
         if int(r["params"].get("seed", 0)) != min_seed:
             continue
-        for name, rel in r["figures"].items():
+        for rel in r["figures"].values():
             src = trials_dir / r["key"] / rel
             if src.is_file():
                 dst = out_dir / f"{r['key']}_{Path(rel).name}"
