@@ -109,6 +109,19 @@ def test_forming_penalty_always_or_only_when_not_braking():
         R.safety_stability_ring_reward(v_star, braking, C.FORMING, "never")
 
 
+def test_beyond_zone_also_charges_the_forming_term_when_no_vehicle_is_within_the_zone():
+    v_star, a = 4.0, 0.1
+    free_ride = R.safety_stability_ring_reward(v_star, a, C.NO_VEHICLE)
+    assert free_ride == pytest.approx(0.6 - 0.4)  # the paper's form: hanging back beyond 50 m costs nothing
+    charged = R.safety_stability_ring_reward(v_star, a, C.NO_VEHICLE, "beyond_zone")
+    assert charged == pytest.approx(0.6 - 0.4 - 1.0)  # as Forming: min(−1, −5·0.1)
+    assert R.safety_stability_ring_reward(v_star, a, C.FORMING, "beyond_zone") == pytest.approx(charged)
+    assert R.safety_stability_ring_reward(v_star, a, C.FREE_FLOW, "beyond_zone") == pytest.approx(free_ride)
+    stages = np.array([C.NO_VEHICLE, C.FREE_FLOW, C.FORMING])
+    assert R.safety_stability_ring_reward(v_star, np.full(3, a), stages, "beyond_zone") == \
+        pytest.approx([charged, free_ride, charged])
+
+
 def test_ttc_penalty_charges_each_second_below_the_critical_four():
     # gap 10 m closing at 5 m/s: TTC 2 s → −2; at 2 m/s: TTC 5 s → 0; opening or no leader → 0
     out = R.ttc_penalty([10.0, 10.0, 10.0, np.inf], [6.0, 6.0, 4.0, 6.0], [1.0, 4.0, 5.0, np.nan])

@@ -51,8 +51,9 @@ FOLLOWER_REWARDS = ("paper", "headway")
 REWARD_KINDS = ("safety", "efficiency")
 REWARD_ACCELS = ("commanded", "realised", "larger")
 # ring safety+stability: when the Forming penalty applies (docs/method.md §5: always; the reference code:
-# only while the RV does not brake, ``a_n ≥ 0``, "if congestion is forming, penalize acceleration")
-FORMING_PENALTIES = ("always", "accelerating")
+# only while the RV does not brake, ``a_n ≥ 0``, "if congestion is forming, penalize acceleration";
+# "beyond_zone": always, and also in No vehicle, docs/method.md §8)
+FORMING_PENALTIES = ("always", "accelerating", "beyond_zone")
 
 
 def check_reward_kind(kind: str) -> str:
@@ -127,13 +128,18 @@ def efficiency_reward(v_star, accel, stage):
 
 def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "always"):
     """``0.15·v* − 4|a|``; Forming: ``+ min(−1, λ3|a|)`` (docs/method.md §5, ring). ``forming_penalty``
-    "accelerating" applies that term only when ``a ≥ 0`` (the reference code's rule)."""
+    "accelerating" applies that term only when ``a ≥ 0`` (the reference code's rule); "beyond_zone"
+    also in No vehicle, a leader beyond the 50 m sensing zone (docs/method.md §8)."""
     a = np.asarray(accel, dtype=float)
     mag = np.abs(a)
     r = 0.15 * np.asarray(v_star, dtype=float) - 4.0 * mag
-    forming = np.asarray(stage) == CongestionStage.FORMING
-    if check_forming_penalty(forming_penalty) == "accelerating":
+    c = np.asarray(stage)
+    forming = c == CongestionStage.FORMING
+    which = check_forming_penalty(forming_penalty)
+    if which == "accelerating":
         forming = forming & (a >= 0)
+    elif which == "beyond_zone":
+        forming = forming | (c == CongestionStage.NO_VEHICLE)
     return r + forming * np.minimum(-1.0, LAMBDA_3 * mag)
 
 

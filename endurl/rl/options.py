@@ -33,7 +33,7 @@ RING_LEADER_ROLES = ("leader", "follower")
 # the envs' enumerations (endurl/envs/rewards.py, which imports pandas: too slow for the sweep
 # schema), written again here; tests/test_train_options.py checks that they agree
 RewardAccel = Literal["commanded", "realised", "larger"]  # endurl/envs/rewards.py REWARD_ACCELS
-FormingPenalty = Literal["always", "accelerating"]  # endurl/envs/rewards.py FORMING_PENALTIES
+FormingPenalty = Literal["always", "accelerating", "beyond_zone"]  # endurl/envs/rewards.py FORMING_PENALTIES
 FollowerReward = Literal["paper", "headway"]  # endurl/envs/rewards.py FOLLOWER_REWARDS
 GlobalAction = Literal["flow", "centred", "speed"]  # endurl/envs/adapters.py GLOBAL_ACTIONS
 Seed = Annotated[int, Field(ge=0, lt=2**31)]
@@ -97,8 +97,9 @@ class TrainOptions(BaseModel):
     """ring leader and RL+L: the a_n its reward charges: the commanded acceleration, the realised one
     (SUMO's safe-speed braking included) or the larger of the two (endurl/envs/rewards.py)"""
     forming_penalty: FormingPenalty = "always"
-    """ring safety+stability leader: the Forming penalty always (docs/method.md §5) or only when
-    a_n ≥ 0 (the reference code's rule)"""
+    """ring safety+stability leader: the Forming penalty always (docs/method.md §5), only when
+    a_n ≥ 0 (the reference code's rule), or always and also while no vehicle is within the 50 m
+    sensing zone ("beyond_zone": hanging back out of the zone escapes the penalty, docs/method.md §8)"""
     ttc_penalty: bool = False
     """ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (not in the paper; docs/method.md §5.1)"""
     ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60),
