@@ -193,6 +193,18 @@ def test_key_takes_options_by_their_key_rule():
     assert headway.replace(follower_reward="paper").key() == f.key()
 
 
+def test_a_reward_scale_set_to_the_roles_own_is_the_default_in_the_key():
+    # a sweep recipe may set a ring leader's scale and give the bottleneck's RVs theirs back
+    assert TrainSpec("endurl_safety", env="bottleneck", reward_scale=0.01).key() == \
+        TrainSpec("endurl_safety", env="bottleneck").key()
+    leader = TrainSpec("endurl_safety", reward_scale=0.002)
+    assert leader.key() != TrainSpec("endurl_safety").key()
+    # a follower at its own scale (0.002) still holds its leader's
+    follower = TrainSpec("endurl_safety", penetration=0.2, reward_scale=0.002)
+    assert follower.leader_spec().key() == leader.key()
+    assert follower.key() != TrainSpec("endurl_safety", penetration=0.2).key()
+
+
 def test_env_config_gets_the_options_the_roles_env_takes():
     everything = {"perturb": True, "reward_accel": "larger", "ttc_penalty": True, "ttc_penalty_below_s": 3.0,
                   "initial_action_std": 0.3, "select_seeds": (1000,), "lr": 1e-4}

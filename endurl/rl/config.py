@@ -225,7 +225,10 @@ class TrainSpec(TrainOptions):
         structure, the options as :func:`endurl.rl.options.key_options` gives them (a new option at
         its default leaves every key alone), the hyperparameters, the role's network and format."""
         # leader_iterations reaches the key through the leader's key; resources change where it trains only
-        data = {**self.model_dump(exclude={*TrainOptions.model_fields, *KEYLESS_FIELDS}), **key_options(self),
+        options = key_options(self)
+        if options.get("reward_scale") == REWARD_SCALE[self.role]:  # the role's own scale is its default
+            del options["reward_scale"]
+        data = {**self.model_dump(exclude={*TrainOptions.model_fields, *KEYLESS_FIELDS}), **options,
                 "penetration": self.trained_penetration, "hyper": {**PPO_HYPERPARAMETERS, "lr": self.lr},
                 "hidden": HIDDEN[self.role], "format": FORMAT[self.role]}
         if self.role == "follower":
