@@ -49,7 +49,7 @@ stages:
       initial_action_std: 0.3
     recipes:
       endurl_safety: {follower_iterations: 10}
-      endurl_efficiency: {iterations: 80, checkpoint_every: 10, penetrations: [0.05],
+      endurl_efficiency: {iterations: 150, checkpoint_every: 10, penetrations: [0.05],
                           select_seeds: [1000, 1001, 1002, 1003],
                           override_penalty: 10}   # SUMO's corrections cost more than the speed they buy (docs/rl.md)
       rl_local: {iterations: 50, checkpoint_every: 10, select_seeds: [1000, 1001, 1002, 1003],
