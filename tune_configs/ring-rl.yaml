@@ -17,8 +17,10 @@
 #   cannot follow;
 # - follower_reward headway: followers are rewarded for the gap 2 m + 1.2 s·v instead of for
 #   closing to the bumper, and pay for SUMO's braking (docs/method.md §8);
+# - the safety+stability leader's forming_penalty beyond_zone: with the paper's form it hangs back
+#   more than 50 m behind its leader, out of the CSC's zone, where the Forming term never applies;
 # - the efficiency leader's override_penalty 10: without it the fastest checkpoints lean on SUMO's
-#   safe-speed check on 6-28 % of their steps; at 2 they still do (docs/rl.md);
+#   safe-speed check on 6-28 % of their steps; at 2 they still do (docs/rl.md); 150 iterations;
 # - RL+L's local_accel_weight 0.5 instead of 4: at 4 a stopped ring is its best policy, at 0.25
 #   it tailgates and never stabilises the ring (docs/rl.md);
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
