@@ -37,7 +37,8 @@ SET = {"lr": {"lr": 1e-4}, "entropy_coeff": {"entropy_coeff": (0.01, 0.001)},
        "ttc_penalty_below_s": {"ttc_penalty": True, "ttc_penalty_below_s": 3.0},
        "override_penalty": {"override_penalty": 2.0}, "ring_length_range_m": {"ring_length_range_m": (220.0, 270.0)},
        "local_accel_weight": {"local_accel_weight": 0.25},
-       "follower_reward": {"follower_reward": "headway"}, "global_action": {"global_action": "centred"},
+       "follower_reward": {"follower_reward": "headway"},
+       "follower_override_penalty": {"follower_override_penalty": 10.0}, "global_action": {"global_action": "centred"},
        "select_seeds": {"select_seeds": (1000,)},
        "checkpoint_every": {"checkpoint_every": 5}}
 # (controller, env, penetration) → role

@@ -50,7 +50,8 @@ stages:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3
     recipes:
-      endurl_safety: {follower_iterations: 10, forming_penalty: beyond_zone}   # no refuge beyond the sensing zone (docs/rl.md)
+      endurl_safety: {follower_iterations: 10, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
+                      follower_override_penalty: 10}   # SUMO braking a follower costs it a step's reward
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, penetrations: [0.05],
                           select_seeds: [1000, 1001, 1002, 1003],
                           override_penalty: 10}   # SUMO's corrections cost more than the speed they buy (docs/rl.md)

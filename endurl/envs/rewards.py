@@ -95,10 +95,10 @@ def ttc_penalty(gap_m, speed_mps, leader_speed_mps, below_s: float = CRITICAL_TT
     return -np.maximum(0.0, below_s - ttc_s(gap_m, speed_mps, leader_speed_mps))
 
 
-def check_override_penalty(weight) -> float:
-    """The ring leader's charge per step on which SUMO's safe-speed check corrects it (≥ 0; 0: none)."""
+def check_override_penalty(weight, name: str = "override_penalty") -> float:
+    """A ring RV's charge per step on which SUMO's safe-speed check corrects it (≥ 0; 0: none)."""
     if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
-        raise ValueError(f"override_penalty: must be a number ≥ 0, got {weight!r}")
+        raise ValueError(f"{name}: must be a number ≥ 0, got {weight!r}")
     return float(weight)
 
 

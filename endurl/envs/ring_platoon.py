@@ -29,6 +29,7 @@ from endurl.envs.observations import platoon_order
 from endurl.envs.rewards import (
     charged_accel,
     check_follower_reward,
+    check_override_penalty,
     headway_follower_reward,
     platoon_follower_reward,
 )
@@ -54,9 +55,11 @@ class RingPlatoonEnv(MultiAgentEnv):
     def __init__(self, leader_policy: LeaderPolicy | None = None, penetration: float = 0.2, csc=None,
                  ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
                  horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
-                 follower_reward: str = "paper", ring_length_range_m: tuple[float, float] | None = None) -> None:
+                 follower_reward: str = "paper", ring_length_range_m: tuple[float, float] | None = None,
+                 follower_override_penalty: float = 0.0) -> None:
         super().__init__()
         self.follower_reward = check_follower_reward(follower_reward)
+        self.override_penalty = check_override_penalty(follower_override_penalty, "follower_override_penalty")
         if leader_policy is None or not callable(leader_policy):
             raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
                              "(a callable from (n, 9) observations to its (n, 1) normalised outputs, e.g. "
@@ -117,6 +120,8 @@ class RingPlatoonEnv(MultiAgentEnv):
         else:  # SUMO's braking for a follower is charged too
             charged = charged_accel("larger", a[1:], state.accel_mps2[m[1:]])
             rewards = headway_follower_reward(state.gap_m[m[1:]], state.speed_mps[m[1:]], mismatch, charged)
+        if self.override_penalty and state.overridden is not None:
+            rewards = rewards - self.override_penalty * state.overridden[m[1:]]
         done = self.run.truncated
         obs = self._observe(state)
         rew = {agent: float(rewards[i]) for i, agent in enumerate(self.possible_agents)}

@@ -119,6 +119,9 @@ class TrainOptions(BaseModel):
     the paper's 4 makes crawling the optimum here, docs/method.md §8)"""
     follower_reward: FollowerReward = "paper"
     """platoon followers: the reward of docs/method.md §5 ("paper") or its "headway" form (§8)"""
+    follower_override_penalty: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    """platoon followers: subtract this from a follower's reward on every step SUMO's safe-speed
+    check corrects it (the leader's override_penalty, for the followers; docs/method.md §5.1)"""
     global_action: GlobalAction = "flow"
     """RL+G: its action, FLOW's desired-speed change in [−1.5, 1] m/s ("flow") or the same bounds
     centred on the policy's 0, so that an untrained policy leaves the desired speeds alone
@@ -181,6 +184,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "ring_length_range_m": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
     "local_accel_weight": OptionUse("RL+L", ("local",), env=("local",)),
     "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
+    "follower_override_penalty": OptionUse("a platoon follower", ("follower",), env=("follower",)),
     "global_action": OptionUse("RL+G", ("global",), env=("global",)),
     "select_seeds": OptionUse(),
     "checkpoint_every": OptionUse(),
