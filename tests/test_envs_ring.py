@@ -96,6 +96,21 @@ for k in range(200):
                     "extra": r - float(ring_leader_reward("safety", env.run.state.speed_mps, a, stage))})
 env.close()
 out["override_penalty"] = charged
+def platoon_steps(penalty):
+    env = RingPlatoonEnv(leader_policy=leader, penetration=0.2, warmup_steps=30, horizon_steps=200,
+                         follower_override_penalty=penalty)
+    env.reset(seed=3)
+    steps = []
+    for k in range(200):
+        a = -1.0 if k < 100 else 1.0  # the followers brake to a stop, then drive into the RV ahead
+        _, rew, *_ = env.step({f: np.array([a], np.float32) for f in env.possible_agents})
+        steps.append({"rew": [rew[f] for f in env.possible_agents],
+                      "overridden": [bool(env.run.state.overridden[i]) for i in env.members[1:]]})
+    env.close()
+    return steps
+plain, paying = platoon_steps(0.0), platoon_steps(10.0)
+out["follower_override_penalty"] = [{"overridden": p["overridden"], "same_run": p["overridden"] == q["overridden"],
+                                     "extra": [a - b for a, b in zip(p["rew"], q["rew"])]} for p, q in zip(paying, plain)]
 s1, a1 = episode(True, 5)
 s2, a2 = episode(True, 5)
 s0, _ = episode(False, 5)
@@ -164,6 +179,16 @@ def test_leader_reward_can_charge_each_step_sumo_corrects_it(checked):
 
 
 @pytest.mark.integration
+def test_follower_reward_can_charge_each_step_sumo_corrects_a_follower(checked):
+    steps = checked["follower_override_penalty"]
+    flags = [o for s in steps for o in s["overridden"]]
+    assert any(flags) and not all(flags)
+    assert all(s["same_run"] for s in steps)  # the charge changes the reward, not the run
+    assert all(e == pytest.approx(-10.0 if o else 0.0, abs=1e-9)
+               for s in steps for e, o in zip(s["extra"], s["overridden"]))
+
+
+@pytest.mark.integration
 def test_rl_local_reward_can_charge_the_realised_acceleration(checked):
     steps = checked["local_realised"]
     assert all(s["ok"] for s in steps)
@@ -204,3 +229,5 @@ def test_platoon_env_needs_a_leader_and_followers():
         RingPlatoonEnv(leader_policy=None)
     with pytest.raises(ValueError, match="penetration"):
         RingPlatoonEnv(leader_policy=lambda o: o[:, 0], penetration=0.05)
+    with pytest.raises(ValueError, match="follower_override_penalty"):
+        RingPlatoonEnv(leader_policy=lambda o: o[:, 0], follower_override_penalty=-1.0)
