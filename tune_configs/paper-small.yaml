@@ -1,8 +1,8 @@
 # The paper's study at laptop scale (docs/method.md §7): the grids of paper.yaml with 2 seeds, and
 # the recipes of tune_configs/ring-rl.yaml and tune_configs/bottleneck-rl.yaml (budgets in env
-# steps, checkpoints selected on validation seeds). Its dry run: 2.19 M PPO env steps, ≈ 4.1
+# steps, checkpoints selected on validation seeds). Its dry run: 2.82 M PPO env steps, ≈ 4.4
 # core-hours at the throughputs measured on 2 cores (the bottleneck's multi-agent RVs, 33 env
-# steps/s, are 2.2 of them). Measured: about 3 hours of training and validation on 2 cores from an
+# steps/s, are 2.2 of them). Measured: about 2.8 hours of training and validation on 2 cores from an
 # empty policy cache, then ~35 minutes of evaluation and stability runs; 63 minutes when the
 # policies are cached (docs/results/paper-small/README.md).
 #   python jobs/launch.py tune_configs/paper-small.yaml        # resumable: rerun after an interruption
