@@ -21,6 +21,8 @@
 #   more than 50 m behind its leader, out of the CSC's zone, where the Forming term never applies;
 # - the efficiency leader's override_penalty 10: without it the fastest checkpoints lean on SUMO's
 #   safe-speed check on 6-28 % of their steps; at 2 they still do (docs/rl.md); 150 iterations;
+# - the followers' follower_override_penalty 10: behind this leader and without it SUMO corrects
+#   them on 44-71 % of their steps (with it 0.6-2.7 %, but they crawl at 40 and 60 %: docs/rl.md);
 # - RL+L's local_accel_weight 0.5 instead of 4: at 4 a stopped ring is its best policy, at 0.25
 #   it tailgates and never stabilises the ring (docs/rl.md);
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
