@@ -183,7 +183,7 @@ class CSCStage(Stage):
 # those that differ from the stage's defaults and that its policy's role uses
 # (endurl.rl.options.ROLE_OPTIONS). The PPO options and checkpoint_every default to none here
 # (absent: TrainSpec's default), so a value written, even TrainSpec's default, reaches the trials.
-PPO_OPTIONS = ("lr", "entropy_coeff", "initial_action_std", "reward_scale")
+PPO_OPTIONS = ("lr", "critic_lr", "entropy_coeff", "initial_action_std", "reward_scale")
 STAGE_OPTIONS = tuple(n for n in TrainOptions.model_fields if n not in PPO_OPTIONS)
 NONE_BY_DEFAULT = (*PPO_OPTIONS, "checkpoint_every")
 

@@ -313,6 +313,7 @@ def ppo_config(spec: TrainSpec, leader_policy_dir: str | None = None, csc_path: 
     from ray.rllib.algorithms.ppo import PPOConfig
 
     from endurl.rl.envs import RLLIB_ENV_NAME, register_rllib_env
+    from endurl.rl.learner import CRITIC_LR_KEY, CriticStepPPOLearner
 
     register_rllib_env()
     role = spec.role
@@ -331,9 +332,10 @@ def ppo_config(spec: TrainSpec, leader_policy_dir: str | None = None, csc_path: 
             batch_mode="truncate_episodes",
             sample_timeout_s=None,
         )
-        .learners(num_learners=0)
+        .learners(num_learners=0, learner_config_dict={} if spec.critic_lr is None else {CRITIC_LR_KEY: spec.critic_lr})
         .training(
             **{**PPO_HYPERPARAMETERS, "lr": spec.lr},
+            learner_class=CriticStepPPOLearner,
             use_kl_loss=True,
             entropy_coeff=entropy_schedule(total, *spec.entropy_coeff),
             train_batch_size_per_learner=spec.train_batch_size,

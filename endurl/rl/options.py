@@ -83,6 +83,9 @@ class TrainOptions(BaseModel):
 
     lr: Annotated[float, Field(gt=0, lt=1), KeyRule(at_default=True)] = LEARNING_RATE
     """PPO learning rate (docs/method.md §5)"""
+    critic_lr: Annotated[float, Field(gt=0, lt=1)] | None = None
+    """the value network's own Adam learning rate (none: one Adam at lr for both networks, RLlib's);
+    the policy keeps lr (endurl/rl/learner.py, docs/method.md §8)"""
     entropy_coeff: Annotated[tuple[NonNegative, ...], Field(min_length=2, max_length=2, strict=False),
                              KeyRule(at_default=True)] = (ENTROPY_START, ENTROPY_END)
     """entropy coefficient (start, end), annealed linearly over the budget (docs/method.md §5)"""
@@ -170,6 +173,7 @@ _RING_LEADER = "the ring leader (and a platoon's leader)"
 # reward, the bottleneck's); every field of TrainOptions has its row
 ROLE_OPTIONS: dict[str, OptionUse] = {
     "lr": OptionUse(),
+    "critic_lr": OptionUse(),
     "entropy_coeff": OptionUse(),
     "initial_action_std": OptionUse(),
     "reward_scale": OptionUse(),  # the env always gets the scale in force (TrainSpec.effective_reward_scale)
