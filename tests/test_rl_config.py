@@ -108,6 +108,8 @@ def test_perturbed_training_reaches_the_env_config():
     ({"controller": "endurl_safety", "ttc_penalty_below_s": 3}, "ttc_penalty_below_s"),  # without the penalty
     ({"controller": "endurl_safety", "reward_scale": 0}, "reward_scale"),
     ({"controller": "endurl_safety", "reward_scale": True}, "reward_scale"),
+    ({"controller": "endurl_safety", "critic_lr": 0}, "critic_lr"),
+    ({"controller": "endurl_safety", "critic_lr": 1}, "critic_lr"),
     ({"controller": "endurl_safety_shielded"}, "controller"),  # not trainable: it drives endurl_safety's policy
 ])
 def test_bad_requests_name_the_field(kwargs, field):
@@ -128,6 +130,11 @@ def test_ppo_config_has_the_spec_hyperparameters():
     assert cfg.env_config["reward"] == "safety" and cfg.env_config["kind"] == "ring_leader"
     local = ppo_config(TrainSpec("rl_local"))
     assert local.model_config["fcnet_hiddens"] == list(HIDDEN["local"]) == [32, 32, 32]
+    # the critic steps at lr unless critic_lr gives it an Adam of its own (endurl/rl/learner.py)
+    assert "critic_lr" not in cfg.learner_config_dict
+    critic = ppo_config(TrainSpec("endurl_safety", critic_lr=1e-3))
+    assert critic.learner_config_dict["critic_lr"] == 1e-3 and critic.lr == 5e-5
+    assert TrainSpec("endurl_safety", critic_lr=1e-3).key() != TrainSpec("endurl_safety").key()
 
 
 def test_follower_config_is_multi_agent_with_one_shared_policy():

@@ -77,6 +77,24 @@ def main(tmp):
                         validator=lambda spec: ring_checkpoint_validator("endurl_safety", [3], 260.0, **short), **tiny)
     out["validated"] = real.metrics
     out["validated_rows"] = (tmp / "validated" / "policy" / "selection.csv").read_text()
+    # critic_lr: the value network's own Adam; one update moves it at its rate, the policy at lr
+    from endurl.rl.config import TrainSpec, ppo_config
+    steps = {}
+    for critic_lr in (None, 1e-3):
+        spec = TrainSpec("endurl_safety", iterations=1, critic_lr=critic_lr, num_envs_per_env_runner=2,
+                         train_batch_size=400, minibatch_size=100, warmup_steps=50, horizon_steps=200)
+        algo = ppo_config(spec).build_algo()
+        learner = algo.learner_group._learner
+        module = learner.module["default_policy"]
+        before = {n: p.detach().clone() for n, p in module.named_parameters()}
+        algo.train()
+        moved = {n: float((p.detach() - before[n]).abs().max()) for n, p in module.named_parameters()}
+        steps[str(critic_lr)] = {
+            "optimizers": {k: o.param_groups[0]["lr"] for k, o in learner._named_optimizers.items()},
+            "policy_step": max(v for n, v in moved.items() if n.startswith(("encoder.actor_encoder.", "pi."))),
+            "critic_step": max(v for n, v in moved.items() if n.startswith(("encoder.critic_encoder.", "vf.")))}
+        algo.stop()
+    out["critic_lr"] = steps
     ray.shutdown()
 
     from endurl.envs.adapters import LeaderAdapter
@@ -241,3 +259,14 @@ def test_the_protocol_validator_scores_checkpoints_during_training(trained):
     # a 1-iteration policy on a 15 s horizon is not eligible: the run keeps its last checkpoint and says so
     if cols["note"] != "eligible":
         assert out["validated"]["selected_iteration"] is None
+
+
+@pytest.mark.integration
+def test_critic_lr_steps_the_value_network_with_an_adam_of_its_own(trained):
+    steps = trained[1]["critic_lr"]
+    assert steps["None"]["optimizers"] == {"default_policy_default_optimizer": 5e-5}
+    assert steps["0.001"]["optimizers"] == {"default_policy_policy": 5e-5, "default_policy_critic": 1e-3}
+    # Adam's step is about its lr: RLlib's shared one moves both networks alike, critic_lr ~20× more
+    shared, own = steps["None"], steps["0.001"]
+    assert shared["critic_step"] < 3 * shared["policy_step"]
+    assert own["critic_step"] > 8 * own["policy_step"]

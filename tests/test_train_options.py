@@ -30,7 +30,7 @@ from endurl.rl.options import (
 )
 
 # one value off the default per option (a new option needs one here)
-SET = {"lr": {"lr": 1e-4}, "entropy_coeff": {"entropy_coeff": (0.01, 0.001)},
+SET = {"lr": {"lr": 1e-4}, "critic_lr": {"critic_lr": 1e-3}, "entropy_coeff": {"entropy_coeff": (0.01, 0.001)},
        "initial_action_std": {"initial_action_std": 0.3}, "reward_scale": {"reward_scale": 0.05},
        "perturb": {"perturb": True}, "reward_accel": {"reward_accel": "larger"},
        "forming_penalty": {"forming_penalty": "accelerating"}, "ttc_penalty": {"ttc_penalty": True},
