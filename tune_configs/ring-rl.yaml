@@ -52,11 +52,12 @@ stages:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3
     recipes:
-      endurl_safety: {follower_iterations: 10, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
+      endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
                       follower_override_penalty: 10}   # SUMO braking a follower costs it a step's reward
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, penetrations: [0.05],
                           select_seeds: [1000, 1001, 1002, 1003],
-                          override_penalty: 10}   # SUMO's corrections cost more than the speed they buy (docs/rl.md)
+                          override_penalty: 10,   # SUMO's corrections cost more than the speed they buy (docs/rl.md)
+                          ppo: {critic_lr: 1.0e-3}}   # the critic's own Adam, so that it follows the returns
       rl_local: {iterations: 50, checkpoint_every: 10, select_seeds: [1000, 1001, 1002, 1003],
                  local_accel_weight: 0.5}   # the paper's 4 makes standing still its optimum (docs/rl.md)
   evaluate:
