@@ -49,7 +49,7 @@ stages:
                   ppo: {num_envs_per_env_runner: 4}}
     bottleneck_recipes:               # tune_configs/bottleneck-rl.yaml's
       endurl_safety: {checkpoint_every: 10, select_seeds: [1000, 1001]}
-      endurl_efficiency: {iterations: 50, select_seeds: [1000, 1001]}
+      endurl_efficiency: {iterations: 50, select_seeds: [1000, 1001], ppo: {critic_lr: null}}   # RLlib's one Adam, as trained
   evaluate:
     envs:
       ring: {densities: [84.615]}      # 22000 / 84.615 = 260 m (docs/method.md §1.1)

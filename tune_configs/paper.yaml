@@ -38,7 +38,8 @@ stages:
       rl_global: {iterations: 1740, global_action: speed, select_seeds: [1000, 1001, 1002, 1003]}
     bottleneck_recipes:                   # 1740 iterations: 4.52 M env steps, the reference's bottleneck budget
       endurl_safety: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003]}
-      endurl_efficiency: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003]}
+      endurl_efficiency: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003],
+                          ppo: {critic_lr: null}}   # the ring leader's critic_lr is not measured here
   evaluate:
     envs:
       ring: {densities: [84.615]}      # 22000 / 84.615 = 260 m (docs/method.md §1.1)

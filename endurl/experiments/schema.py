@@ -267,14 +267,15 @@ class _TrainStage(Stage):
 
     def recipe(self, policy: str, env: str) -> TrainRecipe | None:
         """``policy``'s recipe in ``env``: its ``recipes`` entry, overridden key by key in the
-        bottleneck by its ``bottleneck_recipes`` entry."""
+        bottleneck by its ``bottleneck_recipes`` entry (a value written there, null included:
+        ``ppo: {critic_lr: null}`` gives the bottleneck policy the default back)."""
         base, own = self.recipes.get(policy), self.bottleneck_recipes.get(policy) if env == "bottleneck" else None
         if own is None or base is None:
             return own or base
         ppo = {**(base.ppo.model_dump(exclude_none=True) if base.ppo else {}),
-               **(own.ppo.model_dump(exclude_none=True) if own.ppo else {})}
+               **(own.ppo.model_dump(exclude_unset=True) if own.ppo else {})}
         merged = {**base.model_dump(exclude_none=True, exclude={"ppo"}),
-                  **own.model_dump(exclude_none=True, exclude={"ppo"})}
+                  **own.model_dump(exclude_unset=True, exclude={"ppo"})}
         return type(base)(**merged, **({"ppo": ppo} if ppo else {}))
 
     def options(self) -> dict:
