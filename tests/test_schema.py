@@ -339,16 +339,17 @@ def test_a_policy_trained_in_both_networks_can_have_a_bottleneck_recipe():
         "policies": ["endurl_safety", "rl_global"], "envs": ["ring", "bottleneck"], "penetrations": [0.05],
         "bottleneck_penetrations": [0.2], "iterations": 50,
         "recipes": {"endurl_safety": {"select_seeds": [1000, 1001, 1002, 1003], "ppo": {"initial_action_std": 0.3,
-                                                                                     "lr": 1e-4}},
+                                                                                     "lr": 1e-4, "critic_lr": 1e-3}},
                     "rl_global": {"global_action": "centred"}},
         "bottleneck_recipes": {"endurl_safety": {"select_seeds": [1000], "iterations": 40,
-                                                 "ppo": {"lr": 2e-4}}}}
+                                                 "ppo": {"lr": 2e-4, "critic_lr": None}}}}
     plan = {sp.name: sp for sp in build_plan(parse_sweep(data), check_available=False)}
     trials = {(t.params["policy"], t.params["env"]): t.params for t in plan["train"].trials}
     ring, bn = trials[("endurl_safety", "ring")], trials[("endurl_safety", "bottleneck")]
     assert (ring["select_seeds"], ring["iterations"], ring["lr"]) == ([1000, 1001, 1002, 1003], 50, 1e-4)
     assert (bn["select_seeds"], bn["iterations"], bn["lr"]) == ([1000], 40, 2e-4)
     assert bn["initial_action_std"] == 0.3  # the recipe's, where the bottleneck recipe is silent
+    assert ring["critic_lr"] == 1e-3 and "critic_lr" not in bn  # a null there gives the default back
     assert trials[("rl_global", "bottleneck")]["global_action"] == "centred"
     msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "bottleneck_recipes": {"rl_global": {}}}))
     assert "stages.train.bottleneck_recipes.rl_global" in msg and "not one of this stage's policies" in msg
