@@ -5,7 +5,8 @@ options of what it learns (:class:`endurl.rl.options.TrainOptions`, with the tab
 uses which); it is validated on construction (``ValueError`` naming the field). :func:`ppo_config` turns it into
 RLlib's ``PPOConfig`` (new API stack) with the hyperparameters of docs/method.md §5: lr 5e-5, γ 0.999, GAE λ
 0.97, KL target 0.02, entropy coefficient 0.1 → 0.01 (linear over the budget), no clip of the
-value-function loss (docs/rl.md), 2 SGD epochs per batch, tanh MLPs (ring leader and follower [64, 32, 16], RL+L
+value-function loss (docs/rl.md), 2 SGD epochs per batch, the critic on an Adam of its own when
+``critic_lr`` is set (:mod:`endurl.rl.learner`), tanh MLPs (ring leader and follower [64, 32, 16], RL+L
 [32, 32, 32]), separate policy and value networks (``model_config`` as a plain dict:
 ``DefaultModelConfig`` would turn on ``vf_share_layers``).
 
