@@ -22,7 +22,10 @@
 # - the efficiency leader's override_penalty 10: without it the fastest checkpoints lean on SUMO's
 #   safe-speed check on 6-28 % of their steps; at 2 they still do (docs/rl.md); 150 iterations;
 # - the followers' follower_override_penalty 10: behind this leader and without it SUMO corrects
-#   them on 44-71 % of their steps (with it 0.6-2.7 %, but they crawl at 40 and 60 %: docs/rl.md);
+#   them on 44-71 % of their steps (with it 0.2-2.5 %); 25 iterations (at 10 they crawled at 40
+#   and 60 % at SUMO's 0.2 m minGap: docs/rl.md);
+# - the efficiency leader's ppo critic_lr 1e-3: its critic steps with an Adam of its own and
+#   follows the return (1.23 x IDM's throughput at < 1 % corrections, 1.12 x without: docs/rl.md);
 # - RL+L's local_accel_weight 0.5 instead of 4: at 4 a stopped ring is its best policy, at 0.25
 #   it tailgates and never stabilises the ring (docs/rl.md);
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
