@@ -1,5 +1,6 @@
 # The learned RVs of the 260 m ring (docs/method.md §5): the EnduRL safety+stability leader (5 %)
-# and its platoon followers (trained at 20 %, driving 20, 40 and 60 %), the efficiency leader (5 %),
+# and its platoon followers (trained at 20 %, driving 20, 40 and 60 %), the efficiency leader (5 %)
+# and its followers,
 # and RL+L with its RVs spread evenly; each policy keeps its best checkpoint on the validation
 # seeds 1000-1005 (never the evaluation's 0-2), then the perturbed protocol at 5-60 % against
 # IDM and FS, and paper Table I with EnduRL's platoons. Results: results/ring-rl/ (a copy of one
@@ -57,8 +58,8 @@ stages:
     recipes:
       endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
                       follower_override_penalty: 10}   # SUMO braking a follower costs it a step's reward
-      endurl_efficiency: {iterations: 150, checkpoint_every: 10, penetrations: [0.05],
-                          select_seeds: [1000, 1001, 1002, 1003],
+      endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 25,
+                          follower_override_penalty: 10, select_seeds: [1000, 1001, 1002, 1003],
                           override_penalty: 10,   # SUMO's corrections cost more than the speed they buy (docs/rl.md)
                           ppo: {critic_lr: 1.0e-3}}   # the critic's own Adam, so that it follows the returns
       rl_local: {iterations: 50, checkpoint_every: 10, select_seeds: [1000, 1001, 1002, 1003],
@@ -69,7 +70,6 @@ stages:
       ring: {densities: [84.615]}      # 22000 / 84.615 = the 260 m ring
     controllers: [idm, fs, rl_local, endurl_safety, endurl_safety_shielded, endurl_efficiency]
     penetrations: [0.05, 0.2, 0.4, 0.6]
-    controller_penetrations: {endurl_efficiency: [0.05]}   # no efficiency followers in this recipe yet
     seeds: [0, 1, 2]
   stability:
     density: 81
