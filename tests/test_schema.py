@@ -244,15 +244,14 @@ def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_gri
 
 
 def test_paper_small_trains_the_policies_of_ring_rl_and_bottleneck_rl():
-    """Same recipes, same trial keys: paper-small reuses their policies (only its efficiency
-    platoon followers are its own)."""
+    """Same recipes, same trial keys: paper-small reuses every policy they train."""
     def train_keys(name):
         plan = build_plan(load_sweep(ROOT / "tune_configs" / name), check_available=False)
         return {t.key for sp in plan if sp.name == "train" for t in sp.trials}
 
     small = train_keys("paper-small.yaml")
     shared = train_keys("ring-rl.yaml") | train_keys("bottleneck-rl.yaml")
-    assert {k.rsplit("-", 1)[0] for k in small - shared} == {"train-ring-endurl_efficiency-p20"}
+    assert small and small - shared == set()
     assert load_sweep(ROOT / "tune_configs" / "paper-small.yaml").stages.csc.preset == \
         load_sweep(ROOT / "tune_configs" / "ring-rl.yaml").stages.csc.preset
 

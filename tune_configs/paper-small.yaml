@@ -1,15 +1,15 @@
 # The paper's study at laptop scale (docs/method.md §7): the grids of paper.yaml with 2 seeds, and
 # the recipes of tune_configs/ring-rl.yaml and tune_configs/bottleneck-rl.yaml (budgets in env
-# steps, checkpoints selected on validation seeds). Its dry run: 2.82 M PPO env steps, ≈ 4.4
+# steps, checkpoints selected on validation seeds). Its dry run: 3.09 M PPO env steps, ≈ 5.3
 # core-hours at the throughputs measured on 2 cores (the bottleneck's multi-agent RVs, 33 env
-# steps/s, are 2.2 of them). Measured: about 2.8 hours of training and validation on 2 cores from an
+# steps/s, are 2.2 of them). Measured: about 3 hours of training and validation on 2 cores from an
 # empty policy cache, then ~35 minutes of evaluation and stability runs; 63 minutes when the
 # policies are cached (docs/results/paper-small/README.md).
 #   python jobs/launch.py tune_configs/paper-small.yaml        # resumable: rerun after an interruption
 # The CSC is the quick preset that ring-rl.yaml and bottleneck-rl.yaml train with (held-out
 # accuracy ring 0.92, bottleneck 0.76; paper.yaml's preset paper: 0.963 / 0.885 and ~7 more
 # minutes), so every policy here has the key of one of theirs and a policy either trained is
-# reused; only the efficiency platoon followers are this sweep's own.
+# reused.
 # Policies: ring leaders at 5 % (both kinds), the shared platoon followers at 20 % (they also drive
 # the 40 % and 60 % platoons), RL+L; in the bottleneck one shared dispersed-RV policy per kind and
 # RL+G, trained at 20 % and used at every rate. Results: results/paper-small/; what to expect:
