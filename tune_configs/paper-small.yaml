@@ -41,14 +41,15 @@ stages:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3
     recipes:
-      endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone, follower_override_penalty: 10}
+      endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone, follower_override_penalty: 10,
+                      ppo: {critic_lr: 3.0e-4}}
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 25, follower_override_penalty: 10,
                           select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10, ppo: {critic_lr: 1.0e-3}}
       rl_local: {iterations: 50, checkpoint_every: 10, select_seeds: [1000, 1001, 1002, 1003], local_accel_weight: 0.5}
       rl_global: {global_action: speed, checkpoint_every: 10, select_seeds: [1000, 1001],
                   ppo: {num_envs_per_env_runner: 4}}
     bottleneck_recipes:               # tune_configs/bottleneck-rl.yaml's
-      endurl_safety: {checkpoint_every: 10, select_seeds: [1000, 1001]}
+      endurl_safety: {checkpoint_every: 10, select_seeds: [1000, 1001], ppo: {critic_lr: null}}
       endurl_efficiency: {iterations: 50, select_seeds: [1000, 1001], ppo: {critic_lr: null}}   # RLlib's one Adam, as trained
   evaluate:
     envs:

@@ -31,13 +31,15 @@ stages:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3
     recipes:
-      endurl_safety: {follower_iterations: 300, forming_penalty: beyond_zone, follower_override_penalty: 10}
+      endurl_safety: {follower_iterations: 300, forming_penalty: beyond_zone, follower_override_penalty: 10,
+                      ppo: {critic_lr: 3.0e-4}}
       endurl_efficiency: {follower_iterations: 300, select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10,
                           follower_override_penalty: 10, ppo: {critic_lr: 1.0e-3}}
       rl_local: {local_accel_weight: 0.5, select_seeds: [1000, 1001, 1002, 1003]}
       rl_global: {iterations: 1740, global_action: speed, select_seeds: [1000, 1001, 1002, 1003]}
     bottleneck_recipes:                   # 1740 iterations: 4.52 M env steps, the reference's bottleneck budget
-      endurl_safety: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003]}
+      endurl_safety: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003],
+                      ppo: {critic_lr: null}}
       endurl_efficiency: {iterations: 1740, checkpoint_every: 100, select_seeds: [1000, 1001, 1002, 1003],
                           ppo: {critic_lr: null}}   # the ring leader's critic_lr is not measured here
   evaluate:

@@ -57,7 +57,8 @@ stages:
       initial_action_std: 0.3
     recipes:
       endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
-                      follower_override_penalty: 10}   # SUMO braking a follower costs it a step's reward
+                      follower_override_penalty: 10,   # SUMO braking a follower costs it a step's reward
+                      ppo: {critic_lr: 3.0e-4}}   # the critic's own Adam (1e-3 learns the return but loses the damping)
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 25,
                           follower_override_penalty: 10, select_seeds: [1000, 1001, 1002, 1003],
                           override_penalty: 10,   # SUMO's corrections cost more than the speed they buy (docs/rl.md)
