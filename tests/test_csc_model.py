@@ -70,6 +70,17 @@ def test_training_learns_held_out_and_keeps_best_validation_epoch():
     np.testing.assert_array_equal(res.classifier.predict(res.test_X), res.test_pred)
 
 
+def test_the_same_samples_and_seed_train_the_same_weights():
+    def weights(seed):
+        net = train_csc(_learnable_samples(n_runs=3, per_run=300), "ring", epochs=2, batch_size=32, lr=0.01,
+                        seed=seed).classifier.net
+        return [p.detach().numpy().copy() for p in net.state_dict().values()]
+
+    a, b, c = weights(0), weights(0), weights(1)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not all(np.array_equal(x, z) for x, z in zip(a, c))
+
+
 def test_held_out_accuracy_is_chance_when_targets_carry_no_signal():
     res = train_csc(_learnable_samples(shuffle_targets=True, seed=1), "ring", epochs=3, batch_size=64, lr=0.01)
     assert res.test_accuracy < 0.4  # 1/6 is chance; No vehicle (synthetic) is the only learnable class

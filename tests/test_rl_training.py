@@ -23,6 +23,8 @@ def main(tmp):
     out["leader"] = {**lead.metrics, "t": time.perf_counter() - t, "figures": sorted(lead.figures)}
     again = train_policy("endurl_safety", iterations=2, out_dir=tmp / "leader2", **tiny)
     out["reuse"] = again.metrics
+    # the same spec and seed trained anew (another cache): the same policy, step for step
+    train_policy("endurl_safety", iterations=2, out_dir=tmp / "leader_anew", **{**tiny, "cache_dir": str(tmp / "cache_anew")})
     fol = train_policy("endurl_safety", penetration=0.2, iterations=2, out_dir=tmp / "follower", **tiny)
     out["follower"] = fol.metrics
     loc = train_policy("rl_local", iterations=1, out_dir=tmp / "local", **tiny)
@@ -70,6 +72,7 @@ def main(tmp):
         with torch.no_grad():
             return m.forward_inference({"obs": probe})["action_dist_inputs"].numpy()
     out["selection_observes_only"] = bool(np.array_equal(last_actions("selected"), last_actions("leader")))
+    out["retrained_same"] = bool(np.array_equal(last_actions("leader_anew"), last_actions("leader")))
     # the protocol's validator runs SUMO in the training process, beside the live algorithm
     from endurl.experiments.selection import ring_checkpoint_validator
     short = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
@@ -188,6 +191,20 @@ def test_same_configuration_is_reused_not_retrained(trained):
     _, out = trained
     assert out["reuse"]["reused"] is True
     assert out["reuse"]["policy_key"] == out["leader"]["policy_key"]
+
+
+@pytest.mark.integration
+def test_the_same_spec_and_seed_train_the_same_policy(trained):
+    # PPO sampling (16 sub-env processes), minibatch order and weights are all seeded: a policy
+    # retrained from scratch equals the cached one (docs/rl.md, "Reproducing a policy")
+    import pandas as pd
+
+    tmp, out = trained
+    assert out["retrained_same"] is True
+    cols = ["return_mean", "vf_loss", "vf_explained_var"]
+    a = pd.read_csv(tmp / "leader" / "policy" / "training.csv")[cols]
+    b = pd.read_csv(tmp / "leader_anew" / "policy" / "training.csv")[cols]
+    pd.testing.assert_frame_equal(a, b)
 
 
 @pytest.mark.integration

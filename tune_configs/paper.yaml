@@ -32,7 +32,7 @@ stages:
       initial_action_std: 0.3
     recipes:
       endurl_safety: {follower_iterations: 300, forming_penalty: beyond_zone, follower_override_penalty: 10,
-                      ppo: {critic_lr: 3.0e-4}}
+                      ppo: {critic_lr: 1.0e-4}}
       endurl_efficiency: {follower_iterations: 300, select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10,
                           follower_override_penalty: 10, ppo: {critic_lr: 1.0e-3}}
       rl_local: {local_accel_weight: 0.5, select_seeds: [1000, 1001, 1002, 1003]}

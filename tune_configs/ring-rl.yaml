@@ -27,6 +27,9 @@
 #   and 60 % at SUMO's 0.2 m minGap: docs/rl.md);
 # - the efficiency leader's ppo critic_lr 1e-3: its critic steps with an Adam of its own and
 #   follows the return (1.23 x IDM's throughput at < 1 % corrections, 1.12 x without: docs/rl.md);
+# - the safety+stability leader's ppo critic_lr 3e-4: with RLlib's one Adam its critic fits
+#   nothing (explained variance 0.008), at 1e-3 it learns the return but no checkpoint damps;
+#   the recipe's followers use the same critic step;
 # - RL+L's local_accel_weight 0.5 instead of 4: at 4 a stopped ring is its best policy, at 0.25
 #   it tailgates and never stabilises the ring (docs/rl.md);
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
@@ -58,7 +61,7 @@ stages:
     recipes:
       endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
                       follower_override_penalty: 10,   # SUMO braking a follower costs it a step's reward
-                      ppo: {critic_lr: 3.0e-4}}   # the critic's own Adam (1e-3 learns the return but loses the damping)
+                      ppo: {critic_lr: 1.0e-4}}   # the critic's own Adam (at 3e-4 and 1e-3 the policy stops damping)
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 25,
                           follower_override_penalty: 10, select_seeds: [1000, 1001, 1002, 1003],
                           override_penalty: 10,   # SUMO's corrections cost more than the speed they buy (docs/rl.md)
