@@ -27,9 +27,9 @@
 #   and 60 % at SUMO's 0.2 m minGap: docs/rl.md);
 # - the efficiency leader's ppo critic_lr 1e-3: its critic steps with an Adam of its own and
 #   follows the return (1.23 x IDM's throughput at < 1 % corrections, 1.12 x without: docs/rl.md);
-# - the safety+stability leader's ppo critic_lr 3e-4: with RLlib's one Adam its critic fits
-#   nothing (explained variance 0.008), at 1e-3 it learns the return but no checkpoint damps;
-#   the recipe's followers use the same critic step;
+# - the safety+stability leader's ppo critic_lr 1e-4: with RLlib's one Adam its critic fits
+#   nothing (explained variance 0.09), at 3e-4 and 1e-3 it learns the return and the policy
+#   stops damping (docs/results/ring-rl/README.md); the recipe's followers use the same step;
 # - RL+L's local_accel_weight 0.5 instead of 4: at 4 a stopped ring is its best policy, at 0.25
 #   it tailgates and never stabilises the ring (docs/rl.md);
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
