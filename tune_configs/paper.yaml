@@ -31,7 +31,7 @@ stages:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3
     recipes:
-      endurl_safety: {follower_iterations: 300, forming_penalty: beyond_zone, follower_override_penalty: 10,
+      endurl_safety: {follower_iterations: 300, forming_penalty: beyond_zone, follower_override_penalty: 20,
                       ppo: {critic_lr: 1.0e-4}}
       endurl_efficiency: {follower_iterations: 300, select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10,
                           follower_override_penalty: 10, ppo: {critic_lr: 1.0e-3}}

@@ -22,9 +22,10 @@
 #   more than 50 m behind its leader, out of the CSC's zone, where the Forming term never applies;
 # - the efficiency leader's override_penalty 10: without it the fastest checkpoints lean on SUMO's
 #   safe-speed check on 6-28 % of their steps; at 2 they still do (docs/rl.md); 150 iterations;
-# - the followers' follower_override_penalty 10: behind this leader and without it SUMO corrects
-#   them on 44-71 % of their steps (with it 0.2-2.5 %); 25 iterations (at 10 they crawled at 40
-#   and 60 % at SUMO's 0.2 m minGap: docs/rl.md);
+# - the followers' follower_override_penalty (efficiency 10, safety+stability 20): without it
+#   SUMO corrects them on 44-71 % of their steps; behind the slow safety+stability leader a charge
+#   of 10 leaves a policy that cruises and lets SUMO brake (75-92 %), 20 makes it respond (0 %);
+#   25 iterations (at 10 they crawled at 40 and 60 % at SUMO's 0.2 m minGap: docs/rl.md);
 # - the efficiency leader's ppo critic_lr 1e-3: its critic steps with an Adam of its own and
 #   follows the return (1.23 x IDM's throughput at < 1 % corrections, 1.12 x without: docs/rl.md);
 # - the safety+stability leader's ppo critic_lr 1e-4: with RLlib's one Adam its critic fits
@@ -60,7 +61,7 @@ stages:
       initial_action_std: 0.3
     recipes:
       endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
-                      follower_override_penalty: 10,   # SUMO braking a follower costs it a step's reward
+                      follower_override_penalty: 20,   # SUMO braking a follower costs two steps' reward
                       ppo: {critic_lr: 1.0e-4}}   # the critic's own Adam (at 3e-4 and 1e-3 the policy stops damping)
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 25,
                           follower_override_penalty: 10, select_seeds: [1000, 1001, 1002, 1003],
