@@ -24,7 +24,9 @@ def main(tmp):
     again = train_policy("endurl_safety", iterations=2, out_dir=tmp / "leader2", **tiny)
     out["reuse"] = again.metrics
     # the same spec and seed trained anew (another cache): the same policy, step for step
-    train_policy("endurl_safety", iterations=2, out_dir=tmp / "leader_anew", **{**tiny, "cache_dir": str(tmp / "cache_anew")})
+    anew = train_policy("endurl_safety", iterations=2, out_dir=tmp / "leader_anew",
+                        **{**tiny, "cache_dir": str(tmp / "cache_anew")})
+    out["anew"] = anew.metrics
     fol = train_policy("endurl_safety", penetration=0.2, iterations=2, out_dir=tmp / "follower", **tiny)
     out["follower"] = fol.metrics
     loc = train_policy("rl_local", iterations=1, out_dir=tmp / "local", **tiny)
@@ -195,11 +197,12 @@ def test_same_configuration_is_reused_not_retrained(trained):
 
 @pytest.mark.integration
 def test_the_same_spec_and_seed_train_the_same_policy(trained):
-    # PPO sampling (16 sub-env processes), minibatch order and weights are all seeded: a policy
+    # PPO sampling (in sub-env processes), minibatch order and weights are all seeded: a policy
     # retrained from scratch equals the cached one (docs/rl.md, "Reproducing a policy")
     import pandas as pd
 
     tmp, out = trained
+    assert out["anew"]["reused"] is False and out["anew"]["policy_key"] == out["leader"]["policy_key"]
     assert out["retrained_same"] is True
     cols = ["return_mean", "vf_loss", "vf_explained_var"]
     a = pd.read_csv(tmp / "leader" / "policy" / "training.csv")[cols]
