@@ -148,3 +148,15 @@ def test_follower_reward_form_is_checked():
     assert R.check_follower_reward("headway") == "headway"
     with pytest.raises(ValueError, match="follower_reward"):
         R.check_follower_reward("bumper")
+
+
+def test_speed_weight_replaces_the_papers_0_15_weight_of_v_star():
+    v_star, a = 4.0, 0.1
+    assert R.safety_stability_ring_reward(v_star, a, C.FREE_FLOW) == pytest.approx(0.15 * 4.0 - 0.4)
+    assert R.safety_stability_ring_reward(v_star, a, C.FREE_FLOW, speed_weight=0.5) == pytest.approx(2.0 - 0.4)
+    # the Forming term is unchanged by the weight
+    assert R.safety_stability_ring_reward(v_star, a, C.FORMING, speed_weight=0.5) == pytest.approx(2.0 - 0.4 - 1.0)
+    assert R.ring_leader_reward("safety", [3.0, 3.0, 6.0], 0.0, C.FREE_FLOW, speed_weight=0.3) == \
+        pytest.approx(0.3 * 48 / 9)
+    with pytest.raises(ValueError, match="speed_weight"):
+        R.safety_stability_ring_reward(v_star, a, C.FREE_FLOW, speed_weight=-1.0)

@@ -14,6 +14,7 @@ from pydantic import ValidationError
 from endurl.envs.adapters import GLOBAL_ACTIONS
 from endurl.envs.rewards import FOLLOWER_REWARDS, FORMING_PENALTIES, REWARD_ACCELS
 from endurl.envs.rewards import RL_LOCAL_ACCEL_WEIGHT as REWARDS_LOCAL_ACCEL_WEIGHT
+from endurl.envs.rewards import SAFETY_SPEED_WEIGHT as REWARDS_SAFETY_SPEED_WEIGHT
 from endurl.experiments.schema import PPOOptions, SweepError, TrainStage, parse_sweep
 from endurl.experiments.stages import plan_train
 from endurl.metrics.safety import CRITICAL_TTC_S
@@ -21,6 +22,7 @@ from endurl.rl.config import TrainSpec
 from endurl.rl.options import (
     ROLE_OPTIONS,
     ROLES,
+    SAFETY_SPEED_WEIGHT,
     TTC_PENALTY_BELOW_S,
     FollowerReward,
     FormingPenalty,
@@ -33,7 +35,8 @@ from endurl.rl.options import (
 SET = {"lr": {"lr": 1e-4}, "critic_lr": {"critic_lr": 1e-3}, "entropy_coeff": {"entropy_coeff": (0.01, 0.001)},
        "initial_action_std": {"initial_action_std": 0.3}, "reward_scale": {"reward_scale": 0.05},
        "perturb": {"perturb": True}, "reward_accel": {"reward_accel": "larger"},
-       "forming_penalty": {"forming_penalty": "accelerating"}, "ttc_penalty": {"ttc_penalty": True},
+       "forming_penalty": {"forming_penalty": "accelerating"}, "speed_weight": {"speed_weight": 0.5},
+       "ttc_penalty": {"ttc_penalty": True},
        "ttc_penalty_below_s": {"ttc_penalty": True, "ttc_penalty_below_s": 3.0},
        "override_penalty": {"override_penalty": 2.0}, "ring_length_range_m": {"ring_length_range_m": (220.0, 270.0)},
        "local_accel_weight": {"local_accel_weight": 0.25},
@@ -62,6 +65,7 @@ def test_defaults_and_one_row_per_option():
         (REWARD_ACCELS, FORMING_PENALTIES, FOLLOWER_REWARDS, GLOBAL_ACTIONS)
     assert TTC_PENALTY_BELOW_S == CRITICAL_TTC_S
     assert TrainOptions().local_accel_weight == REWARDS_LOCAL_ACCEL_WEIGHT
+    assert TrainOptions().speed_weight == SAFETY_SPEED_WEIGHT == REWARDS_SAFETY_SPEED_WEIGHT
     # TrainSpec is the options plus the structure; lists are taken for tuples
     spec = TrainSpec("endurl_safety", select_seeds=[1000, 1001], entropy_coeff=[1, 0])
     assert spec.options() == {**TrainOptions().options(), "select_seeds": (1000, 1001), "entropy_coeff": (1.0, 0.0)}

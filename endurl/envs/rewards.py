@@ -36,6 +36,7 @@ LAMBDA_7 = 4.0  # follower: (negative) speed mismatch with the platoon
 LAMBDA_8 = -4.0  # follower: |acceleration|
 LAMBDA_9 = 10.0  # follower: constant offset
 # docs/method.md §3 (Wu et al.)
+SAFETY_SPEED_WEIGHT = 0.15  # safety+stability (ring): the weight of v*
 RL_LOCAL_SPEED_WEIGHT = 0.2
 RL_LOCAL_ACCEL_WEIGHT = 4.0
 
@@ -126,13 +127,21 @@ def efficiency_reward(v_star, accel, stage):
     return r + ((c == CongestionStage.LEAVING) & (a < 0)) * (LAMBDA_2 * mag)
 
 
-def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "always"):
+def check_speed_weight(weight) -> float:
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
+        raise ValueError(f"speed_weight: must be a number ≥ 0, got {weight!r}")
+    return float(weight)
+
+
+def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "always",
+                                 speed_weight: float = SAFETY_SPEED_WEIGHT):
     """``0.15·v* − 4|a|``; Forming: ``+ min(−1, λ3|a|)`` (docs/method.md §5, ring). ``forming_penalty``
     "accelerating" applies that term only when ``a ≥ 0`` (the reference code's rule); "beyond_zone"
-    also in No vehicle, a leader beyond the 50 m sensing zone (docs/method.md §8)."""
+    also in No vehicle, a leader beyond the 50 m sensing zone (docs/method.md §8). ``speed_weight``
+    replaces the 0.15 (docs/method.md §8: at 0.15 a ring at half IDM's speed is as good as a moving one)."""
     a = np.asarray(accel, dtype=float)
     mag = np.abs(a)
-    r = 0.15 * np.asarray(v_star, dtype=float) - 4.0 * mag
+    r = check_speed_weight(speed_weight) * np.asarray(v_star, dtype=float) - 4.0 * mag
     c = np.asarray(stage)
     forming = c == CongestionStage.FORMING
     which = check_forming_penalty(forming_penalty)
@@ -154,11 +163,12 @@ def safety_stability_bottleneck_reward(v_star, speed, accel, stage):
     return r + (risky & (a >= 0)) * np.minimum(-2.0, LAMBDA_5 * mag)
 
 
-def ring_leader_reward(kind: str, speeds_mps, accel, stage, forming_penalty: str = "always"):
+def ring_leader_reward(kind: str, speeds_mps, accel, stage, forming_penalty: str = "always",
+                       speed_weight: float = SAFETY_SPEED_WEIGHT):
     """The ring leader's reward of ``kind`` ("safety": safety+stability, "efficiency")."""
     v_star = ring_target_speed(speeds_mps)
     if check_reward_kind(kind) == "safety":
-        return safety_stability_ring_reward(v_star, accel, stage, forming_penalty)
+        return safety_stability_ring_reward(v_star, accel, stage, forming_penalty, speed_weight)
     return efficiency_reward(v_star, accel, stage)
 
 

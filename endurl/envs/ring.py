@@ -32,11 +32,13 @@ from endurl.envs.adapters import LeaderAdapter, LocalAdapter
 from endurl.envs.episode import EpisodeRun, check_steps
 from endurl.envs.rewards import (
     RL_LOCAL_ACCEL_WEIGHT,
+    SAFETY_SPEED_WEIGHT,
     charged_accel,
     check_forming_penalty,
     check_override_penalty,
     check_reward_accel,
     check_reward_kind,
+    check_speed_weight,
     check_ttc_penalty_below,
     ring_leader_reward,
     rl_local_reward,
@@ -118,8 +120,10 @@ class RingLeaderEnv(gym.Env):
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
                  perturb: bool = False, reward_accel: str = "commanded", forming_penalty: str = "always",
                  ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S,
-                 ring_length_range_m: tuple[float, float] | None = None, override_penalty: float = 0.0) -> None:
+                 ring_length_range_m: tuple[float, float] | None = None, override_penalty: float = 0.0,
+                 speed_weight: float = SAFETY_SPEED_WEIGHT) -> None:
         self.reward_kind = check_reward_kind(reward)
+        self.speed_weight = check_speed_weight(speed_weight)
         self.override_penalty = check_override_penalty(override_penalty)
         self.reward_accel = check_reward_accel(reward_accel)
         self.forming_penalty = check_forming_penalty(forming_penalty)
@@ -152,7 +156,8 @@ class RingLeaderEnv(gym.Env):
         stage = self._stage  # the stage the action was chosen upon (rewards.py)
         state = self.run.step(np.array([a]))
         a = float(charged_accel(self.reward_accel, a, state.accel_mps2[self.run.rv_indices[0]]))
-        reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0], self.forming_penalty))
+        reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0], self.forming_penalty,
+                                          self.speed_weight))
         if self.ttc_penalty:
             rv = self.run.rv_indices[0]
             reward += float(ttc_penalty(state.gap_m[rv], state.speed_mps[rv], state.leader_speed_mps[rv],

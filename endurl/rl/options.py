@@ -42,6 +42,7 @@ NonNegative = Annotated[float, Field(ge=0)]
 LEARNING_RATE = 5e-5  # docs/method.md §5
 ENTROPY_START, ENTROPY_END = 0.1, 0.01  # docs/method.md §5, linear over the budget
 RL_LOCAL_ACCEL_WEIGHT = 4.0  # docs/method.md §3 (endurl.envs.rewards.RL_LOCAL_ACCEL_WEIGHT)
+SAFETY_SPEED_WEIGHT = 0.15  # docs/method.md §5 (endurl.envs.rewards.SAFETY_SPEED_WEIGHT)
 TTC_PENALTY_BELOW_S = 4.0  # the critical TTC of docs/method.md §6.1 (endurl.metrics.safety.CRITICAL_TTC_S)
 CHECKPOINT_EVERY = 10
 
@@ -103,6 +104,10 @@ class TrainOptions(BaseModel):
     """ring safety+stability leader: the Forming penalty always (docs/method.md §5), only when
     a_n ≥ 0 (the reference code's rule), or always and also while no vehicle is within the 50 m
     sensing zone ("beyond_zone": hanging back out of the zone escapes the penalty, docs/method.md §8)"""
+    speed_weight: Annotated[float, Field(ge=0, allow_inf_nan=False)] = SAFETY_SPEED_WEIGHT
+    """ring safety+stability leader: the weight of v* in its reward w·v* − 4|a| (docs/method.md §5's
+    0.15; at 0.15 hanging back and slowing the ring to half IDM's speed pays as well as damping a
+    moving ring, docs/method.md §8)"""
     ttc_penalty: bool = False
     """ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (not in the paper; docs/method.md §5.1)"""
     ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60),
@@ -182,6 +187,8 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
                               env=("leader", "local")),
     "forming_penalty": OptionUse("the ring safety+stability leader (and a platoon's leader)", RING_LEADER_ROLES,
                                  env=("leader",), controllers=("endurl_safety",)),
+    "speed_weight": OptionUse("the ring safety+stability leader (and a platoon's leader)", RING_LEADER_ROLES,
+                              env=("leader",), controllers=("endurl_safety",)),
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "override_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
