@@ -24,6 +24,8 @@ building an env (e.g. to read its spaces) is free. One env per process (libsumo)
 """
 from __future__ import annotations
 
+from typing import ClassVar
+
 import gymnasium as gym
 import numpy as np
 
@@ -68,7 +70,7 @@ class RingRun(EpisodeRun):
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
                  perturb: bool = False, length_range_m: tuple[float, float] | None = None) -> None:
         if isinstance(ring_length_m, bool) or not isinstance(ring_length_m, (int, float)):
-            raise ValueError(f"ring_length_m: must be a number, got {ring_length_m!r}")
+            raise ValueError(f"ring_length_m: must be a number, got {ring_length_m!r}")  # noqa: TRY004  (bad input is a ValueError here)
         self.length_range_m = None
         if length_range_m is not None:
             lo, hi = (float(v) for v in length_range_m)
@@ -84,7 +86,7 @@ class RingRun(EpisodeRun):
         if self.n_rv >= network.n_vehicles:
             raise ValueError(f"n_rv: must be below the {network.n_vehicles} vehicles of the ring, got {n_rv}")
         if not isinstance(perturb, bool):
-            raise ValueError(f"perturb: must be true or false, got {perturb!r}")
+            raise ValueError(f"perturb: must be true or false, got {perturb!r}")  # noqa: TRY004  (bad input is a ValueError here)
         self.perturb = perturb
         # ring_rv_count(n/22) == n for every n < 22
         super().__init__(network, self.n_rv / network.n_vehicles, warmup_steps, horizon_steps,
@@ -114,7 +116,7 @@ class RingLeaderEnv(gym.Env):
     ``self.csc_source`` and ``info["csc_source"]`` at reset are "ground_truth_label").
     """
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": []}
 
     def __init__(self, reward: str = "safety", csc=None, ring_length_m: float = RING_LENGTH_M,
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
@@ -128,7 +130,7 @@ class RingLeaderEnv(gym.Env):
         self.reward_accel = check_reward_accel(reward_accel)
         self.forming_penalty = check_forming_penalty(forming_penalty)
         if not isinstance(ttc_penalty, bool):
-            raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")
+            raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")  # noqa: TRY004  (bad input is a ValueError here)
         self.ttc_penalty = ttc_penalty
         self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
@@ -176,7 +178,7 @@ class RingLocalEnv(gym.Env):
     """RL+L (Wu et al., docs/method.md §3): one RV at 5 %, obs ``[v/15, Δv/15, headway/270]``, reward
     ``0.2·mean(v_all) − 4·|a_RV|``; ``reward_accel`` says which a_RV it charges (as the leader's)."""
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": []}
 
     def __init__(self, ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
                  horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
