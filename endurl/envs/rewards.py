@@ -35,8 +35,8 @@ LAMBDA_6 = -2.0  # follower: gap to the platoon
 LAMBDA_7 = 4.0  # follower: (negative) speed mismatch with the platoon
 LAMBDA_8 = -4.0  # follower: |acceleration|
 LAMBDA_9 = 10.0  # follower: constant offset
-# docs/method.md §3 (Wu et al.)
 SAFETY_SPEED_WEIGHT = 0.15  # safety+stability (ring): the weight of v*
+# docs/method.md §3 (Wu et al.)
 RL_LOCAL_SPEED_WEIGHT = 0.2
 RL_LOCAL_ACCEL_WEIGHT = 4.0
 

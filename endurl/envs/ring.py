@@ -51,6 +51,8 @@ from endurl.metrics.safety import CRITICAL_TTC_S
 from endurl.sim.networks import RING_LENGTH_M, RingNetwork
 from endurl.sim.session import RV
 
+# a bad option value raises ValueError, whatever its type (as the sweep schema's checks do): TRY004 is off
+
 RING_HORIZON_STEPS = 4500  # RL training horizon after the warm-up (docs/rl.md)
 SEED_BOUND = 2**31 - 1
 
@@ -70,7 +72,7 @@ class RingRun(EpisodeRun):
                  warmup_steps: int = RING_WARMUP_STEPS, horizon_steps: int = RING_HORIZON_STEPS,
                  perturb: bool = False, length_range_m: tuple[float, float] | None = None) -> None:
         if isinstance(ring_length_m, bool) or not isinstance(ring_length_m, (int, float)):
-            raise ValueError(f"ring_length_m: must be a number, got {ring_length_m!r}")  # noqa: TRY004  (bad input is a ValueError here)
+            raise ValueError(f"ring_length_m: must be a number, got {ring_length_m!r}")  # noqa: TRY004
         self.length_range_m = None
         if length_range_m is not None:
             lo, hi = (float(v) for v in length_range_m)
@@ -86,7 +88,7 @@ class RingRun(EpisodeRun):
         if self.n_rv >= network.n_vehicles:
             raise ValueError(f"n_rv: must be below the {network.n_vehicles} vehicles of the ring, got {n_rv}")
         if not isinstance(perturb, bool):
-            raise ValueError(f"perturb: must be true or false, got {perturb!r}")  # noqa: TRY004  (bad input is a ValueError here)
+            raise ValueError(f"perturb: must be true or false, got {perturb!r}")  # noqa: TRY004
         self.perturb = perturb
         # ring_rv_count(n/22) == n for every n < 22
         super().__init__(network, self.n_rv / network.n_vehicles, warmup_steps, horizon_steps,
@@ -130,7 +132,7 @@ class RingLeaderEnv(gym.Env):
         self.reward_accel = check_reward_accel(reward_accel)
         self.forming_penalty = check_forming_penalty(forming_penalty)
         if not isinstance(ttc_penalty, bool):
-            raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")  # noqa: TRY004  (bad input is a ValueError here)
+            raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")  # noqa: TRY004
         self.ttc_penalty = ttc_penalty
         self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
