@@ -131,6 +131,10 @@ def test_ttc_penalty_charges_each_second_below_the_critical_four():
     assert np.allclose(out, [-1.0, -0.5, 0.0])
     with pytest.raises(ValueError, match="ttc_penalty_below_s"):
         R.check_ttc_penalty_below(0)
+    # weight 5: TTC 2 s under the 4 s threshold costs 5·2
+    assert R.ttc_penalty(10.0, 6.0, 1.0, weight=5.0) == pytest.approx(-10.0)
+    with pytest.raises(ValueError, match="ttc_penalty_weight"):
+        R.ttc_penalty(10.0, 6.0, 1.0, weight=-1.0)
 
 
 def test_headway_follower_reward_peaks_at_the_target_gap():

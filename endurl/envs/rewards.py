@@ -87,19 +87,25 @@ def charged_accel(which: str, commanded, realised):
     return np.where(np.abs(realised) > np.abs(commanded), realised, commanded)
 
 
-def ttc_penalty(gap_m, speed_mps, leader_speed_mps, below_s: float = CRITICAL_TTC_S):
-    """``−max(0, below_s − TTC)``: 1 per second of time to collision below ``below_s`` (default
+def ttc_penalty(gap_m, speed_mps, leader_speed_mps, below_s: float = CRITICAL_TTC_S, weight: float = 1.0):
+    """``−weight·max(0, below_s − TTC)``: ``weight`` per second of time to collision below ``below_s`` (default
     the critical 4 s of docs/method.md §6.1; an option of the ring leader's reward, not in the paper's
     method, docs/method.md §5). The paper's reward charges ``|a|`` whatever the braking profile, so
     braking late for a slowing leader (or letting SUMO brake) costs no more than braking early; this
     term is what makes early braking pay."""
-    return -np.maximum(0.0, below_s - ttc_s(gap_m, speed_mps, leader_speed_mps))
+    return -check_ttc_penalty_weight(weight) * np.maximum(0.0, below_s - ttc_s(gap_m, speed_mps, leader_speed_mps))
 
 
 def check_override_penalty(weight, name: str = "override_penalty") -> float:
     """A ring RV's charge per step on which SUMO's safe-speed check corrects it (≥ 0; 0: none)."""
     if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
         raise ValueError(f"{name}: must be a number ≥ 0, got {weight!r}")
+    return float(weight)
+
+
+def check_ttc_penalty_weight(weight) -> float:
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
+        raise ValueError(f"ttc_penalty_weight: must be a number ≥ 0, got {weight!r}")
     return float(weight)
 
 

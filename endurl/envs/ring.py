@@ -42,6 +42,7 @@ from endurl.envs.rewards import (
     check_reward_kind,
     check_speed_weight,
     check_ttc_penalty_below,
+    check_ttc_penalty_weight,
     ring_leader_reward,
     rl_local_reward,
     ttc_penalty,
@@ -125,7 +126,7 @@ class RingLeaderEnv(gym.Env):
                  perturb: bool = False, reward_accel: str = "commanded", forming_penalty: str = "always",
                  ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S,
                  ring_length_range_m: tuple[float, float] | None = None, override_penalty: float = 0.0,
-                 speed_weight: float = SAFETY_SPEED_WEIGHT) -> None:
+                 speed_weight: float = SAFETY_SPEED_WEIGHT, ttc_penalty_weight: float = 1.0) -> None:
         self.reward_kind = check_reward_kind(reward)
         self.speed_weight = check_speed_weight(speed_weight)
         self.override_penalty = check_override_penalty(override_penalty)
@@ -135,6 +136,7 @@ class RingLeaderEnv(gym.Env):
             raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")  # noqa: TRY004
         self.ttc_penalty = ttc_penalty
         self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
+        self.ttc_penalty_weight = check_ttc_penalty_weight(ttc_penalty_weight)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.adapter = LeaderAdapter(csc, self.run.longest_ring_m)  # its observation space: the longest ring
         self.stage_source = self.adapter.stage_source
@@ -165,7 +167,7 @@ class RingLeaderEnv(gym.Env):
         if self.ttc_penalty:
             rv = self.run.rv_indices[0]
             reward += float(ttc_penalty(state.gap_m[rv], state.speed_mps[rv], state.leader_speed_mps[rv],
-                                        self.ttc_penalty_below_s))
+                                        self.ttc_penalty_below_s, self.ttc_penalty_weight))
         if self.override_penalty and state.overridden is not None and state.overridden[self.run.rv_indices[0]]:
             reward -= self.override_penalty
         obs = self._observe(state)

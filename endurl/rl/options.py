@@ -69,10 +69,12 @@ def _increasing(values: tuple | None) -> tuple | None:
     return values
 
 
-def _needs_ttc_penalty(value: float, info: ValidationInfo) -> float:
-    if value != TTC_PENALTY_BELOW_S and not info.data.get("ttc_penalty"):
-        raise ValueError("sets the TTC penalty's threshold: turn on ttc_penalty with it")
-    return value
+def _needs_ttc_penalty(what: str, default: float):
+    def check(value: float, info: ValidationInfo) -> float:
+        if value != default and not info.data.get("ttc_penalty"):
+            raise ValueError(f"sets the TTC penalty's {what}: turn on ttc_penalty with it")
+        return value
+    return check
 
 
 class TrainOptions(BaseModel):
@@ -111,8 +113,12 @@ class TrainOptions(BaseModel):
     ttc_penalty: bool = False
     """ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (not in the paper; docs/method.md §5.1)"""
     ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60),
-                                   AfterValidator(_needs_ttc_penalty)] = TTC_PENALTY_BELOW_S
+                                   AfterValidator(_needs_ttc_penalty("threshold", TTC_PENALTY_BELOW_S))
+                                   ] = TTC_PENALTY_BELOW_S
     """the TTC penalty's threshold in seconds (the default is the critical TTC of docs/method.md §6.1)"""
+    ttc_penalty_weight: Annotated[float, Field(ge=0, allow_inf_nan=False),
+                                  AfterValidator(_needs_ttc_penalty("weight", 1.0))] = 1.0
+    """the TTC penalty's charge per second of TTC below the threshold"""
     override_penalty: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     """ring leader: subtract this from its reward on every step SUMO's safe-speed check corrects
     the RV (not in the paper; docs/method.md §5.1): charging the acceleration does not stop a policy
@@ -191,6 +197,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
                               env=("leader",), controllers=("endurl_safety",)),
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
+    "ttc_penalty_weight": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "override_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ring_length_range_m": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
     "local_accel_weight": OptionUse("RL+L", ("local",), env=("local",)),
