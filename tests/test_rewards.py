@@ -146,6 +146,11 @@ def test_headway_follower_reward_peaks_at_the_target_gap():
     # the paper's form prefers the bumper; the headway form does not
     assert R.platoon_follower_reward(0.5, 0.0, 0.0) > R.platoon_follower_reward(8.0, 0.0, 0.0)
     assert R.headway_follower_reward(0.5, 5.0, 0.0, 0.0) < R.headway_follower_reward(8.0, 5.0, 0.0, 0.0)
+    # T = 1 s: the target gap at 5 m/s is 7 m, where the reward peaks
+    assert R.follower_target_gap(5.0, headway_s=1.0) == pytest.approx(7.0)
+    assert R.headway_follower_reward(7.0, 5.0, 0.0, 0.0, headway_s=1.0) == pytest.approx(10.0)
+    with pytest.raises(ValueError, match="follower_time_headway_s"):
+        R.follower_target_gap(5.0, headway_s=0.0)
 
 
 def test_follower_reward_form_is_checked():

@@ -13,6 +13,7 @@ from pydantic import ValidationError
 
 from endurl.envs.adapters import GLOBAL_ACTIONS
 from endurl.envs.rewards import FOLLOWER_REWARDS, FORMING_PENALTIES, REWARD_ACCELS
+from endurl.envs.rewards import FOLLOWER_TIME_HEADWAY_S as REWARDS_FOLLOWER_TIME_HEADWAY_S
 from endurl.envs.rewards import RL_LOCAL_ACCEL_WEIGHT as REWARDS_LOCAL_ACCEL_WEIGHT
 from endurl.envs.rewards import SAFETY_SPEED_WEIGHT as REWARDS_SAFETY_SPEED_WEIGHT
 from endurl.experiments.schema import PPOOptions, SweepError, TrainStage, parse_sweep
@@ -42,6 +43,7 @@ SET = {"lr": {"lr": 1e-4}, "critic_lr": {"critic_lr": 1e-3}, "entropy_coeff": {"
        "override_penalty": {"override_penalty": 2.0}, "ring_length_range_m": {"ring_length_range_m": (220.0, 270.0)},
        "local_accel_weight": {"local_accel_weight": 0.25},
        "follower_reward": {"follower_reward": "headway"},
+       "follower_time_headway_s": {"follower_reward": "headway", "follower_time_headway_s": 1.0},
        "follower_override_penalty": {"follower_override_penalty": 10.0}, "global_action": {"global_action": "centred"},
        "select_seeds": {"select_seeds": (1000,)},
        "checkpoint_every": {"checkpoint_every": 5}}
@@ -66,6 +68,7 @@ def test_defaults_and_one_row_per_option():
         (REWARD_ACCELS, FORMING_PENALTIES, FOLLOWER_REWARDS, GLOBAL_ACTIONS)
     assert TTC_PENALTY_BELOW_S == CRITICAL_TTC_S
     assert TrainOptions().local_accel_weight == REWARDS_LOCAL_ACCEL_WEIGHT
+    assert TrainOptions().follower_time_headway_s == REWARDS_FOLLOWER_TIME_HEADWAY_S
     assert TrainOptions().speed_weight == SAFETY_SPEED_WEIGHT == REWARDS_SAFETY_SPEED_WEIGHT
     # TrainSpec is the options plus the structure; lists are taken for tuples
     spec = TrainSpec("endurl_safety", select_seeds=[1000, 1001], entropy_coeff=[1, 0])
@@ -90,6 +93,8 @@ def test_defaults_and_one_row_per_option():
     ({"ttc_penalty": True, "ttc_penalty_below_s": 61}, "ttc_penalty_below_s:"),
     ({"ttc_penalty_below_s": 3}, "ttc_penalty_below_s: sets the TTC penalty's threshold: turn on ttc_penalty"),
     ({"ttc_penalty_weight": 5.0}, "ttc_penalty_weight: sets the TTC penalty's weight: turn on ttc_penalty"),
+    ({"follower_time_headway_s": 1.0}, "follower_time_headway_s: sets the headway reward's time headway"),
+    ({"follower_reward": "headway", "follower_time_headway_s": 0.0}, "follower_time_headway_s:"),
     ({"ttc_penalty": True, "ttc_penalty_weight": -1.0}, "ttc_penalty_weight:"),
     ({"follower_reward": "tight"}, "follower_reward:"),
     ({"select_seeds": 5}, "select_seeds:"), ({"select_seeds": [1, 1]}, "select_seeds: repeated entries [1]"),

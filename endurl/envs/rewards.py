@@ -191,16 +191,24 @@ def check_follower_reward(which: str) -> str:
     return which
 
 
-def follower_target_gap(speed_mps):
-    """``s0 + T·v``: the gap a "headway" follower is rewarded for holding (FOLLOWER_* above)."""
-    return FOLLOWER_STANDSTILL_GAP_M + FOLLOWER_TIME_HEADWAY_S * np.asarray(speed_mps, dtype=float)
+def check_time_headway(headway_s) -> float:
+    if isinstance(headway_s, bool) or not isinstance(headway_s, (int, float)) or not 0 < headway_s <= 5:
+        raise ValueError(f"follower_time_headway_s: must be a number of seconds in (0, 5], got {headway_s!r}")
+    return float(headway_s)
 
 
-def headway_follower_reward(gap_m, speed_mps, speed_mismatch_mps, accel):
+def follower_target_gap(speed_mps, headway_s: float = FOLLOWER_TIME_HEADWAY_S):
+    """``s0 + T·v``: the gap a "headway" follower is rewarded for holding (FOLLOWER_* above; T the
+    ``headway_s``)."""
+    return FOLLOWER_STANDSTILL_GAP_M + check_time_headway(headway_s) * np.asarray(speed_mps, dtype=float)
+
+
+def headway_follower_reward(gap_m, speed_mps, speed_mismatch_mps, accel,
+                            headway_s: float = FOLLOWER_TIME_HEADWAY_S):
     """``λ6·|gap − (s0 + T·v)| + λ7·r_v + λ8·|a| + λ9``: the follower reward with the gap term
     measured from the target gap (docs/method.md §8). ``accel`` should be the larger in magnitude
     of the commanded and the realised acceleration, so SUMO's braking for the follower is charged."""
-    r_p = np.abs(np.asarray(gap_m, dtype=float) - follower_target_gap(speed_mps))
+    r_p = np.abs(np.asarray(gap_m, dtype=float) - follower_target_gap(speed_mps, headway_s))
     r_v = -np.abs(np.asarray(speed_mismatch_mps, dtype=float))
     return LAMBDA_6 * r_p + LAMBDA_7 * r_v + LAMBDA_8 * np.abs(np.asarray(accel, dtype=float)) + LAMBDA_9
 

@@ -27,9 +27,11 @@ from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from endurl.envs.adapters import FollowerAdapter, LeaderAdapter, agent_actions
 from endurl.envs.observations import platoon_order
 from endurl.envs.rewards import (
+    FOLLOWER_TIME_HEADWAY_S,
     charged_accel,
     check_follower_reward,
     check_override_penalty,
+    check_time_headway,
     headway_follower_reward,
     platoon_follower_reward,
 )
@@ -56,9 +58,11 @@ class RingPlatoonEnv(MultiAgentEnv):
                  ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
                  horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
                  follower_reward: str = "paper", ring_length_range_m: tuple[float, float] | None = None,
-                 follower_override_penalty: float = 0.0) -> None:
+                 follower_override_penalty: float = 0.0,
+                 follower_time_headway_s: float = FOLLOWER_TIME_HEADWAY_S) -> None:
         super().__init__()
         self.follower_reward = check_follower_reward(follower_reward)
+        self.time_headway_s = check_time_headway(follower_time_headway_s)
         self.override_penalty = check_override_penalty(follower_override_penalty, "follower_override_penalty")
         if leader_policy is None or not callable(leader_policy):
             raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
@@ -119,7 +123,8 @@ class RingPlatoonEnv(MultiAgentEnv):
             rewards = platoon_follower_reward(state.gap_m[m[1:]], mismatch, a[1:])
         else:  # SUMO's braking for a follower is charged too
             charged = charged_accel("larger", a[1:], state.accel_mps2[m[1:]])
-            rewards = headway_follower_reward(state.gap_m[m[1:]], state.speed_mps[m[1:]], mismatch, charged)
+            rewards = headway_follower_reward(state.gap_m[m[1:]], state.speed_mps[m[1:]], mismatch, charged,
+                                              self.time_headway_s)
         if self.override_penalty and state.overridden is not None:
             rewards = rewards - self.override_penalty * state.overridden[m[1:]]
         done = self.run.truncated

@@ -42,6 +42,7 @@ NonNegative = Annotated[float, Field(ge=0)]
 LEARNING_RATE = 5e-5  # docs/method.md §5
 ENTROPY_START, ENTROPY_END = 0.1, 0.01  # docs/method.md §5, linear over the budget
 RL_LOCAL_ACCEL_WEIGHT = 4.0  # docs/method.md §3 (endurl.envs.rewards.RL_LOCAL_ACCEL_WEIGHT)
+FOLLOWER_TIME_HEADWAY_S = 1.2  # the headway follower's T (endurl.envs.rewards.FOLLOWER_TIME_HEADWAY_S)
 SAFETY_SPEED_WEIGHT = 0.15  # docs/method.md §5 (endurl.envs.rewards.SAFETY_SPEED_WEIGHT)
 TTC_PENALTY_BELOW_S = 4.0  # the critical TTC of docs/method.md §6.1 (endurl.metrics.safety.CRITICAL_TTC_S)
 CHECKPOINT_EVERY = 10
@@ -61,6 +62,12 @@ def _unique(values: tuple) -> tuple:
     if repeated:
         raise ValueError(f"repeated entries {repeated}")
     return values
+
+
+def _needs_headway_reward(value: float, info: ValidationInfo) -> float:
+    if value != FOLLOWER_TIME_HEADWAY_S and info.data.get("follower_reward") != "headway":
+        raise ValueError('sets the headway reward\'s time headway: use it with follower_reward "headway"')
+    return value
 
 
 def _increasing(values: tuple | None) -> tuple | None:
@@ -133,6 +140,9 @@ class TrainOptions(BaseModel):
     the paper's 4 makes crawling the optimum here, docs/method.md §8)"""
     follower_reward: FollowerReward = "paper"
     """platoon followers: the reward of docs/method.md §5 ("paper") or its "headway" form (§8)"""
+    follower_time_headway_s: Annotated[float, Field(gt=0, le=5), AfterValidator(_needs_headway_reward)
+                                       ] = FOLLOWER_TIME_HEADWAY_S
+    """platoon followers, "headway" reward: T in its target gap 2 m + T·v (seconds)"""
     follower_override_penalty: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     """platoon followers: subtract this from a follower's reward on every step SUMO's safe-speed
     check corrects it (the leader's override_penalty, for the followers; docs/method.md §5.1)"""
@@ -202,6 +212,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "ring_length_range_m": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
     "local_accel_weight": OptionUse("RL+L", ("local",), env=("local",)),
     "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
+    "follower_time_headway_s": OptionUse("a platoon follower", ("follower",), env=("follower",)),
     "follower_override_penalty": OptionUse("a platoon follower", ("follower",), env=("follower",)),
     "global_action": OptionUse("RL+G", ("global",), env=("global",)),
     "select_seeds": OptionUse(),
