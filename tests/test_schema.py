@@ -276,6 +276,14 @@ def test_validation_seeds_must_not_be_the_evaluation_seeds():
     assert "safe_approach" in error_of(with_("stages.train", {"policies": ["endurl_safety"], "safe_approach": "deployed"}))
     msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "ttc_penalty_below_s": 3}))
     assert "stages.train.ttc_penalty_below_s" in msg and "turn on ttc_penalty" in msg
+    # a recipe's options are checked with the stage's: its partner may be on the stage, or missing
+    on_stage = {"policies": ["endurl_safety"], "ttc_penalty": True, "follower_reward": "headway",
+                "recipes": {"endurl_safety": {"ttc_penalty_weight": 5.0, "follower_time_headway_s": 1.0}}}
+    recipe = parse_sweep(with_("stages.train", on_stage)).stages.train.recipe("endurl_safety", "ring")
+    assert recipe.overrides()[0] == {"ttc_penalty_weight": 5.0, "follower_time_headway_s": 1.0}
+    msg = error_of(with_("stages.train", {"policies": ["endurl_safety"],
+                                          "recipes": {"endurl_safety": {"ttc_penalty_weight": 5.0}}}))
+    assert "stages.train.recipes.endurl_safety" in msg and "turn on ttc_penalty" in msg
 
 
 def test_a_controller_can_have_its_own_penetrations_and_a_learned_one_runs_where_it_is_trained():

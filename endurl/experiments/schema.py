@@ -263,6 +263,20 @@ class _TrainStage(Stage):
             for name in getattr(self, field):
                 if name not in self.policies:
                     raise _FieldError(("stages", "train", field, name), f"{name} is not one of this stage's policies")
+        # a recipe's options checked together with the stage's (e.g. ttc_penalty_below_s in a
+        # recipe needs ttc_penalty on the stage or in the recipe)
+        for policy in {**self.recipes, **self.bottleneck_recipes}:
+            for env in self.envs:
+                recipe = self.recipe(policy, env)
+                if recipe is None:
+                    continue
+                merged = {**self.options(), **recipe.overrides()[0]}
+                try:
+                    TrainOptions(**merged)  # its errors: one line that names the option
+                except ValueError as exc:
+                    field = "bottleneck_recipes" if env == "bottleneck" and policy in self.bottleneck_recipes \
+                        else "recipes"
+                    raise _FieldError(("stages", "train", field, policy), str(exc)) from None
         return self
 
     def recipe(self, policy: str, env: str) -> TrainRecipe | None:

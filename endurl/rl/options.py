@@ -65,7 +65,7 @@ def _unique(values: tuple) -> tuple:
 
 
 def _needs_headway_reward(value: float, info: ValidationInfo) -> float:
-    if value != FOLLOWER_TIME_HEADWAY_S and info.data.get("follower_reward") != "headway":
+    if value != FOLLOWER_TIME_HEADWAY_S and info.data.get("follower_reward", "paper") not in ("headway", None):
         raise ValueError('sets the headway reward\'s time headway: use it with follower_reward "headway"')
     return value
 
@@ -76,9 +76,11 @@ def _increasing(values: tuple | None) -> tuple | None:
     return values
 
 
+# The checks across fields below pass a partner that is None: a sweep's per-policy recipe leaves
+# unwritten options None, the stage's value applies, and the merged options are checked again.
 def _needs_ttc_penalty(what: str, default: float):
     def check(value: float, info: ValidationInfo) -> float:
-        if value != default and not info.data.get("ttc_penalty"):
+        if value != default and info.data.get("ttc_penalty", False) is False:
             raise ValueError(f"sets the TTC penalty's {what}: turn on ttc_penalty with it")
         return value
     return check
