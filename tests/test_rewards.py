@@ -137,6 +137,13 @@ def test_ttc_penalty_charges_each_second_below_the_critical_four():
         R.ttc_penalty(10.0, 6.0, 1.0, weight=-1.0)
 
 
+def test_long_gap_penalty_charges_one_per_g_metres_beyond_g():
+    # G = 25 m: a 20 m gap is free, 50 m costs 1, 75 m costs 2
+    assert np.allclose(R.long_gap_penalty([20.0, 25.0, 50.0, 75.0], 25.0), [0.0, 0.0, -1.0, -2.0])
+    with pytest.raises(ValueError, match="long_gap_penalty_m"):
+        R.long_gap_penalty(30.0, 0.0)
+
+
 def test_headway_follower_reward_peaks_at_the_target_gap():
     # at 5 m/s the target gap is 2 + 1.2·5 = 8 m; 3 m off it costs 2·3 = 6
     assert R.follower_target_gap(5.0) == pytest.approx(8.0)

@@ -40,7 +40,7 @@ SET = {"lr": {"lr": 1e-4}, "critic_lr": {"critic_lr": 1e-3}, "entropy_coeff": {"
        "ttc_penalty": {"ttc_penalty": True},
        "ttc_penalty_below_s": {"ttc_penalty": True, "ttc_penalty_below_s": 3.0},
        "ttc_penalty_weight": {"ttc_penalty": True, "ttc_penalty_weight": 5.0},
-       "override_penalty": {"override_penalty": 2.0}, "ring_length_range_m": {"ring_length_range_m": (220.0, 270.0)},
+       "long_gap_penalty_m": {"long_gap_penalty_m": 25.0}, "override_penalty": {"override_penalty": 2.0}, "ring_length_range_m": {"ring_length_range_m": (220.0, 270.0)},
        "local_accel_weight": {"local_accel_weight": 0.25},
        "follower_reward": {"follower_reward": "headway"},
        "follower_time_headway_s": {"follower_reward": "headway", "follower_time_headway_s": 1.0},

@@ -96,6 +96,21 @@ def ttc_penalty(gap_m, speed_mps, leader_speed_mps, below_s: float = CRITICAL_TT
     return -check_ttc_penalty_weight(weight) * np.maximum(0.0, below_s - ttc_s(gap_m, speed_mps, leader_speed_mps))
 
 
+def long_gap_penalty(gap_m, above_m: float):
+    """``−max(0, gap − G)/G`` with G = ``above_m``: 1 per G metres of gap beyond G (an option of
+    the ring leader's reward, not in the paper, docs/method.md §5.1). On the ring every metre the
+    leader keeps in front of it is taken from the others' gaps, which sets the speed the ring
+    can flow at (docs/method.md §8, the crawling ring)."""
+    g = check_long_gap_above(above_m)
+    return -np.maximum(0.0, np.asarray(gap_m, dtype=float) - g) / g
+
+
+def check_long_gap_above(above_m) -> float:
+    if isinstance(above_m, bool) or not isinstance(above_m, (int, float)) or not 0 < above_m < float("inf"):
+        raise ValueError(f"long_gap_penalty_m: must be a gap in metres > 0, got {above_m!r}")
+    return float(above_m)
+
+
 def check_override_penalty(weight, name: str = "override_penalty") -> float:
     """A ring RV's charge per step on which SUMO's safe-speed check corrects it (≥ 0; 0: none)."""
     if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):

@@ -37,12 +37,14 @@ from endurl.envs.rewards import (
     SAFETY_SPEED_WEIGHT,
     charged_accel,
     check_forming_penalty,
+    check_long_gap_above,
     check_override_penalty,
     check_reward_accel,
     check_reward_kind,
     check_speed_weight,
     check_ttc_penalty_below,
     check_ttc_penalty_weight,
+    long_gap_penalty,
     ring_leader_reward,
     rl_local_reward,
     ttc_penalty,
@@ -126,7 +128,8 @@ class RingLeaderEnv(gym.Env):
                  perturb: bool = False, reward_accel: str = "commanded", forming_penalty: str = "always",
                  ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S,
                  ring_length_range_m: tuple[float, float] | None = None, override_penalty: float = 0.0,
-                 speed_weight: float = SAFETY_SPEED_WEIGHT, ttc_penalty_weight: float = 1.0) -> None:
+                 speed_weight: float = SAFETY_SPEED_WEIGHT, ttc_penalty_weight: float = 1.0,
+                 long_gap_penalty_m: float | None = None) -> None:
         self.reward_kind = check_reward_kind(reward)
         self.speed_weight = check_speed_weight(speed_weight)
         self.override_penalty = check_override_penalty(override_penalty)
@@ -137,6 +140,7 @@ class RingLeaderEnv(gym.Env):
         self.ttc_penalty = ttc_penalty
         self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
         self.ttc_penalty_weight = check_ttc_penalty_weight(ttc_penalty_weight)
+        self.long_gap_penalty_m = None if long_gap_penalty_m is None else check_long_gap_above(long_gap_penalty_m)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.adapter = LeaderAdapter(csc, self.run.longest_ring_m)  # its observation space: the longest ring
         self.stage_source = self.adapter.stage_source
@@ -168,6 +172,8 @@ class RingLeaderEnv(gym.Env):
             rv = self.run.rv_indices[0]
             reward += float(ttc_penalty(state.gap_m[rv], state.speed_mps[rv], state.leader_speed_mps[rv],
                                         self.ttc_penalty_below_s, self.ttc_penalty_weight))
+        if self.long_gap_penalty_m is not None:
+            reward += float(long_gap_penalty(state.gap_m[self.run.rv_indices[0]], self.long_gap_penalty_m))
         if self.override_penalty and state.overridden is not None and state.overridden[self.run.rv_indices[0]]:
             reward -= self.override_penalty
         obs = self._observe(state)

@@ -128,6 +128,9 @@ class TrainOptions(BaseModel):
     ttc_penalty_weight: Annotated[float, Field(ge=0, allow_inf_nan=False),
                                   AfterValidator(_needs_ttc_penalty("weight", 1.0))] = 1.0
     """the TTC penalty's charge per second of TTC below the threshold"""
+    long_gap_penalty_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    """ring leader: add −max(0, gap − G)/G to its reward, G this gap in metres (none: no such term;
+    not in the paper, docs/method.md §5.1): the gap it keeps is taken from the ring's other gaps"""
     override_penalty: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     """ring leader: subtract this from its reward on every step SUMO's safe-speed check corrects
     the RV (not in the paper; docs/method.md §5.1): charging the acceleration does not stop a policy
@@ -210,6 +213,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_weight": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
+    "long_gap_penalty_m": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "override_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ring_length_range_m": OptionUse("a ring role (leader, follower, local)", RING_ROLES, env=RING_ROLES),
     "local_accel_weight": OptionUse("RL+L", ("local",), env=("local",)),
