@@ -64,12 +64,6 @@ def _unique(values: tuple) -> tuple:
     return values
 
 
-def _needs_headway_reward(value: float, info: ValidationInfo) -> float:
-    if value != FOLLOWER_TIME_HEADWAY_S and info.data.get("follower_reward", "paper") not in ("headway", None):
-        raise ValueError('sets the headway reward\'s time headway: use it with follower_reward "headway"')
-    return value
-
-
 def _increasing(values: tuple | None) -> tuple | None:
     if values is not None and not values[0] < values[1]:
         raise ValueError(f"must be [shortest, longest] with shortest < longest, got {list(values)}")
@@ -84,6 +78,12 @@ def _needs_ttc_penalty(what: str, default: float):
             raise ValueError(f"sets the TTC penalty's {what}: turn on ttc_penalty with it")
         return value
     return check
+
+
+def _needs_headway_reward(value: float, info: ValidationInfo) -> float:
+    if value != FOLLOWER_TIME_HEADWAY_S and info.data.get("follower_reward", "paper") not in ("headway", None):
+        raise ValueError('sets the headway reward\'s time headway: use it with follower_reward "headway"')
+    return value
 
 
 class TrainOptions(BaseModel):
@@ -120,7 +120,8 @@ class TrainOptions(BaseModel):
     0.15; at 0.15 hanging back and slowing the ring to half IDM's speed pays as well as damping a
     moving ring, docs/method.md §8)"""
     ttc_penalty: bool = False
-    """ring leader: add −max(0, ttc_penalty_below_s − TTC) to its reward (not in the paper; docs/method.md §5.1)"""
+    """ring leader: add −ttc_penalty_weight·max(0, ttc_penalty_below_s − TTC) to its reward (not in the
+    paper; docs/method.md §5.1)"""
     ttc_penalty_below_s: Annotated[float, Field(gt=0, le=60),
                                    AfterValidator(_needs_ttc_penalty("threshold", TTC_PENALTY_BELOW_S))
                                    ] = TTC_PENALTY_BELOW_S
