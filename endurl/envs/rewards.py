@@ -93,7 +93,7 @@ def ttc_penalty(gap_m, speed_mps, leader_speed_mps, below_s: float = CRITICAL_TT
     method, docs/method.md §5). The paper's reward charges ``|a|`` whatever the braking profile, so
     braking late for a slowing leader (or letting SUMO brake) costs no more than braking early; this
     term is what makes early braking pay."""
-    return -check_ttc_penalty_weight(weight) * np.maximum(0.0, below_s - ttc_s(gap_m, speed_mps, leader_speed_mps))
+    return -check_weight(weight, "ttc_penalty_weight") * np.maximum(0.0, below_s - ttc_s(gap_m, speed_mps, leader_speed_mps))
 
 
 def long_gap_penalty(gap_m, above_m: float):
@@ -111,16 +111,10 @@ def check_long_gap_above(above_m) -> float:
     return float(above_m)
 
 
-def check_override_penalty(weight, name: str = "override_penalty") -> float:
-    """A ring RV's charge per step on which SUMO's safe-speed check corrects it (≥ 0; 0: none)."""
+def check_weight(weight, name: str) -> float:
+    """A reward option's weight or charge ``name`` (a finite number ≥ 0; 0: the term is off)."""
     if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
         raise ValueError(f"{name}: must be a number ≥ 0, got {weight!r}")
-    return float(weight)
-
-
-def check_ttc_penalty_weight(weight) -> float:
-    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
-        raise ValueError(f"ttc_penalty_weight: must be a number ≥ 0, got {weight!r}")
     return float(weight)
 
 
@@ -148,12 +142,6 @@ def efficiency_reward(v_star, accel, stage):
     return r + ((c == CongestionStage.LEAVING) & (a < 0)) * (LAMBDA_2 * mag)
 
 
-def check_speed_weight(weight) -> float:
-    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
-        raise ValueError(f"speed_weight: must be a number ≥ 0, got {weight!r}")
-    return float(weight)
-
-
 def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "always",
                                  speed_weight: float = SAFETY_SPEED_WEIGHT):
     """``0.15·v* − 4|a|``; Forming: ``+ min(−1, λ3|a|)`` (docs/method.md §5, ring). ``forming_penalty``
@@ -162,7 +150,7 @@ def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "a
     replaces the 0.15 (docs/method.md §8: at 0.15 a ring at half IDM's speed is as good as a moving one)."""
     a = np.asarray(accel, dtype=float)
     mag = np.abs(a)
-    r = check_speed_weight(speed_weight) * np.asarray(v_star, dtype=float) - 4.0 * mag
+    r = check_weight(speed_weight, "speed_weight") * np.asarray(v_star, dtype=float) - 4.0 * mag
     c = np.asarray(stage)
     forming = c == CongestionStage.FORMING
     which = check_forming_penalty(forming_penalty)

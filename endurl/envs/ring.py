@@ -38,12 +38,10 @@ from endurl.envs.rewards import (
     charged_accel,
     check_forming_penalty,
     check_long_gap_above,
-    check_override_penalty,
     check_reward_accel,
     check_reward_kind,
-    check_speed_weight,
     check_ttc_penalty_below,
-    check_ttc_penalty_weight,
+    check_weight,
     long_gap_penalty,
     ring_leader_reward,
     rl_local_reward,
@@ -131,15 +129,15 @@ class RingLeaderEnv(gym.Env):
                  speed_weight: float = SAFETY_SPEED_WEIGHT, ttc_penalty_weight: float = 1.0,
                  long_gap_penalty_m: float | None = None) -> None:
         self.reward_kind = check_reward_kind(reward)
-        self.speed_weight = check_speed_weight(speed_weight)
-        self.override_penalty = check_override_penalty(override_penalty)
+        self.speed_weight = check_weight(speed_weight, "speed_weight")
+        self.override_penalty = check_weight(override_penalty, "override_penalty")
         self.reward_accel = check_reward_accel(reward_accel)
         self.forming_penalty = check_forming_penalty(forming_penalty)
         if not isinstance(ttc_penalty, bool):
             raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")  # noqa: TRY004
         self.ttc_penalty = ttc_penalty
         self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
-        self.ttc_penalty_weight = check_ttc_penalty_weight(ttc_penalty_weight)
+        self.ttc_penalty_weight = check_weight(ttc_penalty_weight, "ttc_penalty_weight")
         self.long_gap_penalty_m = None if long_gap_penalty_m is None else check_long_gap_above(long_gap_penalty_m)
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.adapter = LeaderAdapter(csc, self.run.longest_ring_m)  # its observation space: the longest ring

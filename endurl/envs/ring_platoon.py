@@ -30,8 +30,8 @@ from endurl.envs.rewards import (
     FOLLOWER_TIME_HEADWAY_S,
     charged_accel,
     check_follower_reward,
-    check_override_penalty,
     check_time_headway,
+    check_weight,
     headway_follower_reward,
     platoon_follower_reward,
 )
@@ -63,7 +63,7 @@ class RingPlatoonEnv(MultiAgentEnv):
         super().__init__()
         self.follower_reward = check_follower_reward(follower_reward)
         self.time_headway_s = check_time_headway(follower_time_headway_s)
-        self.override_penalty = check_override_penalty(follower_override_penalty, "follower_override_penalty")
+        self.override_penalty = check_weight(follower_override_penalty, "follower_override_penalty")
         if leader_policy is None or not callable(leader_policy):
             raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
                              "(a callable from (n, 9) observations to its (n, 1) normalised outputs, e.g. "

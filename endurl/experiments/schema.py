@@ -265,17 +265,13 @@ class _TrainStage(Stage):
                     raise _FieldError(("stages", "train", field, name), f"{name} is not one of this stage's policies")
         # a recipe's options checked together with the stage's (e.g. ttc_penalty_below_s in a
         # recipe needs ttc_penalty on the stage or in the recipe)
-        for policy in {**self.recipes, **self.bottleneck_recipes}:
-            for env in self.envs:
-                recipe = self.recipe(policy, env)
-                if recipe is None:
-                    continue
-                merged = {**self.options(), **recipe.overrides()[0]}
+        options = self.options()
+        for field, env in (("recipes", RING), ("bottleneck_recipes", "bottleneck")):
+            for policy in getattr(self, field):
                 try:
-                    TrainOptions(**merged)  # its errors: one line that names the option
+                    # the recipe's values over the stage's; an error is one line naming the option
+                    TrainOptions(**{**options, **self.recipe(policy, env).overrides()[0]})
                 except ValueError as exc:
-                    field = "bottleneck_recipes" if env == "bottleneck" and policy in self.bottleneck_recipes \
-                        else "recipes"
                     raise _FieldError(("stages", "train", field, policy), str(exc)) from None
         return self
 

@@ -44,6 +44,7 @@ ENTROPY_START, ENTROPY_END = 0.1, 0.01  # docs/method.md §5, linear over the bu
 RL_LOCAL_ACCEL_WEIGHT = 4.0  # docs/method.md §3 (endurl.envs.rewards.RL_LOCAL_ACCEL_WEIGHT)
 FOLLOWER_TIME_HEADWAY_S = 1.2  # the headway follower's T (endurl.envs.rewards.FOLLOWER_TIME_HEADWAY_S)
 SAFETY_SPEED_WEIGHT = 0.15  # docs/method.md §5 (endurl.envs.rewards.SAFETY_SPEED_WEIGHT)
+TTC_PENALTY_WEIGHT = 1.0  # per second below the threshold (endurl.envs.rewards.ttc_penalty)
 TTC_PENALTY_BELOW_S = 4.0  # the critical TTC of docs/method.md §6.1 (endurl.metrics.safety.CRITICAL_TTC_S)
 CHECKPOINT_EVERY = 10
 
@@ -127,7 +128,8 @@ class TrainOptions(BaseModel):
                                    ] = TTC_PENALTY_BELOW_S
     """the TTC penalty's threshold in seconds (the default is the critical TTC of docs/method.md §6.1)"""
     ttc_penalty_weight: Annotated[float, Field(ge=0, allow_inf_nan=False),
-                                  AfterValidator(_needs_ttc_penalty("weight", 1.0))] = 1.0
+                                  AfterValidator(_needs_ttc_penalty("weight", TTC_PENALTY_WEIGHT))
+                                  ] = TTC_PENALTY_WEIGHT
     """the TTC penalty's charge per second of TTC below the threshold"""
     long_gap_penalty_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     """ring leader: add −max(0, gap − G)/G to its reward, G this gap in metres (none: no such term;
