@@ -176,3 +176,19 @@ def test_speed_weight_replaces_the_papers_0_15_weight_of_v_star():
         pytest.approx(0.3 * 48 / 9)
     with pytest.raises(ValueError, match="speed_weight"):
         R.safety_stability_ring_reward(v_star, a, C.FREE_FLOW, speed_weight=-1.0)
+
+
+def test_square_accel_charge_makes_a_gentle_early_stop_cheaper_than_a_hard_late_one():
+    # the same 3 m/s of braking at 0.5 m/s² (60 steps of 0.1 s) or at 3 m/s² (10 steps)
+    def stop_cost(decel, steps, charge):
+        return -steps * float(R.safety_stability_ring_reward(0.0, -decel, C.FREE_FLOW, accel_charge=charge))
+    assert stop_cost(0.5, 60, "abs") == pytest.approx(stop_cost(3.0, 10, "abs")) == pytest.approx(120.0)
+    assert stop_cost(0.5, 60, "square") == pytest.approx(60.0) and stop_cost(3.0, 10, "square") == pytest.approx(360.0)
+    # the Forming term charges a² too: −5·a² below −1 only from |a| = 1/√5 on
+    assert R.safety_stability_ring_reward(0.0, 0.4, C.FORMING, accel_charge="square") == pytest.approx(-0.64 - 1.0)
+    assert R.safety_stability_ring_reward(0.0, 2.0, C.FORMING, accel_charge="square") == pytest.approx(-16.0 - 20.0)
+    # equal to the paper's at 1 m/s², and the leader's reward passes it on
+    assert R.ring_leader_reward("safety", [3.0, 3.0], -1.0, C.FORMING, "always", 0.15, "square") == \
+        pytest.approx(R.ring_leader_reward("safety", [3.0, 3.0], -1.0, C.FORMING))
+    with pytest.raises(ValueError, match="accel_charge: must be one of abs, square"):
+        R.safety_stability_ring_reward(0.0, 1.0, C.FREE_FLOW, accel_charge="cube")

@@ -55,6 +55,10 @@ REWARD_ACCELS = ("commanded", "realised", "larger")
 # only while the RV does not brake, ``a_n ≥ 0``, "if congestion is forming, penalize acceleration";
 # "beyond_zone": always, and also in No vehicle, docs/method.md §8)
 FORMING_PENALTIES = ("always", "accelerating", "beyond_zone")
+# ring safety+stability: how its two acceleration terms grow with |a| (docs/method.md §5: "abs", |a|;
+# "square": a² in (m/s²)², equal at 1 m/s², so that braking gently and early costs less than
+# braking hard and late; docs/method.md §8)
+ACCEL_CHARGES = ("abs", "square")
 
 
 def check_reward_kind(kind: str) -> str:
@@ -73,6 +77,21 @@ def check_forming_penalty(which: str) -> str:
     if which not in FORMING_PENALTIES:
         raise ValueError(f"forming_penalty: must be one of {', '.join(FORMING_PENALTIES)}, got {which!r}")
     return which
+
+
+def check_accel_charge(which: str) -> str:
+    if which not in ACCEL_CHARGES:
+        raise ValueError(f"accel_charge: must be one of {', '.join(ACCEL_CHARGES)}, got {which!r}")
+    return which
+
+
+def accel_magnitude(accel, which: str = "abs"):
+    """What the ring safety+stability reward's ``|a|`` terms charge: ``|a|`` (the paper) or ``a²``
+    ("square", per (m/s²)²). Under ``|a|`` a stop from speed v costs ``4·v/dt`` whatever the braking
+    profile, so braking late costs no more than braking early; under ``a²`` braking at b for the
+    ``v/b`` seconds it takes costs ``4·b·v/dt``, so the gentler, earlier stop is the cheaper one."""
+    a = np.asarray(accel, dtype=float)
+    return np.abs(a) if check_accel_charge(which) == "abs" else a * a
 
 
 def charged_accel(which: str, commanded, realised):
@@ -143,13 +162,14 @@ def efficiency_reward(v_star, accel, stage):
 
 
 def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "always",
-                                 speed_weight: float = SAFETY_SPEED_WEIGHT):
+                                 speed_weight: float = SAFETY_SPEED_WEIGHT, accel_charge: str = "abs"):
     """``0.15·v* − 4|a|``; Forming: ``+ min(−1, λ3|a|)`` (docs/method.md §5, ring). ``forming_penalty``
     "accelerating" applies that term only when ``a ≥ 0`` (the reference code's rule); "beyond_zone"
     also in No vehicle, a leader beyond the 50 m sensing zone (docs/method.md §8). ``speed_weight``
-    replaces the 0.15 (docs/method.md §8: at 0.15 a ring at half IDM's speed is as good as a moving one)."""
+    replaces the 0.15 (docs/method.md §8: at 0.15 a ring at half IDM's speed is as good as a moving one);
+    ``accel_charge`` "square" charges ``a²`` where the paper charges ``|a|`` (:func:`accel_magnitude`)."""
     a = np.asarray(accel, dtype=float)
-    mag = np.abs(a)
+    mag = accel_magnitude(a, accel_charge)
     r = check_weight(speed_weight, "speed_weight") * np.asarray(v_star, dtype=float) - 4.0 * mag
     c = np.asarray(stage)
     forming = c == CongestionStage.FORMING
@@ -173,11 +193,11 @@ def safety_stability_bottleneck_reward(v_star, speed, accel, stage):
 
 
 def ring_leader_reward(kind: str, speeds_mps, accel, stage, forming_penalty: str = "always",
-                       speed_weight: float = SAFETY_SPEED_WEIGHT):
+                       speed_weight: float = SAFETY_SPEED_WEIGHT, accel_charge: str = "abs"):
     """The ring leader's reward of ``kind`` ("safety": safety+stability, "efficiency")."""
     v_star = ring_target_speed(speeds_mps)
     if check_reward_kind(kind) == "safety":
-        return safety_stability_ring_reward(v_star, accel, stage, forming_penalty, speed_weight)
+        return safety_stability_ring_reward(v_star, accel, stage, forming_penalty, speed_weight, accel_charge)
     return efficiency_reward(v_star, accel, stage)
 
 

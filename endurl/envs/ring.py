@@ -36,6 +36,7 @@ from endurl.envs.rewards import (
     RL_LOCAL_ACCEL_WEIGHT,
     SAFETY_SPEED_WEIGHT,
     charged_accel,
+    check_accel_charge,
     check_forming_penalty,
     check_long_gap_above,
     check_reward_accel,
@@ -127,8 +128,9 @@ class RingLeaderEnv(gym.Env):
                  ttc_penalty: bool = False, ttc_penalty_below_s: float = CRITICAL_TTC_S,
                  ring_length_range_m: tuple[float, float] | None = None, override_penalty: float = 0.0,
                  speed_weight: float = SAFETY_SPEED_WEIGHT, ttc_penalty_weight: float = 1.0,
-                 long_gap_penalty_m: float | None = None) -> None:
+                 long_gap_penalty_m: float | None = None, accel_charge: str = "abs") -> None:
         self.reward_kind = check_reward_kind(reward)
+        self.accel_charge = check_accel_charge(accel_charge)
         self.speed_weight = check_weight(speed_weight, "speed_weight")
         self.override_penalty = check_weight(override_penalty, "override_penalty")
         self.reward_accel = check_reward_accel(reward_accel)
@@ -165,7 +167,7 @@ class RingLeaderEnv(gym.Env):
         state = self.run.step(np.array([a]))
         a = float(charged_accel(self.reward_accel, a, state.accel_mps2[self.run.rv_indices[0]]))
         reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0], self.forming_penalty,
-                                          self.speed_weight))
+                                          self.speed_weight, self.accel_charge))
         if self.ttc_penalty:
             rv = self.run.rv_indices[0]
             reward += float(ttc_penalty(state.gap_m[rv], state.speed_mps[rv], state.leader_speed_mps[rv],

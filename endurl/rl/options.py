@@ -34,6 +34,7 @@ RING_LEADER_ROLES = ("leader", "follower")
 # schema), written again here; tests/test_train_options.py checks that they agree
 RewardAccel = Literal["commanded", "realised", "larger"]  # endurl/envs/rewards.py REWARD_ACCELS
 FormingPenalty = Literal["always", "accelerating", "beyond_zone"]  # endurl/envs/rewards.py FORMING_PENALTIES
+AccelCharge = Literal["abs", "square"]  # endurl/envs/rewards.py ACCEL_CHARGES
 FollowerReward = Literal["paper", "headway"]  # endurl/envs/rewards.py FOLLOWER_REWARDS
 GlobalAction = Literal["flow", "centred", "speed"]  # endurl/envs/adapters.py GLOBAL_ACTIONS
 Seed = Annotated[int, Field(ge=0, lt=2**31)]
@@ -120,6 +121,10 @@ class TrainOptions(BaseModel):
     """ring safety+stability leader: the weight of v* in its reward w·v* − 4|a| (docs/method.md §5's
     0.15; at 0.15 hanging back and slowing the ring to half IDM's speed pays as well as damping a
     moving ring, docs/method.md §8)"""
+    accel_charge: AccelCharge = "abs"
+    """ring safety+stability leader: its reward's acceleration terms charge |a| (docs/method.md §5)
+    or a² ("square": braking hard and late costs more than braking gently and early, which under
+    |a| cost the same; docs/method.md §8)"""
     ttc_penalty: bool = False
     """ring leader: add −ttc_penalty_weight·max(0, ttc_penalty_below_s − TTC) to its reward (not in the
     paper; docs/method.md §5.1)"""
@@ -212,6 +217,8 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "forming_penalty": OptionUse("the ring safety+stability leader (and a platoon's leader)", RING_LEADER_ROLES,
                                  env=("leader",), controllers=("endurl_safety",)),
     "speed_weight": OptionUse("the ring safety+stability leader (and a platoon's leader)", RING_LEADER_ROLES,
+                              env=("leader",), controllers=("endurl_safety",)),
+    "accel_charge": OptionUse("the ring safety+stability leader (and a platoon's leader)", RING_LEADER_ROLES,
                               env=("leader",), controllers=("endurl_safety",)),
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
