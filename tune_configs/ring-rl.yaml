@@ -20,6 +20,10 @@
 #   closing to the bumper, and pay for SUMO's braking (docs/method.md §8);
 # - the safety+stability leader's forming_penalty beyond_zone: with the paper's form it hangs back
 #   more than 50 m behind its leader, out of the CSC's zone, where the Forming term never applies;
+# - the safety+stability leader's accel_charge square and ttc_penalty: under the paper's −4|a| a
+#   stop costs the same however gently it is made, and the leaders that met the safety bars ran the
+#   ring at half IDM's speed; a² makes early gentle braking and small corrections cheap, and the
+#   TTC charge below 4 s keeps it from closing in late (the ring at IDM's speed: docs/rl.md);
 # - the efficiency leader's override_penalty 10: without it the fastest checkpoints lean on SUMO's
 #   safe-speed check on 6-28 % of their steps; at 2 they still do (docs/rl.md); 150 iterations;
 # - the followers' follower_override_penalty (efficiency 10, safety+stability 20): without it
@@ -61,6 +65,8 @@ stages:
       initial_action_std: 0.3
     recipes:
       endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
+                      accel_charge: square,   # a² not |a|: early gentle braking is cheaper than late hard braking
+                      ttc_penalty: true,      # charged below 4 s of time to collision
                       follower_override_penalty: 20,   # SUMO braking a follower costs two steps' reward
                       ppo: {critic_lr: 1.0e-4}}   # the critic's own Adam (at 3e-4 and 1e-3 the policy stops damping)
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 25,
