@@ -32,6 +32,7 @@ stages:
       initial_action_std: 0.3
     recipes:
       endurl_safety: {follower_iterations: 300, forming_penalty: beyond_zone, follower_override_penalty: 20,
+                      accel_charge: square, ttc_penalty: true,
                       ppo: {critic_lr: 1.0e-4}}
       endurl_efficiency: {follower_iterations: 300, select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10,
                           follower_override_penalty: 10, ppo: {critic_lr: 1.0e-3}}
