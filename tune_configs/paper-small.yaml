@@ -41,7 +41,7 @@ stages:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3
     recipes:
-      endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone, follower_override_penalty: 20,
+      endurl_safety: {follower_iterations: 50, forming_penalty: beyond_zone, follower_override_penalty: 20,
                       accel_charge: square, ttc_penalty: true,
                       ppo: {critic_lr: 1.0e-4}}
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 25, follower_override_penalty: 10,

@@ -29,7 +29,9 @@
 # - the followers' follower_override_penalty (efficiency 10, safety+stability 20): without it
 #   SUMO corrects them on 44-71 % of their steps; behind the slow safety+stability leader a charge
 #   of 10 leaves a policy that cruises and lets SUMO brake (75-92 %), 20 makes it respond (0 %);
-#   25 iterations (at 10 they crawled at 40 and 60 % at SUMO's 0.2 m minGap: docs/rl.md);
+#   efficiency followers 25 iterations (at 10 they crawled at 40 and 60 % at SUMO's 0.2 m minGap),
+#   safety+stability followers 50 (at 25 none was eligible on validation and the 60 % platoon
+#   kept its own wave on one seed: docs/results/ring-rl/README.md);
 # - the efficiency leader's ppo critic_lr 1e-3: its critic steps with an Adam of its own and
 #   follows the return (1.23 x IDM's throughput at < 1 % corrections, 1.12 x without: docs/rl.md);
 # - the safety+stability leader's ppo critic_lr 1e-4: with RLlib's one Adam its critic fits
@@ -64,7 +66,7 @@ stages:
       entropy_coeff: [0.01, 0.001]
       initial_action_std: 0.3
     recipes:
-      endurl_safety: {follower_iterations: 25, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
+      endurl_safety: {follower_iterations: 50, forming_penalty: beyond_zone,   # no refuge beyond the sensing zone (docs/rl.md)
                       accel_charge: square,   # a² not |a|: early gentle braking is cheaper than late hard braking
                       ttc_penalty: true,      # charged below 4 s of time to collision
                       follower_override_penalty: 20,   # SUMO braking a follower costs two steps' reward
