@@ -8,8 +8,9 @@
 #
 #   .venv/bin/python jobs/launch.py tune_configs/ring-rl.yaml
 #
-# Budgets are env steps (iterations of 9000 steps); on 2 cores each policy trains in under 30
-# minutes (docs/results/ring-rl/README.md has the measured times). Where the recipe leaves the
+# Budgets are env steps (iterations of 9000 steps); on 2 cores each policy trains in about 30
+# minutes or less, validation apart (docs/results/ring-rl/README.md has the measured times; the
+# 50-iteration safety+stability followers took 36 min with the test suite beside them). Where the recipe leaves the
 # paper's settings (docs/rl.md says what each fixed):
 # - initial_action_std 0.3 m/s² (RLlib starts at 3 m/s² on ±3 m/s²: the noise alone makes the
 #   −4|a| penalty teach crawling) and entropy 0.01 → 0.001 (the paper's 0.1 → 0.01 is for 8-12 M steps);
