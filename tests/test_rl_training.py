@@ -27,6 +27,19 @@ def main(tmp):
     anew = train_policy("endurl_safety", iterations=2, out_dir=tmp / "leader_anew",
                         **{**tiny, "cache_dir": str(tmp / "cache_anew")})
     out["anew"] = anew.metrics
+    # interrupted after its first iteration's checkpoint, then rerun: trained again from iteration 0
+    class Interrupted(Exception):
+        pass
+    def interrupt(progress):
+        raise Interrupted
+    cut = {**tiny, "cache_dir": str(tmp / "cache_cut"), "checkpoint_every": 1}
+    try:
+        train_policy("endurl_safety", iterations=2, out_dir=tmp / "cut", on_iteration=interrupt, **cut)
+    except Interrupted:
+        out["cut_state"] = json.loads((tmp / "cut" / "policy" / "train_state.json").read_text())
+    messages = []
+    rerun = train_policy("endurl_safety", iterations=2, out_dir=tmp / "cut", **{**cut, "echo": messages.append})
+    out["rerun"] = {**rerun.metrics, "messages": messages}
     fol = train_policy("endurl_safety", penetration=0.2, iterations=2, out_dir=tmp / "follower", **tiny)
     out["follower"] = fol.metrics
     loc = train_policy("rl_local", iterations=1, out_dir=tmp / "local", **tiny)
@@ -75,6 +88,7 @@ def main(tmp):
             return m.forward_inference({"obs": probe})["action_dist_inputs"].numpy()
     out["selection_observes_only"] = bool(np.array_equal(last_actions("selected"), last_actions("leader")))
     out["retrained_same"] = bool(np.array_equal(last_actions("leader_anew"), last_actions("leader")))
+    out["rerun_same"] = bool(np.array_equal(last_actions("cut"), last_actions("leader")))
     # the protocol's validator runs SUMO in the training process, beside the live algorithm
     from endurl.experiments.selection import ring_checkpoint_validator
     short = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
@@ -207,6 +221,23 @@ def test_the_same_spec_and_seed_train_the_same_policy(trained):
     cols = ["return_mean", "vf_loss", "vf_explained_var"]
     a = pd.read_csv(tmp / "leader" / "policy" / "training.csv")[cols]
     b = pd.read_csv(tmp / "leader_anew" / "policy" / "training.csv")[cols]
+    pd.testing.assert_frame_equal(a, b)
+
+
+@pytest.mark.integration
+def test_an_interrupted_training_starts_again_and_gives_the_uninterrupted_policy(trained):
+    # restored from its checkpoint, the run would sample other episodes from there on and end
+    # with another policy under the same key (docs/rl.md, "Reproducing a policy")
+    import pandas as pd
+
+    tmp, out = trained
+    assert out["cut_state"]["iterations_done"] == 1 and out["cut_state"]["key"] == out["leader"]["policy_key"]
+    assert out["rerun"]["reused"] is False and out["rerun"]["iterations_done"] == 2
+    assert any("starts again from iteration 0" in m for m in out["rerun"]["messages"])
+    assert out["rerun_same"] is True
+    cols = ["iteration", "env_steps", "return_mean", "vf_loss", "vf_explained_var"]
+    a = pd.read_csv(tmp / "leader" / "policy" / "training.csv")[cols]
+    b = pd.read_csv(tmp / "cut" / "policy" / "training.csv")[cols]
     pd.testing.assert_frame_equal(a, b)
 
 

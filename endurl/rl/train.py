@@ -14,8 +14,11 @@ What it does, in order:
    into ``<policy_dir>/leader`` so a follower policy directory is self-contained;
 4. trains ``iterations`` PPO iterations (a budget of env steps, never of wall time: the policy
    must not depend on the machine's load), checkpointing every
-   ``checkpoint_every`` iterations; rerun on the same ``out_dir`` it **resumes** from the last
-   checkpoint (``Algorithm.restore_from_path``);
+   ``checkpoint_every`` iterations. An interrupted training, rerun, starts again from
+   iteration 0: restored from its checkpoint, the algorithm would go on with fresh sub-envs
+   whose episodes differ from the uninterrupted run's, and end with another policy under the
+   same key (docs/rl.md, "Reproducing a policy"). Only a training that had reached its last
+   iteration is restored;
 5. writes the policy directory (:mod:`endurl.rl.policy`), ``training.csv`` (one row per
    iteration: env steps, return, the critic's explained variance and loss, entropy, action std,
    ...) and the training curve figure, and (``mlflow_tracking_uri`` given) logs them to MLflow with tags
@@ -220,7 +223,7 @@ class Selection:
     directory, goes to ``validator`` (supplied by the caller, e.g. the evaluation protocol of
     :mod:`endurl.experiments.selection`), which returns its metrics with a ``score`` (None: not
     eligible). The best score so far (ties: the later checkpoint) is kept in ``selected_checkpoint/``;
-    every row is in ``selection.csv``, so a resumed run knows its best."""
+    every row is in ``selection.csv``, so a finished run restored from its checkpoint knows its best."""
 
     def __init__(self, spec: TrainSpec, policy_dir: Path, validator, echo, leader_dir: Path | None = None) -> None:
         import pandas as pd
@@ -280,9 +283,9 @@ class Selection:
 
 def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None,
          echo, tracking_uri: str | None = None, validator=None, on_iteration=None) -> dict:
-    """Train (or resume) ``spec`` into ``policy_dir``; returns the summary of the run. With
-    ``spec.select_seeds``, every checkpoint goes through ``validator(spec)`` (:class:`Selection`);
-    ``on_iteration(progress)`` hears of each iteration (:func:`iteration_progress`)."""
+    """Train ``spec`` into ``policy_dir`` (from iteration 0 unless a training there had finished);
+    returns the summary of the run. With ``spec.select_seeds``, every checkpoint goes through
+    ``validator(spec)`` (:class:`Selection`); ``on_iteration(progress)`` hears of each iteration (:func:`iteration_progress`)."""
     select = bool(spec.select_seeds)
     if select and validator is None:
         raise ValueError("select_seeds: checkpoint selection needs a validator (the sweep's train stage and "
@@ -311,12 +314,16 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None,
     try:
         if state_path.is_file() and ckpt.is_dir():
             state = json.loads(state_path.read_text())
-            if state.get("key") == spec.key():
-                algo.restore_from_path(str(ckpt))
+            if state.get("key") == spec.key() and int(state["iterations_done"]) >= spec.iterations:
+                algo.restore_from_path(str(ckpt))  # trained to the end; only the policy files were not written
                 done, elapsed_before = int(state["iterations_done"]), float(state["train_time_s"])
                 if (policy_dir / PROGRESS_FILE).is_file():
                     rows = pd.read_csv(policy_dir / PROGRESS_FILE).to_dict("records")[:done]
-                echo(f"resumed {spec.key()} at iteration {done}")
+                echo(f"{spec.key()}: training had finished, writing its policy")
+            elif state.get("key") == spec.key():
+                echo(f"{spec.key()}: an interrupted training (iteration {state['iterations_done']} of "
+                     f"{spec.iterations}) starts again from iteration 0; continued from its checkpoint it "
+                     f"would sample other episodes than the uninterrupted run and give another policy")
         if selection is not None:
             selection.forget_after(done)
         if done == 0 and spec.initial_action_std is not None:
@@ -437,7 +444,7 @@ def ensure_policy(spec: TrainSpec, cache_dir: Path, target: Path, reuse: bool = 
                   echo=print, tracking_uri: str | None = None,
                   validator=None, on_iteration=None) -> tuple[dict, bool]:
     """``target`` holds the policy of ``spec`` afterwards: copied from the cache (reused) or
-    trained (resuming a partial run in ``target``) and published to the cache. Returns the
+    trained (an interrupted run in ``target`` starts again) and published to the cache. Returns the
     policy's metadata and whether it was reused."""
     key = spec.key()
     cached = cache_dir / key
