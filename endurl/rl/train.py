@@ -239,7 +239,11 @@ class Selection:
         return max(reversed(scored), key=lambda r: float(r["score"])) if scored else None
 
     def forget_after(self, iteration: int) -> None:
+        """Drop the validations of checkpoints after ``iteration`` (0: a training that starts again)."""
         self.rows = [r for r in self.rows if int(r["iteration"]) <= iteration]
+        self.validation_s = sum(float(r.get("validation_s", 0.0)) for r in self.rows)
+        if not self.rows:
+            shutil.rmtree(self.dir / SELECTED_DIR, ignore_errors=True)
 
     def validate(self, iteration: int, ckpt: Path, csc_path: str | None) -> None:
         import pandas as pd
@@ -285,7 +289,8 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None,
          echo, tracking_uri: str | None = None, validator=None, on_iteration=None) -> dict:
     """Train ``spec`` into ``policy_dir`` (from iteration 0 unless a training there had finished);
     returns the summary of the run. With ``spec.select_seeds``, every checkpoint goes through
-    ``validator(spec)`` (:class:`Selection`); ``on_iteration(progress)`` hears of each iteration (:func:`iteration_progress`)."""
+    ``validator(spec)`` (:class:`Selection`); ``on_iteration(progress)`` hears of each iteration
+    (:func:`iteration_progress`)."""
     select = bool(spec.select_seeds)
     if select and validator is None:
         raise ValueError("select_seeds: checkpoint selection needs a validator (the sweep's train stage and "
