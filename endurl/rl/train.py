@@ -232,7 +232,11 @@ class Selection:
         self.leader_dir = leader_dir  # a follower's checkpoints drive the platoon behind this leader
         f = policy_dir / SELECTION_FILE
         self.rows = pd.read_csv(f).to_dict("records") if f.is_file() else []
-        self.validation_s = sum(float(r.get("validation_s", 0.0)) for r in self.rows)
+
+    @property
+    def validation_s(self) -> float:
+        """Seconds spent validating the checkpoints in ``rows``."""
+        return sum(float(r.get("validation_s", 0.0)) for r in self.rows)
 
     def best(self) -> dict | None:
         scored = [r for r in self.rows if r.get("score") is not None and math.isfinite(float(r["score"]))]
@@ -241,7 +245,6 @@ class Selection:
     def forget_after(self, iteration: int) -> None:
         """Drop the validations of checkpoints after ``iteration`` (0: a training that starts again)."""
         self.rows = [r for r in self.rows if int(r["iteration"]) <= iteration]
-        self.validation_s = sum(float(r.get("validation_s", 0.0)) for r in self.rows)
         if not self.rows:
             shutil.rmtree(self.dir / SELECTED_DIR, ignore_errors=True)
 
@@ -270,7 +273,6 @@ class Selection:
             shutil.rmtree(self.dir / SELECTED_DIR, ignore_errors=True)
             os.replace(tmp, self.dir / SELECTED_DIR)
         shutil.rmtree(snap, ignore_errors=True)
-        self.validation_s += row["validation_s"]
         pd.DataFrame(self.rows).to_csv(self.dir / SELECTION_FILE, index=False)
         kept = self.best()
         self.echo(f"  validation at iteration {iteration}: score {score if score is not None else 'not eligible'}"
