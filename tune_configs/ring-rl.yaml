@@ -30,7 +30,9 @@
 # - the followers' follower_override_penalty (efficiency 10, safety+stability 20): without it
 #   SUMO corrects them on 44-71 % of their steps; behind the slow safety+stability leader a charge
 #   of 10 leaves a policy that cruises and lets SUMO brake (75-92 %), 20 makes it respond (0 %);
-#   efficiency followers 25 iterations (at 10 they crawled at 40 and 60 % at SUMO's 0.2 m minGap),
+#   efficiency followers 40 iterations at the gap 2 m + 0.8 s·v (at 10 iterations they crawled at
+#   40 and 60 % at SUMO's 0.2 m minGap; at 25 they held ~7.5 m whatever their target, more than the
+#   HVs' 5.9 m, and the 40 % platoon moved 1.10-1.15 x IDM's throughput),
 #   safety+stability followers 50 (at 25 none was eligible on validation and the 60 % platoon
 #   kept its own wave on one seed: docs/results/ring-rl/README.md);
 # - the efficiency leader's ppo critic_lr 1e-3: its critic steps with an Adam of its own and
@@ -72,8 +74,9 @@ stages:
                       ttc_penalty: true,      # charged below 4 s of time to collision
                       follower_override_penalty: 20,   # SUMO braking a follower costs two steps' reward
                       ppo: {critic_lr: 1.0e-4}}   # the critic's own Adam (at 3e-4 and 1e-3 the policy stops damping)
-      endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 25,
+      endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 40,
                           follower_override_penalty: 10, select_seeds: [1000, 1001, 1002, 1003],
+                          follower_time_headway_s: 0.8,   # the followers' gap 2 m + 0.8 s·v, below the HVs' (docs/rl.md)
                           override_penalty: 10,   # SUMO's corrections cost more than the speed they buy (docs/rl.md)
                           ppo: {critic_lr: 1.0e-3}}   # the critic's own Adam, so that it follows the returns
       rl_local: {iterations: 50, checkpoint_every: 10, select_seeds: [1000, 1001, 1002, 1003],

@@ -12,8 +12,9 @@ policy. Follower observations have the same size at every p
 (:func:`endurl.envs.observations.follower_observations`), so a follower policy trained at 20 %
 runs at 40 % and 60 %. Reward of follower j (docs/method.md §5):
 ``−2·gap_j − 4·|v_{j−1} − v_j| − 4·|a_j| + 10`` (:func:`endurl.envs.rewards.platoon_follower_reward`);
-``follower_reward="headway"`` charges ``|gap_j − (2 m + 1.2 s·v_j)|`` instead of ``gap_j`` and the
-larger of the commanded and realised ``|a_j|`` (:func:`endurl.envs.rewards.headway_follower_reward`).
+``follower_reward="headway"`` charges ``|gap_j − (2 m + T·v_j)|`` (T ``follower_time_headway_s``,
+1.2 s by default) instead of ``gap_j`` and the larger of the commanded and realised ``|a_j|``
+(:func:`endurl.envs.rewards.headway_follower_reward`).
 
 The episode is that of :mod:`endurl.envs.ring` (warm-up 2500 steps all IDM, horizon 4500).
 """
