@@ -1,10 +1,11 @@
 # The paper's study at laptop scale (docs/method.md §7): the grids of paper.yaml with 2 seeds, and
 # the recipes of tune_configs/ring-rl.yaml and tune_configs/bottleneck-rl.yaml (budgets in env
-# steps, checkpoints selected on validation seeds). Its dry run: 3.09 M PPO env steps, ≈ 5.3
+# steps, checkpoints selected on validation seeds). Its dry run: 3.45 M PPO env steps, ≈ 6.5
 # core-hours at the throughputs measured on 2 cores (the bottleneck's multi-agent RVs, 33 env
 # steps/s, are 2.2 of them). Measured: about 3 hours of training and validation on 2 cores from an
 # empty policy cache, then ~35 minutes of evaluation and stability runs; 63 minutes when the
-# policies are cached (docs/results/paper-small/README.md).
+# policies are cached (docs/results/paper-small/README.md; measured before the ring efficiency
+# followers trained 40 iterations instead of 25, about 10 minutes more).
 #   python jobs/launch.py tune_configs/paper-small.yaml        # resumable: rerun after an interruption
 # The CSC is the quick preset that ring-rl.yaml and bottleneck-rl.yaml train with (held-out
 # accuracy ring 0.92, bottleneck 0.76; paper.yaml's preset paper: 0.963 / 0.885 and ~7 more
@@ -44,8 +45,9 @@ stages:
       endurl_safety: {follower_iterations: 50, forming_penalty: beyond_zone, follower_override_penalty: 20,
                       accel_charge: square, ttc_penalty: true,
                       ppo: {critic_lr: 1.0e-4}}
-      endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 25, follower_override_penalty: 10,
-                          select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10, ppo: {critic_lr: 1.0e-3}}
+      endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 40, follower_override_penalty: 10,
+                          follower_time_headway_s: 0.8, select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10,
+                          ppo: {critic_lr: 1.0e-3}}
       rl_local: {iterations: 50, checkpoint_every: 10, select_seeds: [1000, 1001, 1002, 1003], local_accel_weight: 0.5}
       rl_global: {global_action: speed, checkpoint_every: 10, select_seeds: [1000, 1001],
                   ppo: {num_envs_per_env_runner: 4}}
