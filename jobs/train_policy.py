@@ -123,4 +123,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from endurl.rl.envs import restart_with_fixed_hash_seed
+
+    restart_with_fixed_hash_seed()  # so that a multi-agent policy is the same in every run (endurl/rl/envs.py)
     sys.exit(main())

@@ -321,3 +321,56 @@ def test_critic_lr_steps_the_value_network_with_an_adam_of_its_own(trained):
     shared, own = steps["None"], steps["0.001"]
     assert shared["critic_step"] < 3 * shared["policy_step"]
     assert own["critic_step"] > 8 * own["policy_step"]
+
+
+HASH_SCRIPT = r'''
+import json, sys
+from pathlib import Path
+
+def main(tmp):
+    import ray
+    from endurl.envs.ring_platoon import follower_agent_ids
+    from endurl.rl.train import _ensure_ray
+    _ensure_ray(2)  # as train_policy starts Ray outside a sweep: its workers get the fixed hash seed
+
+    @ray.remote
+    def fit(cache):
+        from endurl.rl.train import train_policy
+        train_policy("endurl_efficiency", penetration=0.2, iterations=2, out_dir=Path(cache) / "follower",
+                     cache_dir=cache, num_envs_per_env_runner=2, train_batch_size=400, minibatch_size=100,
+                     warmup_steps=50, horizon_steps=200, echo=lambda m: None)
+        return {"hash_randomization": sys.flags.hash_randomization,
+                "training": (Path(cache) / "follower" / "policy" / "training.csv").read_text()}
+
+    out = ray.get(fit.remote(str(tmp)))
+    out["driver_set_order"] = list(set(follower_agent_ids(4)))
+    ray.shutdown()
+    print("RESULT" + json.dumps(out))
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]))
+'''
+
+
+@pytest.mark.integration
+def test_a_follower_trains_the_same_in_processes_of_other_hash_seeds(tmp_path):
+    # RLlib's multi-agent runner iterates sets of agent ids; without a fixed hash seed in the
+    # training process the two drivers' seeds would order the agents differently (endurl/rl/envs.py)
+    import io
+    import os
+
+    import pandas as pd
+
+    runs = {}
+    for seed in ("1", "2"):
+        os.environ["PYTHONHASHSEED"] = seed
+        try:
+            runs[seed] = run_result_script(HASH_SCRIPT, str(tmp_path / seed), file=tmp_path / f"hash_{seed}.py")
+        finally:
+            del os.environ["PYTHONHASHSEED"]
+    assert runs["1"]["driver_set_order"] != runs["2"]["driver_set_order"]  # the drivers do order them apart
+    assert runs["1"]["hash_randomization"] == runs["2"]["hash_randomization"] == 0
+    cols = ["return_mean", "vf_loss", "vf_explained_var", "entropy"]
+    a, b = (pd.read_csv(io.StringIO(runs[s]["training"]))[cols] for s in ("1", "2"))
+    assert len(a) == 2
+    pd.testing.assert_frame_equal(a, b)

@@ -473,7 +473,9 @@ class Driver:
         logging.getLogger("ray.tune.tune").setLevel(logging.CRITICAL)
 
         t0 = time.perf_counter()
-        common = {"log_to_driver": self.verbose, "logging_level": logging.WARNING}
+        from endurl.rl.envs import RAY_RUNTIME_ENV  # the trials' hash seed: multi-agent training is reproducible
+
+        common = {"log_to_driver": self.verbose, "logging_level": logging.WARNING, "runtime_env": RAY_RUNTIME_ENV}
         if self.address:
             ray.init(address=self.address, **common)
         else:

@@ -8,6 +8,13 @@ sub-envs each hold one simulation;
 the env runner batches the policy over them (one forward pass per step for all sub-envs).
 The multi-agent envs (ring platoon, bottleneck RVs) are built directly (RLlib's multi-agent runner does not vectorise).
 
+RLlib's multi-agent runner iterates *sets* of agent ids (``MultiAgentEpisode.get_agents_to_act``),
+whose order follows Python's string hashing. Under a random hash seed each process samples the
+agents in another order, draws other actions and trains another policy from the same seed, so
+every process that trains runs under :data:`HASH_SEED`: Ray's workers through
+:data:`RAY_RUNTIME_ENV` (the sweeps' trials), ``jobs/train_policy.py`` by restarting itself
+(:func:`restart_with_fixed_hash_seed`).
+
 Sub-env processes are forked (``ENDURL_SUBENV_CONTEXT`` may say ``spawn``): ``spawn``
 re-imports the caller's ``__main__``, which breaks scripts without an ``if __name__ ==
 "__main__"`` guard. Forking is safe here because it happens when the env runner is built,
@@ -20,6 +27,7 @@ arguments; for the platoon, ``leader_policy_dir`` (a policy directory, loaded he
 from __future__ import annotations
 
 import os
+import sys
 from functools import partial
 
 import gymnasium as gym
@@ -27,6 +35,19 @@ import gymnasium as gym
 ENV_KINDS = ("ring_leader", "ring_local", "ring_platoon", "bottleneck_rv", "bottleneck_global")
 MULTI_AGENT_KINDS = ("ring_platoon", "bottleneck_rv")  # built directly: RLlib does not vectorise them
 RLLIB_ENV_NAME = "endurl"  # tune registry name; the kind is in env_config
+HASH_SEED = "0"  # PYTHONHASHSEED of every training process (see the module doc)
+RAY_RUNTIME_ENV = {"env_vars": {"PYTHONHASHSEED": HASH_SEED}}  # ray.init(runtime_env=...): its workers'
+
+
+def hash_seed_fixed() -> bool:
+    """Whether this interpreter hashes strings with :data:`HASH_SEED` (``PYTHONHASHSEED=0`` at its start)."""
+    return not sys.flags.hash_randomization
+
+
+def restart_with_fixed_hash_seed() -> None:
+    """Run this script again under ``PYTHONHASHSEED`` = :data:`HASH_SEED`, unless it already runs so."""
+    if not hash_seed_fixed():
+        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, "PYTHONHASHSEED": HASH_SEED})
 
 
 def scale_rewards(env, scale: float):

@@ -179,8 +179,10 @@ def _ensure_ray(num_cpus: int | None = None) -> bool:
         return False
     import logging
 
+    from endurl.rl.envs import RAY_RUNTIME_ENV
+
     ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
-             logging_level=logging.WARNING)
+             logging_level=logging.WARNING, runtime_env=RAY_RUNTIME_ENV)
     return True
 
 
@@ -301,6 +303,12 @@ def _fit(spec: TrainSpec, policy_dir: Path, leader_dir: Path | None,
     import torch
 
     torch.set_num_threads(1)
+    from endurl.rl.envs import hash_seed_fixed
+
+    if spec.multi_agent and not hash_seed_fixed():
+        echo(f"warning: {spec.key()}: this process hashes strings with a random seed, so RLlib samples the "
+             f"agents in an order of its own and the policy differs from run to run; run it with "
+             f"PYTHONHASHSEED=0 (jobs/train_policy.py and the sweeps' trials do)")
     started_ray = _ensure_ray()
     policy_dir.mkdir(parents=True, exist_ok=True)
     state_path, ckpt = policy_dir / STATE_FILE, policy_dir / CHECKPOINT_DIR
