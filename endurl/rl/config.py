@@ -70,7 +70,9 @@ EnvName = Literal[NETWORKS]
 SELECTION_FORMAT = 3
 # 2: no value clip, scaled rewards
 # follower 3: selects its own checkpoints (driving the platoon) where select_seeds chose the leader's only
-FORMAT = {"leader": 2, "follower": 3, "local": 2, "dispersed": 2, "global": 2}
+# follower 4, dispersed 3: trained under a fixed hash seed (rl/envs.py), so the agents' sampling order
+# no longer depends on the process; the ones cached before came from processes with random hashing
+FORMAT = {"leader": 2, "follower": 4, "local": 2, "dispersed": 3, "global": 2}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
 LEADER_PENETRATION = 0.05  # docs/method.md §1.1: one RV; the leader policy of every platoon
 MULTI_AGENT_ROLES = ("follower", "dispersed")
