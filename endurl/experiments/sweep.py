@@ -36,7 +36,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -233,24 +233,22 @@ def sweep_lock(results: Path):
     """One launcher per sweep at a time (a second one would write the same records)."""
     results.parent.mkdir(parents=True, exist_ok=True)
     path = results.parent / f".{results.name}.lock"
-    f = open(path, "a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            who = f.read().strip()
+            raise SweepError(f"sweep {results.name!r} is already running ({who or 'another process'}; "
+                             f"lock {path})") from None
         f.seek(0)
-        who = f.read().strip()
-        f.close()
-        raise SweepError(f"sweep {results.name!r} is already running ({who or 'another process'}; "
-                         f"lock {path})") from None
-    f.seek(0)
-    f.truncate()
-    f.write(f"pid {os.getpid()}")
-    f.flush()
-    try:
-        yield
-    finally:
-        fcntl.flock(f, fcntl.LOCK_UN)
-        f.close()
+        f.truncate()
+        f.write(f"pid {os.getpid()}")
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 # -- running ---------------------------------------------------------------------------------------
@@ -280,15 +278,13 @@ def _sigterm_as_interrupt() -> None:
 
 def _trial_error_text(trial) -> str:
     """The traceback Tune wrote for a failed trial (its local error file, else its storage copy)."""
-    try:
-        path = Path(trial.error_file) if trial.error_file else None
+    path = Path(trial.error_file) if trial.error_file else None
+    with suppress(OSError):  # an unreadable file: Tune's copy below
         if path is not None and path.is_file():
             return path.read_text()
-    except Exception:
-        pass
     try:
         return str(trial.get_error() or "") or "unknown error (no traceback recorded)"
-    except Exception:
+    except Exception:  # noqa: BLE001 -- whatever Tune raises, the failure is still recorded
         return "unknown error (no traceback recorded)"
 
 
@@ -328,7 +324,7 @@ class TrialRecorder:
         try:
             self.run_ids[key] = self.driver.tracker.start(key, self.trials[key].tags, key, self.runs.get(key),
                                                           parent=self.parent)
-        except Exception as e:  # tracking trouble must not stop the sweep; reconciled next run
+        except Exception as e:  # noqa: BLE001 -- tracking trouble must not stop the sweep; reconciled next run
             self.driver.echo(f"  warning: MLflow could not open the run of {key}: {e}")
 
     def on_trial_complete(self, iteration, trials, trial, **info) -> None:
@@ -340,7 +336,7 @@ class TrialRecorder:
                                       "RuntimeError: the trial returned no result")
             else:
                 self.driver.on_finished(self.trials[key], self.run_ids.get(key), result, self.self_tracked)
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001 -- a finished trial's record is reconciled on the next run
             self.driver.echo(f"  warning: recording {key} failed: {e} (it is reconciled on the next run)")
         self.progress.finish(key, self.clock(), ok=result is not None)
         if result is None:
@@ -352,7 +348,7 @@ class TrialRecorder:
         text = _trial_error_text(trial)
         try:
             self.driver.on_failed(self.trials[key], self.run_ids.get(key), str(text))
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001 -- the failure is still counted and printed
             self.driver.echo(f"  warning: recording the failure of {key} failed: {e}")
         self.progress.finish(key, self.clock(), ok=False)
         self.driver.echo(f"  FAILED {key}: {short_error(str(text))}")
@@ -373,8 +369,8 @@ class TrialRecorder:
             if key in self.progress.started_at:
                 try:
                     self.driver.tracker.client.set_terminated(run_id, status="KILLED")
-                except Exception:
-                    pass
+                except Exception as e:  # noqa: BLE001 -- the interrupt goes on; the next run reconciles
+                    self.driver.echo(f"  warning: could not mark the MLflow run of {key} KILLED: {e}")
 
 
 def tune_recorder(*args, **kwargs) -> TrialRecorder:
@@ -429,7 +425,7 @@ class Driver:
         if result.get("models"):  # the registered versions a learned controller loaded
             try:
                 extra["models"] = self.tracker.registry.describe_used(result["models"])
-            except Exception as e:
+            except Exception as e:  # noqa: BLE001 -- the record is written without the model names
                 self.echo(f"  warning: could not name the registered models {t.key} used: {e}")
         rec = self.make_record(t, "finished", metrics=result.get("metrics") or {}, figures=figures,
                                wall_s=result.get("wall_s"), run_id=own_run or run_id, **extra)
@@ -598,7 +594,7 @@ class Driver:
                 mv, new = (registry.register_csc if kind == "csc" else registry.register_policy)(rec, champion=champion)
                 if champion:
                     self.tracker.client.set_tag(self.tracker.sweep_run_id, f"registered.{mv.name}", str(mv.version))
-            except Exception as e:  # tracking trouble must not stop the sweep; the next run retries
+            except Exception as e:  # noqa: BLE001 -- tracking trouble must not stop the sweep; the next run retries
                 self.echo(f"  warning: registering the model of {rec['key']} failed: {e}")
                 continue
             aliases = f" (aliases champion, {registry.alias})" if champion else ""
@@ -697,7 +693,7 @@ def run_sweep(sweep: Sweep, source: str, root: Path = REPO_ROOT, address: str | 
             try:
                 tracker.close_sweep(status, {"trials": len(driver.all_trials()), "failed": failed}
                                     if status == "FINISHED" else None)
-            except Exception as e:  # never hides the sweep's own outcome
+            except Exception as e:  # noqa: BLE001 -- never hides the sweep's own outcome
                 echo(f"  warning: could not close the sweep's MLflow run: {e}")
             driver.shutdown()
     wall = time.perf_counter() - t0
