@@ -353,21 +353,17 @@ if __name__ == "__main__":
 
 
 @pytest.mark.integration
-def test_a_follower_trains_the_same_in_processes_of_other_hash_seeds(tmp_path):
+def test_a_follower_trains_the_same_in_processes_of_other_hash_seeds(tmp_path, monkeypatch):
     # RLlib's multi-agent runner iterates sets of agent ids; without a fixed hash seed in the
     # training process the two drivers' seeds would order the agents differently (endurl/rl/envs.py)
     import io
-    import os
 
     import pandas as pd
 
     runs = {}
     for seed in ("1", "2"):
-        os.environ["PYTHONHASHSEED"] = seed
-        try:
-            runs[seed] = run_result_script(HASH_SCRIPT, str(tmp_path / seed), file=tmp_path / f"hash_{seed}.py")
-        finally:
-            del os.environ["PYTHONHASHSEED"]
+        monkeypatch.setenv("PYTHONHASHSEED", seed)  # the driver's; its Ray workers get HASH_SEED
+        runs[seed] = run_result_script(HASH_SCRIPT, str(tmp_path / seed), file=tmp_path / f"hash_{seed}.py")
     assert runs["1"]["driver_set_order"] != runs["2"]["driver_set_order"]  # the drivers do order them apart
     assert runs["1"]["hash_randomization"] == runs["2"]["hash_randomization"] == 0
     cols = ["return_mean", "vf_loss", "vf_explained_var", "entropy"]
