@@ -64,10 +64,10 @@ def test_key_changes_with_what_changes_the_policy_only():
 
 
 def test_options_added_later_keep_the_keys_of_policies_trained_before():
-    # keys of the policy format 2 (no value clip, scaled rewards; followers 4, bottleneck RVs 3): options added since
+    # keys of the policy format 2 (no value clip, scaled rewards; followers 5, bottleneck RVs 3): options added since
     # at their defaults leave them alone, so cached policies stay valid
     assert TrainSpec("endurl_safety").key() == "ring-endurl_safety-leader-p5-c01c146082"
-    assert TrainSpec("endurl_safety", penetration=0.2, csc="x").key() == "ring-endurl_safety-follower-p20-ea080507f6"
+    assert TrainSpec("endurl_safety", penetration=0.2, csc="x").key() == "ring-endurl_safety-follower-p20-74d52b9936"
     assert TrainSpec("rl_global", env="bottleneck").key() == "bottleneck-rl_global-global-p5-002ccb9b6b"
 
 

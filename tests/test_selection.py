@@ -165,3 +165,55 @@ def test_bottleneck_policies_select_on_validation_seeds_with_the_bottleneck_prot
     assert [j["seed"] for j in policy] == [1000, 1001] and {j["env"] for j in idm + policy} == {"bottleneck"}
     assert {j["inflow"] for j in policy} == {3600.0} and {j["penetration"] for j in policy} == {0.2}
     assert policy[0]["policy"] == "/tmp/ckpt" and "policy" not in idm[0] and policy[0]["protocol"] == "perturbed"
+
+
+def test_a_platoon_earns_the_bonus_only_with_a_mean_worst_ttc_of_4_s():
+    from endurl.experiments.selection import platoon_selection_score
+
+    # safe on every seed against IDM's 2.2 s, WAR above 0.8, but the platoon leader's TTC 3 s < 4 s
+    close = platoon_selection_score([clean(war=0.9, ttc=3.0), clean(war=0.9, ttc=3.2)], [IDM, IDM])
+    assert close["safe_every_seed"] and close["score"] == pytest.approx(0.9)
+    far = platoon_selection_score([clean(war=0.9, ttc=4.0), clean(war=0.9, ttc=4.4)], [IDM, IDM])
+    assert far["score"] == pytest.approx(1.9)
+    # the lone leader's criterion keeps its own bar: above IDM's on every seed
+    assert selection_score([run(war=0.9, ttc=3.0)], [IDM])["score"] == pytest.approx(1.9)
+
+
+def test_a_follower_validated_at_several_platoon_sizes_must_pass_at_each():
+    from endurl.experiments.selection import at_each_penetration
+
+    def fixed(score, note="eligible", war=0.9):
+        return lambda policy_dir: {"score": score, "war_mean": war, "note": note}
+
+    both = at_each_penetration({0.2: fixed(1.9), 0.4: fixed(0.7, war=0.7)})(None)
+    assert both["score"] == pytest.approx(1.3) and both["note"] == "eligible"
+    assert (both["war_mean_p20"], both["war_mean_p40"]) == (0.9, 0.7) and "war_mean" not in both
+    one_fails = at_each_penetration({0.2: fixed(1.9), 0.6: fixed(None, "1 collisions")})(None)
+    assert one_fails["score"] is None and one_fails["note"] == "60 %: 1 collisions"
+    with pytest.raises(ValueError, match="select_penetrations"):
+        at_each_penetration({})
+
+
+def test_a_follower_is_validated_at_the_sizes_it_asks_for_and_never_alone():
+    from endurl.experiments.selection import checkpoint_validator
+    from endurl.rl.config import TrainSpec
+
+    spec = TrainSpec("endurl_safety", penetration=0.2, select_seeds=(1000,), select_penetrations=(0.05, 0.4))
+    with pytest.raises(ValueError, match=r"select_penetrations: \[0.05\] put one RV on the ring"):
+        checkpoint_validator(spec)
+    assert callable(checkpoint_validator(spec.replace(select_penetrations=(0.2, 0.4))))
+
+
+def test_the_selection_figure_draws_one_line_per_platoon_size(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    from endurl.rl.train import selection_figure
+
+    rows = [{"iteration": i, "score": s, "war_mean_p20": 0.9, "war_mean_p60": 0.6, "ttc_worst_mean_s_p20": 5.0,
+             "idm_ttc_worst_mean_s_p20": 1.0} for i, s in ((5, None), (10, 1.4))]
+    pd.DataFrame(rows).to_csv(tmp_path / "selection.csv", index=False)
+    labels, plot = [], plt.Axes.plot
+    monkeypatch.setattr(plt.Axes, "plot", lambda ax, *a, **k: labels.append(k.get("label")) or plot(ax, *a, **k))
+    selection_figure(tmp_path / "selection.csv", tmp_path / "s.png", 10)
+    assert {"20 %", "60 %"} <= set(labels) and (tmp_path / "s.png").stat().st_size > 0

@@ -47,7 +47,8 @@ SET = {"lr": {"lr": 1e-4}, "critic_lr": {"critic_lr": 1e-3}, "entropy_coeff": {"
        "follower_time_headway_s": {"follower_reward": "headway", "follower_time_headway_s": 1.0},
        "follower_override_penalty": {"follower_override_penalty": 10.0}, "global_action": {"global_action": "centred"},
        "select_seeds": {"select_seeds": (1000,)},
-       "checkpoint_every": {"checkpoint_every": 5}}
+       "checkpoint_every": {"checkpoint_every": 5},
+       "select_penetrations": {"select_seeds": (1000,), "select_penetrations": (0.2, 0.4)}}
 # (controller, env, penetration) → role
 POLICIES = {("endurl_safety", "ring", 0.05): "leader", ("endurl_efficiency", "ring", 0.05): "leader",
             ("endurl_safety", "ring", 0.2): "follower", ("endurl_efficiency", "ring", 0.4): "follower",
@@ -156,7 +157,7 @@ def test_keys_of_cached_policies_stay_as_they_were():
 
 @pytest.mark.parametrize("kwargs, key", [
     # keys computed before the options model existed (every role, most options); the followers' as of their
-    # format 4 (they select their own checkpoints, trained under a fixed hash seed), the bottleneck RVs' 3
+    # format 5 (they select their own checkpoints, trained under a fixed hash seed, the TTC bar in the selection bonus), the bottleneck RVs' 3
     ({"controller": "endurl_safety"}, "ring-endurl_safety-leader-p5-c01c146082"),
     ({"controller": "endurl_safety", "perturb": True}, "ring-endurl_safety-leader-p5-c5088a7254"),
     ({"controller": "endurl_safety", "forming_penalty": "accelerating"}, "ring-endurl_safety-leader-p5-49fa58799c"),
@@ -167,17 +168,17 @@ def test_keys_of_cached_policies_stay_as_they_were():
      "ring-endurl_safety-leader-p5-a50726f32a"),
     ({"controller": "endurl_safety", "perturb": True, "ttc_penalty": True, "forming_penalty": "accelerating",
       "reward_scale": 0.01}, "ring-endurl_safety-leader-p5-da6accb14f"),
-    ({"controller": "endurl_safety", "penetration": 0.2}, "ring-endurl_safety-follower-p20-ca78702e7d"),
-    ({"controller": "endurl_safety", "penetration": 0.2, "csc": "x"}, "ring-endurl_safety-follower-p20-ea080507f6"),
+    ({"controller": "endurl_safety", "penetration": 0.2}, "ring-endurl_safety-follower-p20-53b518783c"),
+    ({"controller": "endurl_safety", "penetration": 0.2, "csc": "x"}, "ring-endurl_safety-follower-p20-74d52b9936"),
     ({"controller": "endurl_safety", "penetration": 0.2, "reward_accel": "larger"},
-     "ring-endurl_safety-follower-p20-da785b72bf"),
+     "ring-endurl_safety-follower-p20-69aebf342b"),
     ({"controller": "endurl_safety", "penetration": 0.2, "perturb": True, "reward_accel": "larger",
       "initial_action_std": 0.3, "entropy_coeff": (0.01, 0.001), "select_seeds": (1000, 1001, 1002, 1003),
-      "checkpoint_every": 20, "iterations": 120}, "ring-endurl_safety-follower-p20-c25dd06ee0"),
+      "checkpoint_every": 20, "iterations": 120}, "ring-endurl_safety-follower-p20-e2ee7f27f6"),
     ({"controller": "endurl_efficiency", "penetration": 0.4, "select_seeds": [1000], "checkpoint_every": 5},
-     "ring-endurl_efficiency-follower-p40-d946859f5b"),
+     "ring-endurl_efficiency-follower-p40-7463e518a8"),
     ({"controller": "endurl_efficiency", "penetration": 0.4, "reward_scale": 0.05},
-     "ring-endurl_efficiency-follower-p40-f36c0ccda9"),
+     "ring-endurl_efficiency-follower-p40-f4dbd8bb03"),
     ({"controller": "rl_local", "penetration": 0.2}, "ring-rl_local-local-p5-509bf84b01"),
     ({"controller": "rl_local", "penetration": 0.2, "perturb": True}, "ring-rl_local-local-p5-d301df316c"),
     ({"controller": "rl_local", "penetration": 0.2, "initial_action_std": 0.3}, "ring-rl_local-local-p5-438efc443e"),

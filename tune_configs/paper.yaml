@@ -32,10 +32,11 @@ stages:
       initial_action_std: 0.3
     recipes:
       endurl_safety: {follower_iterations: 300, forming_penalty: beyond_zone, follower_override_penalty: 20,
-                      accel_charge: square, ttc_penalty: true,
+                      accel_charge: square, ttc_penalty: true, select_penetrations: [0.2, 0.4, 0.6],
                       ppo: {critic_lr: 1.0e-4}}
       endurl_efficiency: {follower_iterations: 300, select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10,
-                          follower_override_penalty: 10, follower_time_headway_s: 0.8, ppo: {critic_lr: 1.0e-3}}
+                          follower_override_penalty: 10, follower_time_headway_s: 0.8,
+                          select_penetrations: [0.2, 0.4, 0.6], ppo: {critic_lr: 1.0e-3}}
       rl_local: {local_accel_weight: 0.5, select_seeds: [1000, 1001, 1002, 1003]}
       rl_global: {iterations: 1740, global_action: speed, select_seeds: [1000, 1001, 1002, 1003]}
     bottleneck_recipes:                   # 1740 iterations: 4.52 M env steps, the reference's bottleneck budget

@@ -42,6 +42,9 @@
 #   stops damping (docs/results/ring-rl/README.md); the recipe's followers use the same step;
 # - RL+L's local_accel_weight 0.5 instead of 4: at 4 a stopped ring is its best policy, at 0.25
 #   it tailgates and never stabilises the ring (docs/rl.md);
+# - the followers' select_penetrations: one follower policy drives the 20, 40 and 60 % platoons,
+#   so each checkpoint is validated at all three (judged at 20 % alone, the kept safety+stability
+#   checkpoint let the 60 % platoon's leader close in to a worst TTC of 1.5 s);
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
 name: ring-rl
 description: EnduRL leaders and platoons, RL+L, IDM and FS on the 260 m ring at 5-60 % with Table I
@@ -73,9 +76,11 @@ stages:
                       accel_charge: square,   # a² not |a|: early gentle braking is cheaper than late hard braking
                       ttc_penalty: true,      # charged below 4 s of time to collision
                       follower_override_penalty: 20,   # SUMO braking a follower costs two steps' reward
+                      select_penetrations: [0.2, 0.4, 0.6],   # the followers' checkpoints judged at every platoon size
                       ppo: {critic_lr: 1.0e-4}}   # the critic's own Adam (at 3e-4 and 1e-3 the policy stops damping)
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 40,
                           follower_override_penalty: 10, select_seeds: [1000, 1001, 1002, 1003],
+                          select_penetrations: [0.2, 0.4, 0.6],
                           follower_time_headway_s: 0.8,   # the followers' gap 2 m + 0.8 s·v, below the HVs' (docs/rl.md)
                           override_penalty: 10,   # SUMO's corrections cost more than the speed they buy (docs/rl.md)
                           ppo: {critic_lr: 1.0e-3}}   # the critic's own Adam, so that it follows the returns

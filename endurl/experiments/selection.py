@@ -26,7 +26,11 @@ of the final run were looked at:
 
 A platoon's follower checkpoint (:func:`platoon_selection_score`) drives the platoon behind its
 frozen leader and must also be clean (no collision, SUMO overrides on < 1 % of RV steps) and keep
-every follower ≥ 1 m behind the RV ahead. An efficiency checkpoint
+every follower ≥ 1 m behind the RV ahead; its bonus also needs the platoon leader's worst TTC at
+4 s or more on the mean (the study's bar for a platoon; with many followers and few HVs the leader
+meets the HVs' waves sooner than alone). With ``select_penetrations`` a follower checkpoint drives
+each of those platoon sizes (:func:`at_each_penetration`): eligible only when it is at every size,
+scored by the mean of the sizes' scores. An efficiency checkpoint
 (:func:`efficiency_selection_score`) is scored by its ring throughput over IDM's, when clean; so is
 RL+L's, which must also stabilise the ring.
 
@@ -39,21 +43,22 @@ worst DRAC over its own, plus 1 when its worst DRAC is below IDM's on every vali
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 from pathlib import Path
 
+from endurl.metrics.safety import CRITICAL_TTC_S
 from endurl.metrics.stability import HALTED_RING_SPEED_MPS
 
 TARGET_WAR = 0.8  # the wave-attenuation bar of the ring leader (docs/rl.md)
 
 
-def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
+def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict], bonus_ttc_mean_s: float = 0.0) -> dict:
     """Score one checkpoint from its perturbed-protocol metrics on the validation seeds (one dict
     per seed with ``stable``, ``war``, ``ttc_worst_s``, ``mean_speed``) against the IDM baseline's
     on the same seeds (``idm_runs``, same order). Returns ``score`` (None if not eligible), the
     aggregates, ``safe_every_seed`` (worst TTC above IDM's on each seed) and a ``note`` saying why
-    a checkpoint is not eligible."""
+    a checkpoint is not eligible. The bonus also needs a mean worst TTC of ``bonus_ttc_mean_s``."""
     if not runs:
         raise ValueError("runs: need the metrics of at least one validation seed")
     if len(idm_runs) != len(runs):
@@ -73,7 +78,7 @@ def selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
     defined = [float(w) for w in wars if w is not None and math.isfinite(float(w))]
     war_mean = sum(defined) / len(defined) if defined else math.nan
     safe_every_seed = all(t > i for t, i in zip(ttcs, idm_ttcs))  # NaN compares False
-    bonus = 1.0 if safe_every_seed and war_mean >= TARGET_WAR else 0.0
+    bonus = 1.0 if safe_every_seed and war_mean >= TARGET_WAR and ttc_mean >= bonus_ttc_mean_s else 0.0
     return {"score": None if why else war_mean + bonus, "war_mean": war_mean, "safe_every_seed": safe_every_seed,
             "war_min": min(defined) if defined else math.nan, "ttc_worst_mean_s": ttc_mean,
             "ttc_worst_min_s": min(ttcs), "idm_ttc_worst_mean_s": idm_mean,
@@ -107,9 +112,10 @@ def _clean(runs: Sequence[dict]) -> list[str]:
 
 def platoon_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict]) -> dict:
     """A safety+stability follower checkpoint, driving the platoon behind its leader: the
-    leader's criterion (:func:`selection_score`), and eligible only when the runs are clean (no
-    collision, overrides < 1 % of RV steps) and no follower comes within 1 m of the RV ahead."""
-    out = selection_score(runs, idm_runs)
+    leader's criterion (:func:`selection_score`, its bonus also needing a mean worst TTC of 4 s),
+    and eligible only when the runs are clean (no collision, overrides < 1 % of RV steps) and no
+    follower comes within 1 m of the RV ahead."""
+    out = selection_score(runs, idm_runs, bonus_ttc_mean_s=CRITICAL_TTC_S)
     why = [] if out["score"] is not None else [out["note"]]
     why += _clean(runs)
     gaps = _values(runs, "min_gap_rv_behind_rv_m")
@@ -189,15 +195,51 @@ def _table_mean(values: Sequence[float]) -> float:
     return math.inf if cell["n"] and cell["n_inf"] == cell["n"] else cell["mean"]
 
 
+def at_each_penetration(validators: Mapping[float, Callable[[Path], dict]]) -> Callable[[Path], dict]:
+    """``validate(policy_dir)`` of a follower that drives several platoon sizes: each of
+    ``validators`` (penetration → validator); eligible only when eligible at every size, scored by
+    the mean of the sizes' scores. Each size's metrics are kept with the suffix ``_p<percent>``
+    (``war_mean_p40``), its note prefixed by the size."""
+    if not validators:
+        raise ValueError("select_penetrations: give at least one platoon size")
+
+    def validate(policy_dir: Path) -> dict:
+        out: dict = {}
+        scores, notes = [], []
+        for rate, one in validators.items():
+            pct = f"{round(rate * 100, 6):g}"
+            got = one(policy_dir)
+            scores.append(got.get("score"))
+            if got.get("note") != "eligible":
+                notes.append(f"{pct} %: {got.get('note')}")
+            out.update({f"{k}_p{pct}": v for k, v in got.items() if k != "note"})
+        eligible = all(v is not None and math.isfinite(float(v)) for v in scores)
+        return {"score": sum(scores) / len(scores) if eligible else None, **out,
+                "note": "; ".join(notes) if notes else "eligible"}
+
+    return validate
+
+
 def checkpoint_validator(spec) -> Callable[[Path], dict]:
     """The scorer of ``spec``'s checkpoints (a :class:`endurl.rl.config.TrainSpec` with
     ``select_seeds``): :func:`ring_checkpoint_validator` or :func:`bottleneck_checkpoint_validator`
-    on its validation seeds at the penetration it trains for.
+    on its validation seeds at the penetration it trains for, or for a ring follower with
+    ``select_penetrations`` at each of those platoon sizes (:func:`at_each_penetration`).
     ``endurl.rl.train.train_policy(validator=checkpoint_validator)``."""
     if spec.env == "bottleneck":
         return bottleneck_checkpoint_validator(spec.controller, spec.select_seeds, spec.inflow_veh_per_h,
                                                spec.trained_penetration)
-    return ring_checkpoint_validator(spec.controller, spec.select_seeds, spec.ring_length_m, spec.trained_penetration)
+    if not spec.select_penetrations:
+        return ring_checkpoint_validator(spec.controller, spec.select_seeds, spec.ring_length_m,
+                                         spec.trained_penetration)
+    from endurl.envs.scenario import ring_rv_count
+
+    alone = [p for p in spec.select_penetrations if ring_rv_count(p) < 2]
+    if alone:
+        raise ValueError(f"select_penetrations: {alone} put one RV on the ring, no follower; "
+                         "a follower is validated in platoons of 2 RVs or more")
+    return at_each_penetration({p: ring_checkpoint_validator(spec.controller, spec.select_seeds, spec.ring_length_m, p)
+                                for p in spec.select_penetrations})
 
 
 def _metrics_of_runs(jobs: list[dict]) -> list[dict]:

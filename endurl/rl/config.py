@@ -72,7 +72,8 @@ SELECTION_FORMAT = 3
 # follower 3: selects its own checkpoints (driving the platoon) where select_seeds chose the leader's only
 # follower 4, dispersed 3: trained under a fixed hash seed (rl/envs.py), so the agents' sampling order
 # no longer depends on the process; the ones cached before came from processes with random hashing
-FORMAT = {"leader": 2, "follower": 4, "local": 2, "dispersed": 3, "global": 2}
+# follower 5: a platoon checkpoint's selection bonus also needs a mean worst TTC of 4 s
+FORMAT = {"leader": 2, "follower": 5, "local": 2, "dispersed": 3, "global": 2}
 REWARD_OF = {"endurl_safety": "safety", "endurl_efficiency": "efficiency"}
 LEADER_PENETRATION = 0.05  # docs/method.md §1.1: one RV; the leader policy of every platoon
 MULTI_AGENT_ROLES = ("follower", "dispersed")

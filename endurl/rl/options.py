@@ -38,6 +38,7 @@ AccelCharge = Literal["abs", "square"]  # endurl/envs/rewards.py ACCEL_CHARGES
 FollowerReward = Literal["paper", "headway"]  # endurl/envs/rewards.py FOLLOWER_REWARDS
 GlobalAction = Literal["flow", "centred", "speed"]  # endurl/envs/adapters.py GLOBAL_ACTIONS
 Seed = Annotated[int, Field(ge=0, lt=2**31)]
+Penetration = Annotated[float, Field(gt=0, le=1)]
 NonNegative = Annotated[float, Field(ge=0)]
 
 LEARNING_RATE = 5e-5  # docs/method.md §5
@@ -86,6 +87,12 @@ def _needs_headway_reward(value: float, info: ValidationInfo) -> float:
     if value != FOLLOWER_TIME_HEADWAY_S and info.data.get("follower_reward", "paper") not in ("headway", None):
         raise ValueError('sets the headway reward\'s time headway: use it with follower_reward "headway"')
     return value
+
+
+def _needs_select_seeds(values: tuple, info: ValidationInfo) -> tuple:
+    if values and info.data.get("select_seeds", ()) == ():
+        raise ValueError("validates checkpoints at these rates: give select_seeds with it")
+    return values
 
 
 class TrainOptions(BaseModel):
@@ -171,6 +178,11 @@ class TrainOptions(BaseModel):
     checkpoint_every: Annotated[int, Field(ge=1), KeyRule(at_default=True, only_with="select_seeds")] = \
         CHECKPOINT_EVERY
     """iterations between checkpoints; with select_seeds each one is validated"""
+    select_penetrations: Annotated[tuple[Penetration, ...], Field(strict=False), AfterValidator(_unique),
+                                   AfterValidator(_needs_select_seeds), KeyRule(only_with="select_seeds")] = ()
+    """platoon followers: the platoon sizes (penetration rates) at which each checkpoint is
+    validated, so that the kept one is judged at every size it will drive (one policy drives the
+    20, 40 and 60 % platoons); empty: the rate it trains at"""
 
     def __init__(self, **data: Any) -> None:
         try:
@@ -233,6 +245,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "global_action": OptionUse("RL+G", ("global",), env=("global",)),
     "select_seeds": OptionUse(),
     "checkpoint_every": OptionUse(),
+    "select_penetrations": OptionUse("a platoon follower", ("follower",)),
 }
 
 

@@ -525,18 +525,23 @@ def selection_figure(selection_csv: Path, path: Path, selected: int | None) -> P
     labels = {"war_mean": "WAR (mean)", "ttc_worst_mean_s": "worst TTC, mean (s)",
               "mean_speed_min_mps": "ring speed, min (m/s)", "throughput_ratio": "throughput / IDM's",
               "min_gap_rv_behind_rv_m": "gap RV→RV, min (m)", "override_share_max": "SUMO override share, max"}
-    panels = [c for c in labels if c in df and df[c].notna().any()] or ["score"]
+    # a follower validated at several platoon sizes has one column per size: "war_mean_p40"
+    sized = {c: [k for k in df if k.startswith(f"{c}_p") and df[k].notna().any()] for c in labels}
+    panels = [c for c in labels if (c in df and df[c].notna().any()) or sized[c]] or ["score"]
     labels["score"] = "score"
     fig, axes = plt.subplots(len(panels), 1, figsize=(6.5, 2.2 * len(panels)), sharex=True, squeeze=False)
+    ok = df["score"].notna()
     for ax, col in zip(axes[:, 0], panels):
-        y = df[col].replace([float("inf")], float("nan"))
-        ax.plot(df["iteration"], y, "o-", ms=3)
-        ok = df["score"].notna()
-        ax.plot(df["iteration"][~ok], y[~ok], "x", color="tab:red", label="not eligible")
+        for name in ([col] if col in df else sized[col]):
+            y = df[name].replace([float("inf")], float("nan"))
+            ax.plot(df["iteration"], y, "o-", ms=3, label=f"{name.rsplit('_p', 1)[1]} %" if name != col else None)
+            ax.plot(df["iteration"][~ok], y[~ok], "x", color="tab:red")
+        ax.plot([], [], "x", color="tab:red", label="not eligible")
         if selected is not None:
             ax.axvline(selected, color="tab:green", lw=1, label=f"kept: iteration {selected}")
-        if col == "ttc_worst_mean_s" and "idm_ttc_worst_mean_s" in df:
-            ax.axhline(float(df["idm_ttc_worst_mean_s"].iloc[0]), color="0.5", ls="--", lw=1, label="IDM")
+        idm_ttc = [k for k in df if k.startswith("idm_ttc_worst_mean_s")]
+        if col == "ttc_worst_mean_s" and idm_ttc:
+            ax.axhline(float(df[idm_ttc[0]].iloc[0]), color="0.5", ls="--", lw=1, label="IDM")
             ax.set_yscale("log")
         ax.set_ylabel(labels[col])
     axes[0, 0].legend(fontsize=7)
