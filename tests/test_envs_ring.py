@@ -111,6 +111,18 @@ def platoon_steps(penalty):
 plain, paying = platoon_steps(0.0), platoon_steps(10.0)
 out["follower_override_penalty"] = [{"overridden": p["overridden"], "same_run": p["overridden"] == q["overridden"],
                                      "extra": [a - b for a, b in zip(p["rew"], q["rew"])]} for p, q in zip(paying, plain)]
+env = RingPlatoonEnv(leader_policy=leader, penetration=0.2, warmup_steps=30, horizon_steps=5,
+                     platoon_penetrations=(0.2, 0.4))
+drawn = []
+for ep in range(6):
+    obs, infos = env.reset(seed=10 + ep) if ep == 0 else env.reset()
+    for _ in range(5):
+        obs, rew, term, trunc, info = env.step({a: np.array([0.0], np.float32) for a in env.agents})
+    drawn.append({"n_rv": infos["follower_1"]["n_rv"], "reset_agents": sorted(infos), "last_obs": sorted(obs),
+                  "rewarded": sorted(rew), "members_rv": [int(env.run.state.kind[i]) for i in env.members],
+                  "done": trunc["__all__"]})
+env.close()
+out["drawn_sizes"] = drawn
 s1, a1 = episode(True, 5)
 s2, a2 = episode(True, 5)
 s0, _ = episode(False, 5)
@@ -150,6 +162,16 @@ def test_platoon_env_passes_rllib_multi_agent_checks(checked):
     assert p["steps"] == 20
     assert p["leader_obs_shape"] == [1, 9]  # the frozen leader acts on its 9-number observation
     assert p["kinds"] == [1, 1, 1, 1]  # the members are the RVs, leader first
+
+
+@pytest.mark.integration
+def test_platoon_env_can_draw_each_episodes_platoon_size(checked):
+    drawn = checked["drawn_sizes"]
+    assert {d["n_rv"] for d in drawn} == {4, 9}  # 20 % and 40 % of the 22 vehicles, both drawn in 6 episodes
+    for d in drawn:
+        agents = [f"follower_{j}" for j in range(1, d["n_rv"])]
+        assert sorted(agents) == d["reset_agents"] == d["last_obs"] == d["rewarded"]
+        assert d["members_rv"] == [1] * d["n_rv"] and d["done"]  # one platoon of RVs (kind 1), episode ended
 
 
 @pytest.mark.integration
@@ -231,3 +253,5 @@ def test_platoon_env_needs_a_leader_and_followers():
         RingPlatoonEnv(leader_policy=lambda o: o[:, 0], penetration=0.05)
     with pytest.raises(ValueError, match="follower_override_penalty"):
         RingPlatoonEnv(leader_policy=lambda o: o[:, 0], follower_override_penalty=-1.0)
+    with pytest.raises(ValueError, match=r"platoon_penetrations: 0.05 gives 1 RV"):
+        RingPlatoonEnv(leader_policy=lambda o: o[:, 0], platoon_penetrations=(0.2, 0.05))

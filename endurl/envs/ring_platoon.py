@@ -16,6 +16,10 @@ runs at 40 % and 60 %. Reward of follower j (docs/method.md §5):
 1.2 s by default) instead of ``gap_j`` and the larger of the commanded and realised ``|a_j|``
 (:func:`endurl.envs.rewards.headway_follower_reward`).
 
+``platoon_penetrations``: each episode draws its platoon size from these rates (uniformly, from
+the episode's seed), so that one follower policy learns every size it will drive; an episode
+with k RVs has the agents ``follower_1 … follower_{k−1}``.
+
 The episode is that of :mod:`endurl.envs.ring` (warm-up 2500 steps all IDM, horizon 4500).
 """
 from __future__ import annotations
@@ -60,7 +64,8 @@ class RingPlatoonEnv(MultiAgentEnv):
                  horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
                  follower_reward: str = "paper", ring_length_range_m: tuple[float, float] | None = None,
                  follower_override_penalty: float = 0.0,
-                 follower_time_headway_s: float = FOLLOWER_TIME_HEADWAY_S) -> None:
+                 follower_time_headway_s: float = FOLLOWER_TIME_HEADWAY_S,
+                 platoon_penetrations: tuple[float, ...] = ()) -> None:
         super().__init__()
         self.follower_reward = check_follower_reward(follower_reward)
         self.time_headway_s = check_time_headway(follower_time_headway_s)
@@ -69,20 +74,29 @@ class RingPlatoonEnv(MultiAgentEnv):
             raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
                              "(a callable from (n, 9) observations to its (n, 1) normalised outputs, e.g. "
                              "endurl.rl.policy.load_policy(checkpoint).normalized_actions)")
-        validate_penetration(penetration)
-        n_rv = ring_rv_count(penetration)
-        if n_rv < 2:
-            raise ValueError(f"penetration: {penetration:g} gives {n_rv} RV; a platoon with followers needs "
-                             f"at least 2 (p ≥ 0.07, e.g. 0.2)")
+        rates = tuple(platoon_penetrations) or (penetration,)
+        sizes = []
+        for rate in rates:
+            name = "penetration" if rates == (penetration,) else "platoon_penetrations"
+            validate_penetration(rate)
+            n_rv = ring_rv_count(rate)
+            if n_rv < 2:
+                raise ValueError(f"{name}: {rate:g} gives {n_rv} RV; a platoon with followers needs "
+                                 f"at least 2 (p ≥ 0.07, e.g. 0.2)")
+            sizes.append(n_rv)
         self.leader_policy = leader_policy
         self.penetration = penetration
-        self.run = RingRun(ring_length_m, n_rv, warmup_steps, horizon_steps, perturb, ring_length_range_m)
+        # one simulation per platoon size, the current one running (libsumo holds one per process)
+        self.runs = {n: RingRun(ring_length_m, n, warmup_steps, horizon_steps, perturb, ring_length_range_m)
+                     for n in sorted(set(sizes))}
+        self.sizes = sizes
+        self.run = self.runs[sizes[0]]
         # observation spaces of the longest ring; each episode's ring is set at reset
         self.leader = LeaderAdapter(csc, self.run.longest_ring_m)
         self.adapter = FollowerAdapter(self.run.longest_ring_m)
         self.stage_source = self.leader.stage_source
         self.csc_source = self.leader.csc_source
-        self.possible_agents = follower_agent_ids(n_rv)
+        self.possible_agents = follower_agent_ids(max(sizes))
         self.agents = list(self.possible_agents)
         self.observation_spaces = {a: self.adapter.observation_space for a in self.possible_agents}
         self.action_spaces = {a: self.adapter.action_space for a in self.possible_agents}
@@ -92,12 +106,17 @@ class RingPlatoonEnv(MultiAgentEnv):
 
     def _observe(self, state) -> dict[str, np.ndarray]:
         obs = self.adapter.observe(state, self.members)
-        return {a: obs[i] for i, a in enumerate(self.possible_agents)}
+        return {a: obs[i] for i, a in enumerate(self.agents)}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self.np_random = np.random.default_rng(seed)
         episode_seed = int(self.np_random.integers(SEED_BOUND))
+        if len(self.sizes) > 1:
+            n_rv = self.sizes[int(np.random.default_rng([episode_seed, 2]).integers(len(self.sizes)))]
+            if self.runs[n_rv] is not self.run:
+                self.run.close()  # the next reset starts SUMO with this size's platoon
+                self.run = self.runs[n_rv]
         state = self.run.reset(episode_seed)
         self.leader.ring_length_m = self.adapter.ring_length_m = self.run.ring_length_m  # this episode's ring
         self.members = platoon_order(state)
@@ -106,15 +125,16 @@ class RingPlatoonEnv(MultiAgentEnv):
         # position of each member (front first) in the RV accelerations Scenario.step takes
         where = {int(i): k for k, i in enumerate(self.run.rv_indices)}
         self._slot = np.array([where[int(i)] for i in self.members], dtype=np.int64)
-        self.agents = list(self.possible_agents)
-        info = {"csc_source": self.csc_source, "episode_seed": episode_seed}
+        self.agents = follower_agent_ids(self.run.n_rv)
+        info = {"csc_source": self.csc_source, "episode_seed": episode_seed, "n_rv": self.run.n_rv}
         return self._observe(state), {a: dict(info) for a in self.agents}
 
     def step(self, action_dict: dict):
         state = self.run.state
         a = np.empty(len(self.members))
         a[0] = self.leader.act(self.leader_policy, state, self.members[:1])[0]
-        a[1:] = self.adapter.command(agent_actions(action_dict, self.possible_agents))
+        agents = self.agents
+        a[1:] = self.adapter.command(agent_actions(action_dict, agents))
         rv_accel = np.empty(len(a))
         rv_accel[self._slot] = a
         state = self.run.step(rv_accel)
@@ -130,8 +150,8 @@ class RingPlatoonEnv(MultiAgentEnv):
             rewards = rewards - self.override_penalty * state.overridden[m[1:]]
         done = self.run.truncated
         obs = self._observe(state)
-        rew = {agent: float(rewards[i]) for i, agent in enumerate(self.possible_agents)}
-        infos = {agent: (self.run.episode_info() if done else {}) for agent in self.possible_agents}
+        rew = {agent: float(rewards[i]) for i, agent in enumerate(agents)}
+        infos = {agent: (self.run.episode_info() if done else {}) for agent in agents}
         if done:
             self.agents = []
         return obs, rew, {"__all__": False}, {"__all__": done}, infos

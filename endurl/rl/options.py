@@ -166,6 +166,10 @@ class TrainOptions(BaseModel):
     follower_override_penalty: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     """platoon followers: subtract this from a follower's reward on every step SUMO's safe-speed
     check corrects it (the leader's override_penalty, for the followers; docs/method.md §5.1)"""
+    platoon_penetrations: Annotated[tuple[Penetration, ...], Field(strict=False), AfterValidator(_unique)] = ()
+    """platoon followers: each training episode draws its platoon size from these penetration
+    rates (endurl/envs/ring_platoon.py), so that the one follower policy learns every size it
+    drives; empty: the rate it trains at"""
     global_action: GlobalAction = "flow"
     """RL+G: its action, FLOW's desired-speed change in [−1.5, 1] m/s ("flow") or the same bounds
     centred on the policy's 0, so that an untrained policy leaves the desired speeds alone
@@ -242,6 +246,7 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
     "follower_reward": OptionUse("a platoon follower", ("follower",), env=("follower",)),
     "follower_time_headway_s": OptionUse("a platoon follower", ("follower",), env=("follower",)),
     "follower_override_penalty": OptionUse("a platoon follower", ("follower",), env=("follower",)),
+    "platoon_penetrations": OptionUse("a platoon follower", ("follower",), env=("follower",)),
     "global_action": OptionUse("RL+G", ("global",), env=("global",)),
     "select_seeds": OptionUse(),
     "checkpoint_every": OptionUse(),
