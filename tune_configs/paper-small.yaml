@@ -44,6 +44,7 @@ stages:
     recipes:
       endurl_safety: {follower_iterations: 50, forming_penalty: beyond_zone, follower_override_penalty: 20,
                       accel_charge: square, ttc_penalty: true, select_penetrations: [0.2, 0.4, 0.6],
+                      platoon_penetrations: [0.2, 0.4, 0.6],
                       ppo: {critic_lr: 1.0e-4}}
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 40, follower_override_penalty: 10,
                           follower_time_headway_s: 0.8, select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10,

@@ -10,7 +10,7 @@
 #
 # Budgets are env steps (iterations of 9000 steps); on 2 cores each policy trains in about 30
 # minutes or less, validation apart (docs/results/ring-rl/README.md has the measured times; the
-# 50-iteration safety+stability followers took 36 min with the test suite beside them). Where the recipe leaves the
+# safety+stability followers, at three platoon sizes, trained 19.8 min and validated 20.2 min). Where the recipe leaves the
 # paper's settings (docs/rl.md says what each fixed):
 # - initial_action_std 0.3 m/s² (RLlib starts at 3 m/s² on ±3 m/s²: the noise alone makes the
 #   −4|a| penalty teach crawling) and entropy 0.01 → 0.001 (the paper's 0.1 → 0.01 is for 8-12 M steps);
@@ -44,7 +44,9 @@
 #   it tailgates and never stabilises the ring (docs/rl.md);
 # - the followers' select_penetrations: one follower policy drives the 20, 40 and 60 % platoons,
 #   so each checkpoint is validated at all three (judged at 20 % alone, the kept safety+stability
-#   checkpoint let the 60 % platoon's leader close in to a worst TTC of 1.5 s);
+#   checkpoint let the 60 % platoon's leader close in to a worst TTC of 1.5 s); the safety+stability
+#   followers also train on all three (platoon_penetrations: trained at 20 % alone, every
+#   checkpoint after iteration 25 failed to stabilise the 40 % platoon on a validation seed);
 # - no value clip and scaled rewards (endurl/rl/config.py), so that the critic learns.
 name: ring-rl
 description: EnduRL leaders and platoons, RL+L, IDM and FS on the 260 m ring at 5-60 % with Table I
@@ -76,6 +78,7 @@ stages:
                       accel_charge: square,   # a² not |a|: early gentle braking is cheaper than late hard braking
                       ttc_penalty: true,      # charged below 4 s of time to collision
                       follower_override_penalty: 20,   # SUMO braking a follower costs two steps' reward
+                      platoon_penetrations: [0.2, 0.4, 0.6],   # the followers train in platoons of each size
                       select_penetrations: [0.2, 0.4, 0.6],   # the followers' checkpoints judged at every platoon size
                       ppo: {critic_lr: 1.0e-4}}   # the critic's own Adam (at 3e-4 and 1e-3 the policy stops damping)
       endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 40,
