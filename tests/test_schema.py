@@ -333,6 +333,10 @@ def test_each_policy_can_have_its_own_recipe():
     assert "stages.train.recipes.rl_local" in msg and "not one of this stage's policies" in msg
     assert "stages.train.recipes.endurl_safety.iterations" in error_of(
         with_("stages.train", {"policies": ["endurl_safety"], "recipes": {"endurl_safety": {"iterations": 0}}}))
+    # a follower's platoon sizes are checked before any work starts: 5 % puts one RV on the ring
+    msg = error_of(with_("stages.train", {"policies": ["endurl_safety"], "select_seeds": [1000],
+                                          "recipes": {"endurl_safety": {"select_penetrations": [0.05, 0.4]}}}))
+    assert "stages.train.recipes.endurl_safety.select_penetrations" in msg and "[0.05] put one RV" in msg
 
 
 def test_training_budgets_are_iterations_never_wall_time():

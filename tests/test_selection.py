@@ -198,10 +198,12 @@ def test_a_follower_is_validated_at_the_sizes_it_asks_for_and_never_alone():
     from endurl.experiments.selection import checkpoint_validator
     from endurl.rl.config import TrainSpec
 
-    spec = TrainSpec("endurl_safety", penetration=0.2, select_seeds=(1000,), select_penetrations=(0.05, 0.4))
     with pytest.raises(ValueError, match=r"select_penetrations: \[0.05\] put one RV on the ring"):
-        checkpoint_validator(spec)
-    assert callable(checkpoint_validator(spec.replace(select_penetrations=(0.2, 0.4))))
+        TrainSpec("endurl_safety", penetration=0.2, select_seeds=(1000,), select_penetrations=(0.05, 0.4))
+    with pytest.raises(ValueError, match=r"platoon_penetrations: \[0.04\] put one RV on the ring"):
+        TrainSpec("endurl_safety", penetration=0.2, platoon_penetrations=(0.2, 0.04))
+    spec = TrainSpec("endurl_safety", penetration=0.2, select_seeds=(1000,), select_penetrations=(0.2, 0.4))
+    assert callable(checkpoint_validator(spec))
 
 
 def test_the_selection_figure_draws_one_line_per_platoon_size(tmp_path, monkeypatch):

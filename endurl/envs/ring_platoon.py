@@ -75,9 +75,9 @@ class RingPlatoonEnv(MultiAgentEnv):
                              "(a callable from (n, 9) observations to its (n, 1) normalised outputs, e.g. "
                              "endurl.rl.policy.load_policy(checkpoint).normalized_actions)")
         rates = tuple(platoon_penetrations) or (penetration,)
+        name = "platoon_penetrations" if platoon_penetrations else "penetration"
         sizes = []
         for rate in rates:
-            name = "penetration" if rates == (penetration,) else "platoon_penetrations"
             validate_penetration(rate)
             n_rv = ring_rv_count(rate)
             if n_rv < 2:

@@ -232,12 +232,6 @@ def checkpoint_validator(spec) -> Callable[[Path], dict]:
     if not spec.select_penetrations:
         return ring_checkpoint_validator(spec.controller, spec.select_seeds, spec.ring_length_m,
                                          spec.trained_penetration)
-    from endurl.envs.scenario import ring_rv_count
-
-    alone = [p for p in spec.select_penetrations if ring_rv_count(p) < 2]
-    if alone:
-        raise ValueError(f"select_penetrations: {alone} put one RV on the ring, no follower; "
-                         "a follower is validated in platoons of 2 RVs or more")
     return at_each_penetration({p: ring_checkpoint_validator(spec.controller, spec.select_seeds, spec.ring_length_m, p)
                                 for p in spec.select_penetrations})
 

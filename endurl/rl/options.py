@@ -89,6 +89,16 @@ def _needs_headway_reward(value: float, info: ValidationInfo) -> float:
     return value
 
 
+def _platoons(values: tuple) -> tuple:
+    if values:
+        from endurl.envs.scenario import ring_rv_count  # only when set: the sweep schema imports this module
+
+        alone = [p for p in values if ring_rv_count(p) < 2]
+        if alone:
+            raise ValueError(f"{alone} put one RV on the ring, no follower; a platoon has 2 RVs or more (p ≥ 0.07)")
+    return values
+
+
 def _needs_select_seeds(values: tuple, info: ValidationInfo) -> tuple:
     if values and info.data.get("select_seeds", ()) == ():
         raise ValueError("validates checkpoints at these rates: give select_seeds with it")
@@ -166,7 +176,8 @@ class TrainOptions(BaseModel):
     follower_override_penalty: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     """platoon followers: subtract this from a follower's reward on every step SUMO's safe-speed
     check corrects it (the leader's override_penalty, for the followers; docs/method.md §5.1)"""
-    platoon_penetrations: Annotated[tuple[Penetration, ...], Field(strict=False), AfterValidator(_unique)] = ()
+    platoon_penetrations: Annotated[tuple[Penetration, ...], Field(strict=False), AfterValidator(_unique),
+                                    AfterValidator(_platoons)] = ()
     """platoon followers: each training episode draws its platoon size from these penetration
     rates (endurl/envs/ring_platoon.py), so that the one follower policy learns every size it
     drives; empty: the rate it trains at"""
@@ -183,7 +194,8 @@ class TrainOptions(BaseModel):
         CHECKPOINT_EVERY
     """iterations between checkpoints; with select_seeds each one is validated"""
     select_penetrations: Annotated[tuple[Penetration, ...], Field(strict=False), AfterValidator(_unique),
-                                   AfterValidator(_needs_select_seeds), KeyRule(only_with="select_seeds")] = ()
+                                   AfterValidator(_platoons), AfterValidator(_needs_select_seeds),
+                                   KeyRule(only_with="select_seeds")] = ()
     """platoon followers: the platoon sizes (penetration rates) at which each checkpoint is
     validated, so that the kept one is judged at every size it will drive (one policy drives the
     20, 40 and 60 % platoons); empty: the rate it trains at"""
