@@ -15,8 +15,8 @@ def test_roles_follow_controller_and_penetration():
     assert (b.role, b.fleet, b.multi_agent, b.trained_penetration) == ("dispersed", True, False, 0.4)
     assert TrainSpec("endurl_efficiency", env="bottleneck", penetration=0.4, sampler="multi_agent").multi_agent
     assert (b.warmup_steps, b.horizon_steps) == (100, 1300)  # docs/method.md §1.2
-    # the fleet runner's batch: one episode of each of its four sub-envs (docs/method.md §8)
-    assert (b.num_envs_per_env_runner, b.train_batch_size, b.minibatch_size) == (4, 5200, 1024)
+    # the fleet runner's batch: one episode of each of its eight sub-envs (docs/method.md §8)
+    assert (b.num_envs_per_env_runner, b.train_batch_size, b.minibatch_size) == (8, 10400, 1024)
     assert TrainSpec("rl_global", env="bottleneck").train_batch_size == 2600  # two episodes
     assert TrainSpec("rl_global", env="bottleneck").role == "global"
     assert TrainSpec("endurl_safety").horizon_steps == 4500  # the ring's defaults are untouched
@@ -162,7 +162,7 @@ def test_bottleneck_configs_one_shared_rv_policy_and_rl_global():
     fleet = ppo_config(TrainSpec("endurl_safety", env="bottleneck", penetration=0.2))
     # the batched sampler: a single-agent config, one module, the fleet runner, two sub-envs
     assert not fleet.is_multi_agent and fleet.env_runner_cls is FleetEnvRunner
-    assert fleet.num_envs_per_env_runner == 4 and fleet.minibatch_size == 1024
+    assert fleet.num_envs_per_env_runner == 8 and fleet.minibatch_size == 1024
     assert fleet.model_config["fcnet_hiddens"] == [32, 16, 8] and fleet.observation_space.shape == (9,)
     assert TrainSpec("endurl_safety", env="bottleneck", penetration=0.2).module_id == "default_policy"
     cfg = ppo_config(TrainSpec("endurl_safety", env="bottleneck", penetration=0.2, sampler="multi_agent"))

@@ -224,12 +224,12 @@ def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_gri
     assert runs["csc_collection"] == 8 * 3 + 4 * 4 and runs["evaluation"] == 340
     assert runs["stabilisation_min"] == 30 and runs["stabilisation_max"] == 5 * 13 * 5 + 5  # IDM runs once
     # ring: 2 leaders + RL+L of 1300 iterations and 2 followers of 300, 9000/4500 episodes each;
-    # bottleneck: 2 kinds × 4 rates of 870 iterations, 5200/1300 (the fleet runner's batch), and
+    # bottleneck: 2 kinds × 4 rates of 435 iterations, 10400/1300 (the fleet runner's batch), and
     # 4 RL+G of 1740 iterations, 2600/1300
-    assert runs["training_episodes"] == (3 * 1300 + 2 * 300) * 2 + 8 * 870 * 4 + 4 * 1740 * 2
+    assert runs["training_episodes"] == (3 * 1300 + 2 * 300) * 2 + 8 * 435 * 8 + 4 * 1740 * 2
     steps = training_env_steps(build_plan(paper, check_available=False))
     assert steps == {"leader": 2 * 1300 * 9000, "follower": 2 * 300 * 9000, "local": 1300 * 9000,
-                     "dispersed": 8 * 870 * 5200, "global": 4 * 1740 * 2600}
+                     "dispersed": 8 * 435 * 10400, "global": 4 * 1740 * 2600}
     total = runs["csc_collection"] + runs["evaluation"] + runs["stabilisation_min"] + runs["training_episodes"]
     assert total >= 1500
 

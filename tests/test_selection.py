@@ -117,8 +117,8 @@ def test_the_selection_figure_draws_whatever_criterion_ran(tmp_path):
         assert selection_figure(csv, tmp_path / "s.png", None).stat().st_size > 0
 
 
-def bn(flow=1800.0, drac=2.0, collisions=0):
-    return {"throughput_veh_per_h": flow, "drac_worst": drac, "collisions": collisions}
+def bn(flow=1800.0, drac=2.0, collisions=0, war=None):
+    return {"throughput_veh_per_h": flow, "drac_worst": drac, "collisions": collisions, "war": war}
 
 
 BN_IDM = bn(flow=1700.0, drac=3.2)  # the human baseline at 3600 veh/h on a validation seed
@@ -143,6 +143,12 @@ def test_bottleneck_safety_checkpoints_must_keep_the_road_moving_and_rank_by_dra
     assert every_seed["safer_every_seed"] and not on_the_mean["safer_every_seed"]
     assert every_seed["score"] == pytest.approx(3.2 / 2.5 + 1) and on_the_mean["score"] == pytest.approx(3.2 / 2.25)
     assert every_seed["score"] > on_the_mean["score"]
+    # WAR at least IDM's wherever both are defined: one more point; an undefined WAR is skipped
+    idm_war = [bn(flow=1700.0, drac=3.2, war=0.4), bn(flow=1700.0, drac=3.2, war=None)]
+    damping = score([bn(drac=2.0, war=0.5), bn(drac=3.0, war=-0.3)], idm_war, kind="safety")
+    amplifying = score([bn(drac=2.0, war=0.1), bn(drac=3.0, war=0.9)], idm_war, kind="safety")
+    assert damping["war_at_least_idms"] and not amplifying["war_at_least_idms"] and not every_seed["war_at_least_idms"]
+    assert damping["score"] == pytest.approx(every_seed["score"] + 1) and amplifying["score"] == every_seed["score"]
     with pytest.raises(ValueError, match="kind"):
         score([bn()], [BN_IDM], kind="fast")
 

@@ -8,9 +8,9 @@
 #   .venv/bin/python jobs/launch.py tune_configs/bottleneck-rl.yaml
 #
 # Budgets are env steps. The dispersed RVs are sampled by the fleet runner (one forward pass of
-# the shared policy for every RV each step, each RV its own trajectory; docs/rl.md) with four
-# sub-envs: an iteration is 5200 steps (one 1300-step episode per sub-env), 50 iterations 260 k
-# env steps, a 1024-row minibatch. RL+G: 2600-step iterations, 50 iterations, 130 k steps.
+# the shared policy for every RV each step, each RV its own trajectory; docs/rl.md) with eight
+# sub-envs: an iteration is 10,400 steps (one 1300-step episode per sub-env, the reference's
+# batch), 25 iterations 260 k env steps, a 1024-row minibatch. RL+G: 2600-step iterations, 50 iterations, 130 k steps.
 # Where the recipes leave the paper's settings (as tune_configs/ring-rl.yaml does):
 # - the dispersed RVs keep the paper's PPO exploration (RLlib's 3 m/s² starting action std,
 #   entropy 0.1 → 0.01); the ring's low starting noise (0.3 m/s², entropy 0.01 → 0.001) left
@@ -34,13 +34,14 @@ stages:
     policies: [endurl_safety, endurl_efficiency, rl_global]
     envs: [bottleneck]
     penetrations: [0.2]        # more RVs per episode: more samples for the one shared policy
-    iterations: 50
-    checkpoint_every: 10
+    iterations: 25             # dispersed RVs: 260 k env steps in 10,400-step iterations
+    checkpoint_every: 5        # every 52 k env steps
     num_env_runners: 0
     select_seeds: [1000, 1001]
     recipes:
       rl_global:
-        iterations: 50
+        iterations: 50           # 130 k env steps in 2600-step iterations
+        checkpoint_every: 10
         global_action: speed
         ppo: {num_envs_per_env_runner: 4, entropy_coeff: [0.01, 0.001], initial_action_std: 0.3}
   evaluate:

@@ -31,7 +31,7 @@ stages:
     envs: [ring, bottleneck]
     penetrations: [0.05, 0.2]         # ring: the 5 % leaders, the followers at 20 %; RL+L at 5 %
     bottleneck_penetrations: [0.2]    # one dispersed-RV policy per kind, and RL+G
-    iterations: 50                    # ring 450 k env steps (9000 per iteration); bottleneck RVs 260 k (5200), RL+G 130 k (2600)
+    iterations: 50                    # ring 450 k env steps (9000 per iteration); RL+G 130 k (2600); bottleneck RVs 25: 260 k (10,400)
     checkpoint_every: 5
     num_env_runners: 0
     perturb: true                     # the ring recipes (tune_configs/ring-rl.yaml says why each)
@@ -52,9 +52,9 @@ stages:
       rl_global: {global_action: speed, checkpoint_every: 10, select_seeds: [1000, 1001],
                   ppo: {num_envs_per_env_runner: 4, entropy_coeff: [0.01, 0.001], initial_action_std: 0.3}}
     bottleneck_recipes:               # tune_configs/bottleneck-rl.yaml's: the paper's exploration, RLlib's one Adam
-      endurl_safety: {checkpoint_every: 10, select_seeds: [1000, 1001],
+      endurl_safety: {iterations: 25, checkpoint_every: 5, select_seeds: [1000, 1001],
                       ppo: {critic_lr: null, entropy_coeff: null, initial_action_std: null}}
-      endurl_efficiency: {iterations: 50, select_seeds: [1000, 1001],
+      endurl_efficiency: {iterations: 25, checkpoint_every: 5, select_seeds: [1000, 1001],
                           ppo: {critic_lr: null, entropy_coeff: null, initial_action_std: null}}
   evaluate:
     envs:

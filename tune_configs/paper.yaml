@@ -40,11 +40,11 @@ stages:
                  ppo: {entropy_coeff: [0.01, 0.001], initial_action_std: 0.3}}
       rl_global: {iterations: 1740, global_action: speed, select_seeds: [1000, 1001, 1002, 1003],
                   ppo: {entropy_coeff: [0.01, 0.001], initial_action_std: 0.3}}
-    bottleneck_recipes:                   # 4.52 M env steps, the reference's bottleneck budget: 870 iterations
-                                          # of 5200 steps (the fleet runner's batch), the paper's exploration
-      endurl_safety: {iterations: 870, checkpoint_every: 50, select_seeds: [1000, 1001, 1002, 1003],
+    bottleneck_recipes:                   # 4.52 M env steps, the reference's bottleneck budget: 435 iterations
+                                          # of 10,400 steps (the fleet runner's batch), the paper's exploration
+      endurl_safety: {iterations: 435, checkpoint_every: 25, select_seeds: [1000, 1001, 1002, 1003],
                       ppo: {critic_lr: null, entropy_coeff: null, initial_action_std: null}}
-      endurl_efficiency: {iterations: 870, checkpoint_every: 50, select_seeds: [1000, 1001, 1002, 1003],
+      endurl_efficiency: {iterations: 435, checkpoint_every: 25, select_seeds: [1000, 1001, 1002, 1003],
                           ppo: {critic_lr: null, entropy_coeff: null, initial_action_std: null}}
   evaluate:
     envs:

@@ -38,7 +38,9 @@ In the bottleneck (:func:`bottleneck_selection_score`, the perturbed protocol at
 trains at) a checkpoint with a collision is never eligible. An efficiency or RL+G checkpoint is
 scored by its throughput over IDM's; a safety+stability checkpoint must keep the throughput at
 0.9 × IDM's or more (standing still is the degenerate optimum there) and is scored by IDM's mean
-worst DRAC over its own, plus 1 when its worst DRAC is below IDM's on every validation seed.
+worst DRAC over its own, plus 1 when its worst DRAC is below IDM's on every validation seed, plus
+1 when its WAR is at least IDM's on every validation seed where both are defined (the stability
+half of its reward; WAR: docs/method.md §6).
 """
 from __future__ import annotations
 
@@ -155,7 +157,8 @@ def bottleneck_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict], k
     IDM's on the same seeds: ``kind`` "throughput" (EnduRL efficiency, RL+G) scores mean
     throughput over IDM's; "safety" (EnduRL safety+stability) scores IDM's mean worst DRAC over
     the checkpoint's (> 1: safer), + 1 when below IDM's on every seed, and needs throughput ≥
-    ``MIN_SAFETY_THROUGHPUT_RATIO`` × IDM's. A collision makes a checkpoint ineligible."""
+    ``MIN_SAFETY_THROUGHPUT_RATIO`` × IDM's; + 1 again when its WAR is at least IDM's on every
+    seed where both are defined (and on one at least). A collision makes a checkpoint ineligible."""
     if kind not in BOTTLENECK_SCORES:
         raise ValueError(f"kind: must be one of {', '.join(BOTTLENECK_SCORES)}, got {kind!r}")
     if not runs or len(idm_runs) != len(runs):
@@ -178,8 +181,13 @@ def bottleneck_selection_score(runs: Sequence[dict], idm_runs: Sequence[dict], k
     if not (math.isfinite(drac_mean) and drac_mean > 0):
         why.append("worst DRAC undefined")
     safer_every_seed = all(d < i for d, i in zip(dracs, idm_dracs))  # NaN compares False
-    score = idm_drac_mean / drac_mean + (1.0 if safer_every_seed else 0.0) if not why else None
-    return {**out, "score": score, "safer_every_seed": safer_every_seed, "note": "; ".join(why) if why else "eligible"}
+    wars = [(w, i) for w, i in zip(_values(runs, "war"), _values(idm_runs, "war"))
+            if math.isfinite(w) and math.isfinite(i)]
+    attenuates = bool(wars) and all(w >= i for w, i in wars)
+    score = (idm_drac_mean / drac_mean + (1.0 if safer_every_seed else 0.0) + (1.0 if attenuates else 0.0)
+             if not why else None)
+    return {**out, "score": score, "safer_every_seed": safer_every_seed, "war_at_least_idms": attenuates,
+            "note": "; ".join(why) if why else "eligible"}
 
 
 def _values(runs: Sequence[dict], key: str) -> list[float]:

@@ -38,7 +38,7 @@ def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int | None = 
     bottleneck's dispersed RVs (``env="bottleneck"``) over ``seconds`` of training (after
     ``warmup_iterations`` untimed iterations that start the sub-envs); the training defaults of
     :class:`endurl.rl.config.TrainSpec` (ring: 16 sub-envs, batch 9000; bottleneck: the fleet
-    runner with four sub-envs, batch 5200, minibatch 1024) unless told otherwise. ``sampler``: the
+    runner with eight sub-envs, batch 10,400, minibatch 1024) unless told otherwise. ``sampler``: the
     bottleneck RVs' (``"multi_agent"``: RLlib's multi-agent runner on the same recipe)."""
     import torch
 

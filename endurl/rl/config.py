@@ -112,12 +112,13 @@ EPISODE_DEFAULTS = {"ring": (RING_WARMUP_STEPS, RING_HORIZON_STEPS), "bottleneck
                                                                                   BOTTLENECK_HORIZON_STEPS)}
 BATCH_DEFAULT = {"ring": 9000, "bottleneck": 2600}
 # the fleet runner's defaults for the dispersed RVs (docs/method.md §8 "Sampling the dispersed
-# RVs"): four sub-envs, one process each, so that both cores run SUMO while the runner batches
-# the policy over all of them; a batch of one 1300-step episode per sub-env (the reference's 4
-# workers sampled 10,400-step batches); and a minibatch sized for its ~300 k RV-steps at 20 %, so
-# that an update (2 epochs, ~600 SGD steps, ~4 s) costs less than its sampling (~15 s); the
-# reference's 128 would take ~40 s an update
-FLEET_DEFAULTS = {"num_envs_per_env_runner": 4, "train_batch_size": 5200, "minibatch_size": 1024}
+# RVs"): eight sub-envs, one process each, stepped in two groups of four, so that both cores run
+# SUMO while the runner batches the policy over a group (with four, the cores idle while a group
+# waits on its slowest sub-env: 272 against 326 env steps/s, measured); a batch of one 1300-step
+# episode per sub-env, 10,400 env steps (the reference's batch); and a minibatch sized for its
+# ~450 k RV-steps at 20 %, so that an update (2 epochs, ~900 SGD steps, ~6 s) costs less than its
+# sampling (~30 s); the reference's 128 would take ~80 s an update
+FLEET_DEFAULTS = {"num_envs_per_env_runner": 8, "train_batch_size": 10400, "minibatch_size": 1024}
 # RLlib's multi-agent env runner holds one env; remote runners only when asked for (Ray runs its
 # workers at nice 15, so on a busy machine they starve: 80-126 steps/s with 4 remote runners
 # against ~300 with the local one, measured)

@@ -209,6 +209,10 @@ class FleetEnvRunner(EnvRunner, Checkpointable):
 
         self._torch = torch
         self.module = self.config.get_rl_module_spec(spaces=self.get_spaces(), inference_only=True).build()
+        # kept in eval mode: TorchRLModule.forward_exploration / forward_inference switch every
+        # submodule to eval and back on each call (a tenth of the runner's time); _act calls the
+        # modules' own forward hooks, which those wrap
+        self.module.eval()
         self._explore_dist = self.module.get_exploration_action_dist_cls()
         self._inference_dist = self.module.get_inference_action_dist_cls()
 
@@ -256,7 +260,7 @@ class FleetEnvRunner(EnvRunner, Checkpointable):
         torch = self._torch
         with torch.no_grad():
             batch = {Columns.OBS: torch.from_numpy(obs)}
-            out = self.module.forward_exploration(batch) if explore else self.module.forward_inference(batch)
+            out = self.module._forward_exploration(batch) if explore else self.module._forward_inference(batch)
             inputs = out[Columns.ACTION_DIST_INPUTS]
             dist = (self._explore_dist if explore else self._inference_dist).from_logits(inputs)
             if not explore:
