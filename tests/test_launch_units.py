@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import pandas as pd
 import pytest
@@ -330,7 +331,7 @@ def test_robustness_figures_draw_each_metric_against_density_per_penetration(tmp
     assert robustness_figures(pd.DataFrame(rows[:8]), tmp_path, metrics) == []  # ring at one density
 
 
-def test_a_policy_directory_is_checked_before_the_sweep_and_found_from_the_root(tmp_path):
+def test_a_policy_directory_is_checked_before_the_sweep_and_found_from_the_root(tmp_path, root):
     from endurl.experiments.schema import parse_sweep
     from endurl.experiments.stages import _policy_options
     from endurl.experiments.tracking import check_policy_paths
@@ -341,8 +342,9 @@ def test_a_policy_directory_is_checked_before_the_sweep_and_found_from_the_root(
     sweep = parse_sweep(data, "p.yaml")
     with pytest.raises(ValueError, match=r"^stages\.evaluate\.policies\.rl_local: results/\.policies/mine: there is no"):
         check_policy_paths(sweep, tmp_path)
-    (tmp_path / "results" / ".policies" / "mine").mkdir(parents=True)
-    check_policy_paths(sweep, tmp_path)  # now it exists
+    (tmp_path / "results" / ".policies").mkdir(parents=True)
+    shutil.copytree(root / "policies" / "ring" / "rl-local", tmp_path / "results" / ".policies" / "mine")
+    check_policy_paths(sweep, tmp_path)  # now it exists (and its files are whole: tests/test_policies.py)
     # the trial runs in its own directory: the relative path is taken from the sweep's root
     options = _policy_options({"policy": "results/.policies/mine"}, {"root": str(tmp_path)})
     assert options["policy"] == str(tmp_path / "results" / ".policies" / "mine")

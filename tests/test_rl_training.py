@@ -123,12 +123,9 @@ def main(tmp):
     mean = p.normalized_actions(obs)[:, 0]
     out["rescale_ok"] = bool(np.allclose(LeaderAdapter(None, 260.0).accelerations(p.normalized_actions(obs)), np.clip(3 * mean, -3, 3)))
     out["deterministic"] = bool(np.array_equal(p.normalized_actions(obs), p.normalized_actions(obs)))
-    import torch
     stds = {}
     for name in ("leader", "calm"):
-        m = load_policy(tmp / name / "policy").module
-        with torch.no_grad():
-            d = m.forward_inference({"obs": torch.from_numpy(obs)})["action_dist_inputs"].numpy()
+        d = load_policy(tmp / name / "policy").dist_inputs(obs)
         stds[name] = (3 * np.exp(d[:, 1])).tolist()  # [mean, log_std] in RLlib's [-1, 1] actions
     out["action_std"] = stds
 

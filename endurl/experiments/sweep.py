@@ -45,9 +45,11 @@ from endurl.experiments.progress import Progress, format_duration, training_work
 from endurl.experiments.schema import Sweep, SweepError
 from endurl.experiments.stages import STAGES, StagePlan, Trial, build_plan
 from endurl.experiments.tracking import (
+    SHIPPED,
     ResultStore,
     Tracker,
     check_policy_paths,
+    local_policy_dirs,
     policy_model_name,
     record_files,
     remove_results,
@@ -656,6 +658,30 @@ class Driver:
                   f"{sum(Path(f).suffix == '.png' for f in out['files'])} figures; logged as the 'report' run")
 
 
+def register_named_policies(sweep: Sweep, root: Path, tracker, echo: Callable[[str], None] = print) -> None:
+    """Register the policy directories the sweep names (the shipped set, policies/) in its store
+    on first use, alias ``shipped`` (docs/sweeps.md, "Model registry"); a tracking failure is a
+    warning, never a stop."""
+    from endurl.drivers.registry import policy_of
+    from endurl.rl.controller import resolve_policies
+    from endurl.rl.policy import ACTOR_FILE
+
+    seen: set[Path] = set()
+    for _, controller, path in local_policy_dirs(sweep, root):
+        for pdir in resolve_policies(policy_of(controller), "ring", str(path)).values():
+            pdir = Path(pdir).resolve()
+            if pdir in seen or not (pdir / ACTOR_FILE).is_file():
+                continue
+            seen.add(pdir)
+            try:
+                mv, new = tracker.registry.register_shipped(pdir, tracker.experiment_id)
+            except Exception as e:  # noqa: BLE001 -- tracking trouble must not stop the sweep; the next run retries
+                echo(f"  warning: registering {pdir} failed: {e}")
+                continue
+            echo(f"[policies] {'registered' if new else 'registered before:'} {mv.name} version {mv.version} "
+                 f"(alias {SHIPPED}): {pdir}")
+
+
 def run_sweep(sweep: Sweep, source: str, root: Path = REPO_ROOT, address: str | None = None, fresh: bool = False,
               verbose: bool = False, echo: Callable[[str], None] = print) -> int:
     """Validate availability, then run ``sweep``; returns the number of failed trials."""
@@ -680,6 +706,7 @@ def run_sweep(sweep: Sweep, source: str, root: Path = REPO_ROOT, address: str | 
         results.mkdir(parents=True, exist_ok=True)
         note = "\n\n".join(x for x in (sweep.description, f"Sweep file `{source}`; results in `{results}`.") if x)
         tracker.open_sweep(sweep_digest(sweep), note=note, files=[Path(source)])
+        register_named_policies(sweep, root, tracker, echo)
         driver = Driver(sweep, source, ResultStore(results), tracker, echo, address, verbose, plan=plan, root=root)
         echo(f"sweep {sweep.name}: results in {results}, MLflow experiment {sweep.experiment!r} at {tracker.uri}")
         status = "KILLED"

@@ -119,6 +119,7 @@ PARENT = "mlflow.parentRunId"  # nests a run under another in the UI's runs tabl
 KIND = "run_kind"  # sweep | stage | trial
 EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}  # the UI opens on its training runs
 CHAMPION = "champion"
+SHIPPED = "shipped"  # alias of a policy directory a sweep named, registered on first use
 MODEL_TAG = "model."  # prefix of the run tags naming the registered versions a trial used
 
 
@@ -643,6 +644,55 @@ class Registry:
             model_description=f"PPO policy of {controller} ({role}) in the {env} (docs/method.md §5, docs/rl.md)",
             model_tags={"kind": "policy", "controller": controller, "env": env, "role": role}, champion=champion)
 
+    def register_shipped(self, policy_dir: Path, experiment_id: str) -> tuple[object, bool]:
+        """A policy directory a sweep names (e.g. one of the shipped set, policies/) as a version
+        of its model with the alias ``shipped``, on first use: its files are logged to a run of
+        their own (a follower with its leader inside, as ``leader/``), so that
+        ``models:/NAME@shipped`` resolves in this store. The same files (by the sha256 of their
+        ``actor.npz``) are registered once."""
+        import hashlib
+
+        from endurl.rl.policy import ACTOR_FILE, read_policy_info
+
+        info = read_policy_info(policy_dir)
+        meta = info.meta
+        digest = hashlib.sha256(info.actor_file.read_bytes()).hexdigest()
+        name = policy_model_name(meta["env"], meta["controller"], meta["role"])
+        found = self._versions(f"name = '{name}' AND tags.actor_sha256 = '{digest}'")
+        if found:
+            mv, new = found[0], False
+        else:
+            with tempfile.TemporaryDirectory() as tmp:
+                files = Path(tmp) / "policy"
+                shutil.copytree(info.path, files, ignore=shutil.ignore_patterns("checkpoint", "selected_checkpoint"))
+                if meta.get("leader"):  # inside, so that the registered files stand alone
+                    leader = (info.path / meta["leader"]).resolve()
+                    shutil.rmtree(files / "leader", ignore_errors=True)
+                    shutil.copytree(leader, files / "leader",
+                                    ignore=shutil.ignore_patterns("checkpoint", "selected_checkpoint"))
+                    (files / "policy.json").write_text(json.dumps({**meta, "leader": "leader"}, indent=1) + "\n")
+                trained = meta.get("trained_at") or {}
+                run = self.client.create_run(experiment_id, run_name=f"shipped {name}", tags={
+                    "kind": "shipped_policy", "policy_dir": str(info.path), "policy_key": meta["key"],
+                    **({"mlflow.source.git.commit": trained["git_commit"]} if trained.get("git_commit") else {})})
+                self.client.log_artifacts(run.info.run_id, str(files), artifact_path="policy")
+                self.client.set_terminated(run.info.run_id)
+            self._ensure_model(name, f"PPO policy of {meta['controller']} ({meta['role']}) in the {meta['env']} "
+                                     "(docs/method.md §5, docs/rl.md)",
+                               {"kind": "policy", "controller": meta["controller"], "env": meta["env"],
+                                "role": meta["role"]})
+            tags = {"kind": "policy", "controller": meta["controller"], "env": meta["env"], "role": meta["role"],
+                    "penetration": f"{float(meta['penetration']):g}", "policy_key": meta["key"],
+                    "actor_sha256": digest, "shipped": str(info.path), "source_trial": meta.get("source"),
+                    "trained_at_commit": trained.get("git_commit")}
+            mv = self.client.create_model_version(
+                name, f"{run.info.artifact_uri.rstrip('/')}/policy", run_id=run.info.run_id,
+                tags={k: _tag_text(v) for k, v in tags.items() if v is not None},
+                description=f"{info.path.name}: {ACTOR_FILE} and policy.json from {info.path}")
+            new = True
+        self.client.set_registered_model_alias(name, SHIPPED, mv.version)
+        return mv, new
+
 
 def model_references(sweep) -> list[tuple[str, str, str]]:
     """``(field, controller, reference)`` for every ``models:/`` policy the sweep names."""
@@ -667,18 +717,53 @@ def local_policy_path(ref: str, root: Path) -> Path | None:
     return path if path.is_absolute() else Path(root) / path
 
 
-def check_policy_paths(sweep, root: Path) -> None:
-    """``ValueError`` "<field>: <what is wrong>" for the first policy directory the sweep names
-    that does not exist (checked before anything starts)."""
+def local_policy_dirs(sweep, root: Path) -> list[tuple[str, str, Path]]:
+    """``(field: reference, controller, directory)`` of every policy directory the sweep's stages name."""
+    out = []
     for stage_name in ("evaluate", "stability"):
         stage = getattr(sweep.stages, stage_name)
         if stage is None or not stage.enabled:
             continue
         for controller, ref in stage.policies.items():
             path = local_policy_path(ref, root)
-            if path is not None and not path.exists():
-                raise ValueError(f"stages.{stage_name}.policies.{controller}: {ref}: there is no such policy "
-                                 f"directory (relative paths start at {root})")
+            if path is not None:
+                out.append((f"stages.{stage_name}.policies.{controller}: {ref}", controller, path))
+    return out
+
+
+def check_policy_paths(sweep, root: Path) -> None:
+    """``ValueError`` "<field>: <what is wrong>" for the first policy directory the sweep names
+    that does not exist, or whose files (``policy.json``, ``actor.npz``, its CSC, a follower's
+    leader) are missing or corrupt: checked before anything starts."""
+    from endurl.drivers.registry import policy_of
+    from endurl.rl.controller import resolve_policies
+    from endurl.rl.policy import read_actor, read_policy_info
+
+    for field_name, controller, path in local_policy_dirs(sweep, root):
+        if not path.exists():
+            raise ValueError(f"{field_name}: there is no such policy directory (relative paths start at {root})")
+        try:
+            dirs = resolve_policies(policy_of(controller), _policy_env(path), str(path))
+            for pdir in dirs.values():
+                info = read_policy_info(pdir)
+                if info.actor_file.is_file():
+                    read_actor(info.actor_file, int(info.meta["obs_size"]))
+                csc = info.meta.get("csc_file")
+                if csc and not (info.path / csc).is_file():
+                    raise FileNotFoundError(f"policy: {info.path / csc} is missing (the CSC {info.path} observes with)")
+        except (ValueError, OSError) as e:
+            raise ValueError(f"{field_name}: {e}") from None
+
+
+def _policy_env(path: Path) -> str:
+    """The env a policy directory (or a trial directory holding one) was trained in."""
+    for d in (path, path / "policy"):
+        if (d / "policy.json").is_file():
+            try:
+                return str(json.loads((d / "policy.json").read_text()).get("env", "ring"))
+            except ValueError:
+                break
+    return "ring"
 
 
 def resolve_references(sweep, store_dir: Path) -> dict[str, str]:

@@ -41,7 +41,7 @@ from endurl.drivers.base import RVInputs, safe_approach
 from endurl.drivers.registry import LEARNED_CONTROLLERS, controller_envs, policy_of
 from endurl.envs.adapters import DesiredSpeedCells, DispersedAdapter, FollowerAdapter, LeaderAdapter, LocalAdapter
 from endurl.envs.observations import platoon_order
-from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
+from endurl.rl.policy import POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
 
 BOTTLENECK_ROLES = ("dispersed", "global")
 OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri")
@@ -115,7 +115,7 @@ def registered_model_dir(reference: str, tracking_uri: str | None = None) -> Pat
 def _policy_dir(path: Path) -> Path | None:
     """``path`` itself, or the ``policy`` directory of a training output / trial directory."""
     for d in (path, path / "policy"):
-        if (d / POLICY_FILE).is_file() and (d / CHECKPOINT_DIR).is_dir():
+        if (d / POLICY_FILE).is_file():  # what else it holds: read_policy_info
             return d
     return None
 
@@ -175,7 +175,7 @@ def resolve_policies(controller: str, env_name: str, policy, trials_dir=None, tr
         raise ValueError(f"policy: {pdir} holds a {info.meta['controller']} policy, not {controller}")
     out = {info.role: pdir}
     if info.role == "follower" and info.meta.get("leader"):
-        out["leader"] = pdir / info.meta["leader"]
+        out["leader"] = (pdir / info.meta["leader"]).resolve()  # "leader" inside, or a sibling (policies/)
     return out
 
 

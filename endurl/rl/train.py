@@ -42,7 +42,7 @@ from pathlib import Path
 
 from endurl.drivers.base import RV_ACCEL_BOUND_MPS2
 from endurl.rl.config import HIDDEN, LEADER_PENETRATION, OBS_SIZE, PPO_HYPERPARAMETERS, REWARD_OF, TrainSpec
-from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE
+from endurl.rl.policy import CHECKPOINT_DIR, POLICY_FILE, export_actor, read_policy_info
 
 # the TrainSpec fields train_policy takes as keyword options (the others are its arguments)
 TRAINING_OPTIONS = tuple(n for n in TrainSpec.model_fields
@@ -452,6 +452,7 @@ def _write_meta(spec: TrainSpec, policy_dir: Path, summary: dict, leader_dir: Pa
         "spec": spec.fields(), "ppo": PPO_HYPERPARAMETERS, **summary,
     }
     (policy_dir / POLICY_FILE).write_text(json.dumps(meta, indent=1, default=str))
+    export_actor(read_policy_info(policy_dir))  # actor.npz: the kept checkpoint's actor, what deployment loads
     return meta
 
 
