@@ -22,9 +22,9 @@ import gymnasium as gym
 import numpy as np
 
 from endurl.envs.adapters import DesiredSpeedCells
+from endurl.envs.base import TrainingEnv
 from endurl.envs.episode import EpisodeRun
-from endurl.envs.ring import SEED_BOUND
-from endurl.envs.scenario import BOTTLENECK_WARMUP_STEPS, validate_penetration
+from endurl.envs.scenario import BOTTLENECK_WARMUP_STEPS
 from endurl.sim.networks import BOTTLENECK_INFLOW_VEH_PER_H, BottleneckNetwork
 from endurl.sim.session import RV, VehicleState
 
@@ -39,10 +39,9 @@ class BottleneckRun(EpisodeRun):
     def __init__(self, inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H,
                  penetration: float = BOTTLENECK_TRAIN_PENETRATION, warmup_steps: int = BOTTLENECK_WARMUP_STEPS,
                  horizon_steps: int = BOTTLENECK_HORIZON_STEPS) -> None:
-        validate_penetration(penetration)
+        network = BottleneckNetwork(inflow_veh_per_h=float(inflow_veh_per_h), penetration=float(penetration))
         if penetration <= 0:
             raise ValueError(f"penetration: the learned bottleneck RVs need RVs (> 0), got {penetration}")
-        network = BottleneckNetwork(inflow_veh_per_h=float(inflow_veh_per_h), penetration=float(penetration))
         super().__init__(network, network.penetration, warmup_steps, horizon_steps)
 
     def rv_indices(self) -> np.ndarray:
@@ -59,7 +58,7 @@ class BottleneckRun(EpisodeRun):
         return {**super().episode_info(), "outflow_veh": self.scenario.session.arrived}
 
 
-class BottleneckGlobalEnv(gym.Env):
+class BottleneckGlobalEnv(TrainingEnv, gym.Env):
     """RL+G (docs/method.md §3): global cell observation → desired-speed changes; reward = vehicles that
     left the road in the step (the outflow)."""
 
@@ -73,26 +72,24 @@ class BottleneckGlobalEnv(gym.Env):
         self.observation_space = self.cells.observation_space()
         self.action_space = self.cells.action_space()
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        episode_seed = int(self.np_random.integers(SEED_BOUND))
-        state = self.run.reset(episode_seed)
+    def _first_observation(self, state, episode_seed: int):
         self.cells.reset()
-        return self.cells.observe(state), {"episode_seed": episode_seed}
+        return self._observe(state), {"episode_seed": episode_seed}
 
-    def step(self, action):
+    def _act(self, action) -> np.ndarray:
         self.cells.apply(action)
-        state = self.run.state
-        rv = self.run.rv_indices()
-        a = self.cells.rv_accelerations(state, rv, self.run.scenario.idm)
-        state, exits = self.run.step(a)
-        self.cells.record_outflow(exits)
-        truncated = self.run.truncated
-        return (self.cells.observe(state), float(exits), False, truncated,
-                self.run.episode_info() if truncated else {})
+        return self.cells.rv_accelerations(self.run.state, self.run.rv_indices(), self.run.scenario.idm)
 
-    def close(self) -> None:
-        self.run.close()
+    def _advance(self, rv_accel: np.ndarray) -> VehicleState:
+        state, self._exits = self.run.step(rv_accel)
+        self.cells.record_outflow(self._exits)
+        return state
+
+    def _reward(self, state) -> float:
+        return float(self._exits)
+
+    def _observe(self, state) -> np.ndarray:
+        return self.cells.observe(state)
 
 
 GLOBAL_OBS_SIZE = DesiredSpeedCells(BottleneckNetwork()).obs_size  # 169

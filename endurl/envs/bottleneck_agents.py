@@ -20,7 +20,7 @@ bottleneck's safety+stability (:mod:`endurl.envs.rewards`, ``v* = v_n``), charge
 commanded acceleration and the CSC stage the action was chosen on, with the RV's speed after the
 step (for an RV that left, its last speed seen). The episode is
 :class:`endurl.envs.bottleneck.BottleneckRun`'s; each episode's seed is drawn from the env's own
-generator (below ``SEED_BOUND``), seeded by ``reset(seed=...)``.
+generator (below :data:`endurl.envs.base.SEED_BOUND`), seeded by ``reset(seed=...)``.
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
 from endurl.envs.adapters import DispersedAdapter, agent_actions
+from endurl.envs.base import TrainingEnv
 from endurl.envs.bottleneck import (
     BOTTLENECK_HORIZON_STEPS,
     BOTTLENECK_INFLOW_VEH_PER_H,
@@ -39,7 +40,6 @@ from endurl.envs.bottleneck import (
     BottleneckRun,
 )
 from endurl.envs.rewards import bottleneck_rv_reward, check_reward_kind
-from endurl.envs.ring import SEED_BOUND
 from endurl.sim.networks import RV_FLOW_ID
 
 
@@ -62,19 +62,20 @@ class FleetStep:
     info: dict
 
 
-class BottleneckFleet:
+class BottleneckFleet(TrainingEnv):
     """The dispersed RVs of one bottleneck simulation as arrays (docs/method.md §5).
 
     ``reset(seed)`` → ``(ids, obs, info)``; ``step(accel)`` with one commanded acceleration per
     RV of ``ids`` (m/s², bounded to ±3 here) → :class:`FleetStep`. ``csc`` as in
     :class:`endurl.envs.ring.RingLeaderEnv` (None: the ground-truth label fallback, flagged in
-    ``csc_source``). One per process (libsumo); SUMO starts at the first reset.
+    ``csc_source``). One per process (libsumo); SUMO starts at the first reset. Its episode seed,
+    reset and close are :class:`endurl.envs.base.TrainingEnv`'s; its ``step`` is its own (arrays).
     """
 
     def __init__(self, reward: str = "efficiency", csc=None, penetration: float = BOTTLENECK_TRAIN_PENETRATION,
                  inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H, warmup_steps: int = BOTTLENECK_WARMUP_STEPS,
                  horizon_steps: int = BOTTLENECK_HORIZON_STEPS) -> None:
-        self.reward_kind = check_reward_kind(reward)
+        self.keep_options(reward_kind=check_reward_kind(reward))
         self.run = BottleneckRun(inflow_veh_per_h, penetration, warmup_steps, horizon_steps)
         self.adapter = DispersedAdapter(csc)
         self.csc_source = self.adapter.csc_source
@@ -92,7 +93,7 @@ class BottleneckFleet:
         steps = run.warmup_steps + run.horizon_steps
         return int(np.ceil(net.inflow_veh_per_h * net.penetration * steps * net.step_length_s / 3600.0)) + 2
 
-    def _observe(self) -> tuple[list[str], np.ndarray]:
+    def _observe_rvs(self) -> tuple[list[str], np.ndarray]:
         state = self.run.state
         rv = self.run.rv_indices()
         ids = [state.ids[i] for i in rv]
@@ -101,13 +102,10 @@ class BottleneckFleet:
         self._obs = self.adapter.observe(state, rv, stages)
         return ids, self._obs
 
-    def reset(self, seed: int | None = None) -> tuple[list[str], np.ndarray, dict]:
-        """A new episode (``seed`` reseeds the generator its episode seeds come from)."""
-        if seed is not None:
-            self.np_random = np.random.default_rng(seed)
-        episode_seed = int(self.np_random.integers(SEED_BOUND))
-        self.run.reset(episode_seed)
-        ids, obs = self._observe()
+    def _first_observation(self, state, episode_seed: int) -> tuple[list[str], np.ndarray, dict]:
+        """A new episode's ``(ids, obs, info)`` (``reset(seed)`` reseeds the generator its episode
+        seeds come from)."""
+        ids, obs = self._observe_rvs()
         return ids, obs, {"csc_source": self.csc_source, "episode_seed": episode_seed}
 
     def step(self, accel) -> FleetStep:
@@ -118,7 +116,7 @@ class BottleneckFleet:
             raise ValueError(f"accel: one acceleration per RV on the road ({len(acted)}), got {len(accel)}")
         a = self.adapter.command(accel)
         self.run.step(a)
-        ids, obs = self._observe()
+        ids, obs = self._observe_rvs()
         row = {vid: k for k, vid in enumerate(ids)}
         where = np.fromiter((row.get(v, -1) for v in acted), np.int64, len(acted))
         left = where < 0
@@ -130,9 +128,6 @@ class BottleneckFleet:
         truncated = self.run.truncated
         return FleetStep(acted, np.asarray(rewards, dtype=np.float64), left, next_obs, ids, obs, truncated,
                          self.run.episode_info() if truncated else {})
-
-    def close(self) -> None:
-        self.run.close()
 
 
 class BottleneckRVEnv(MultiAgentEnv):

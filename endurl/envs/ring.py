@@ -11,7 +11,8 @@ the 22 cars at speed 0 and runs the 2500-step warm-up with every car (RVs too) d
 noise; then ``horizon_steps`` = 4500 steps of 0.1 s under the policy, after which the episode is
 truncated (never terminated: SUMO's safe-speed check prevents crashes; collisions and
 overrides are counted in ``info`` at the end). Each episode's SUMO/IDM seed is drawn from the
-env's seeded ``np_random``, so ``reset(seed=s)`` reproduces a whole sequence of episodes.
+env's seeded ``np_random``, so ``reset(seed=s)`` reproduces a whole sequence of episodes
+(:class:`endurl.envs.base.TrainingEnv`, the base of every training env).
 ``perturb=True`` trains under the real-world perturbations the evaluation applies (docs/method.md §2.2):
 the HVs get events drawn from the ring's default profile over the whole horizon (4500 steps:
 one 6-minute part and a 1.5-minute part, 10–30 events per 6 minutes), seeded by the episode.
@@ -31,6 +32,7 @@ import numpy as np
 
 from endurl.drivers.perturbation import PerturbationProfile
 from endurl.envs.adapters import LeaderAdapter, LocalAdapter
+from endurl.envs.base import TrainingEnv, check_flag
 from endurl.envs.episode import EpisodeRun, check_steps
 from endurl.envs.rewards import (
     RL_LOCAL_ACCEL_WEIGHT,
@@ -56,7 +58,6 @@ from endurl.sim.session import RV
 # a bad option value raises ValueError, whatever its type (as the sweep schema's checks do): TRY004 is off
 
 RING_HORIZON_STEPS = 4500  # RL training horizon after the warm-up (docs/rl.md)
-SEED_BOUND = 2**31 - 1
 
 
 class RingRun(EpisodeRun):
@@ -112,7 +113,7 @@ class RingRun(EpisodeRun):
         return state
 
 
-class RingLeaderEnv(gym.Env):
+class RingLeaderEnv(TrainingEnv, gym.Env):
     """The EnduRL RV alone in the ring (5 %; docs/method.md §5): obs 9 = ``[v, Δx, Δv]`` ⊕ one-hot CSC.
 
     ``reward``: "safety" (safety+stability) or "efficiency". ``csc``: a trained classifier, its
@@ -129,18 +130,15 @@ class RingLeaderEnv(gym.Env):
                  ring_length_range_m: tuple[float, float] | None = None, override_penalty: float = 0.0,
                  speed_weight: float = SAFETY_SPEED_WEIGHT, ttc_penalty_weight: float = 1.0,
                  long_gap_penalty_m: float | None = None, accel_charge: str = "abs") -> None:
-        self.reward_kind = check_reward_kind(reward)
-        self.accel_charge = check_accel_charge(accel_charge)
-        self.speed_weight = check_weight(speed_weight, "speed_weight")
-        self.override_penalty = check_weight(override_penalty, "override_penalty")
-        self.reward_accel = check_reward_accel(reward_accel)
-        self.forming_penalty = check_forming_penalty(forming_penalty)
-        if not isinstance(ttc_penalty, bool):
-            raise ValueError(f"ttc_penalty: must be true or false, got {ttc_penalty!r}")  # noqa: TRY004
-        self.ttc_penalty = ttc_penalty
-        self.ttc_penalty_below_s = check_ttc_penalty_below(ttc_penalty_below_s)
-        self.ttc_penalty_weight = check_weight(ttc_penalty_weight, "ttc_penalty_weight")
-        self.long_gap_penalty_m = None if long_gap_penalty_m is None else check_long_gap_above(long_gap_penalty_m)
+        self.keep_options(
+            reward_kind=check_reward_kind(reward), accel_charge=check_accel_charge(accel_charge),
+            speed_weight=check_weight(speed_weight, "speed_weight"),
+            override_penalty=check_weight(override_penalty, "override_penalty"),
+            reward_accel=check_reward_accel(reward_accel), forming_penalty=check_forming_penalty(forming_penalty),
+            ttc_penalty=check_flag(ttc_penalty, "ttc_penalty"),
+            ttc_penalty_below_s=check_ttc_penalty_below(ttc_penalty_below_s),
+            ttc_penalty_weight=check_weight(ttc_penalty_weight, "ttc_penalty_weight"),
+            long_gap_penalty_m=None if long_gap_penalty_m is None else check_long_gap_above(long_gap_penalty_m))
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.adapter = LeaderAdapter(csc, self.run.longest_ring_m)  # its observation space: the longest ring
         self.stage_source = self.adapter.stage_source
@@ -154,37 +152,31 @@ class RingLeaderEnv(gym.Env):
         self._stage = self.adapter.stages(state, rv)
         return self.adapter.observe(state, rv, self._stage)[0]
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        episode_seed = int(self.np_random.integers(SEED_BOUND))
-        state = self.run.reset(episode_seed)
+    def _first_observation(self, state, episode_seed: int):
         self.adapter.ring_length_m = self.run.ring_length_m  # this episode's ring
         return self._observe(state), {"csc_source": self.csc_source, "episode_seed": episode_seed}
 
-    def step(self, action):
-        a = float(self.adapter.command(action)[0])
-        stage = self._stage  # the stage the action was chosen upon (rewards.py)
-        state = self.run.step(np.array([a]))
-        a = float(charged_accel(self.reward_accel, a, state.accel_mps2[self.run.rv_indices[0]]))
-        reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, stage[0], self.forming_penalty,
+    def _act(self, action) -> np.ndarray:
+        self._commanded = float(self.adapter.command(action)[0])
+        self._acted_on = self._stage  # the stage the action was chosen upon (rewards.py)
+        return np.array([self._commanded])
+
+    def _reward(self, state) -> float:
+        rv = self.run.rv_indices[0]
+        a = float(charged_accel(self.reward_accel, self._commanded, state.accel_mps2[rv]))
+        reward = float(ring_leader_reward(self.reward_kind, state.speed_mps, a, self._acted_on[0], self.forming_penalty,
                                           self.speed_weight, self.accel_charge))
         if self.ttc_penalty:
-            rv = self.run.rv_indices[0]
             reward += float(ttc_penalty(state.gap_m[rv], state.speed_mps[rv], state.leader_speed_mps[rv],
                                         self.ttc_penalty_below_s, self.ttc_penalty_weight))
         if self.long_gap_penalty_m is not None:
-            reward += float(long_gap_penalty(state.gap_m[self.run.rv_indices[0]], self.long_gap_penalty_m))
-        if self.override_penalty and state.overridden is not None and state.overridden[self.run.rv_indices[0]]:
+            reward += float(long_gap_penalty(state.gap_m[rv], self.long_gap_penalty_m))
+        if self.override_penalty and state.overridden is not None and state.overridden[rv]:
             reward -= self.override_penalty
-        obs = self._observe(state)
-        truncated = self.run.truncated
-        return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})
-
-    def close(self) -> None:
-        self.run.close()
+        return reward
 
 
-class RingLocalEnv(gym.Env):
+class RingLocalEnv(TrainingEnv, gym.Env):
     """RL+L (Wu et al., docs/method.md §3): one RV at 5 %, obs ``[v/15, Δv/15, headway/270]``, reward
     ``0.2·mean(v_all) − 4·|a_RV|``; ``reward_accel`` says which a_RV it charges (as the leader's)."""
 
@@ -194,30 +186,29 @@ class RingLocalEnv(gym.Env):
                  horizon_steps: int = RING_HORIZON_STEPS, perturb: bool = False,
                  ring_length_range_m: tuple[float, float] | None = None, reward_accel: str = "commanded",
                  local_accel_weight: float = RL_LOCAL_ACCEL_WEIGHT) -> None:
-        self.reward_accel = check_reward_accel(reward_accel)
-        if isinstance(local_accel_weight, bool) or not isinstance(local_accel_weight, (int, float)) \
-                or not local_accel_weight >= 0:
-            raise ValueError(f"local_accel_weight: must be a number ≥ 0, got {local_accel_weight!r}")
-        self.local_accel_weight = float(local_accel_weight)
+        self.keep_options(reward_accel=check_reward_accel(reward_accel),
+                          local_accel_weight=_check_local_weight(local_accel_weight))
         self.run = RingRun(ring_length_m, 1, warmup_steps, horizon_steps, perturb, ring_length_range_m)
         self.adapter = LocalAdapter()
         self.observation_space = self.adapter.observation_space
         self.action_space = self.adapter.action_space
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        episode_seed = int(self.np_random.integers(SEED_BOUND))
-        state = self.run.reset(episode_seed)
-        return self.adapter.observe(state, self.run.rv_indices)[0], {"episode_seed": episode_seed}
+    def _first_observation(self, state, episode_seed: int):
+        return self._observe(state), {"episode_seed": episode_seed}
 
-    def step(self, action):
-        a = self.adapter.command(action)
-        state = self.run.step(a)
-        reward = rl_local_reward(state.speed_mps, charged_accel(self.reward_accel, a, state.accel_mps2[self.run.rv_indices]),
-                                 self.local_accel_weight)
-        truncated = self.run.truncated
-        obs = self.adapter.observe(state, self.run.rv_indices)[0]
-        return obs, reward, False, truncated, (self.run.episode_info() if truncated else {})
+    def _act(self, action) -> np.ndarray:
+        self._commanded = self.adapter.command(action)
+        return self._commanded
 
-    def close(self) -> None:
-        self.run.close()
+    def _reward(self, state) -> float:
+        a = charged_accel(self.reward_accel, self._commanded, state.accel_mps2[self.run.rv_indices])
+        return rl_local_reward(state.speed_mps, a, self.local_accel_weight)
+
+    def _observe(self, state) -> np.ndarray:
+        return self.adapter.observe(state, self.run.rv_indices)[0]
+
+
+def _check_local_weight(value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+        raise ValueError(f"local_accel_weight: must be a number ≥ 0, got {value!r}")
+    return float(value)

@@ -30,6 +30,7 @@ import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
 from endurl.envs.adapters import FollowerAdapter, LeaderAdapter, agent_actions
+from endurl.envs.base import TrainingEnv
 from endurl.envs.observations import platoon_order
 from endurl.envs.rewards import (
     FOLLOWER_TIME_HEADWAY_S,
@@ -40,14 +41,9 @@ from endurl.envs.rewards import (
     headway_follower_reward,
     platoon_follower_reward,
 )
-from endurl.envs.ring import (
-    RING_HORIZON_STEPS,
-    RING_LENGTH_M,
-    RING_WARMUP_STEPS,
-    SEED_BOUND,
-    RingRun,
-)
-from endurl.envs.scenario import ring_rv_count, validate_penetration
+from endurl.envs.ring import RING_HORIZON_STEPS, RING_LENGTH_M, RING_WARMUP_STEPS, RingRun
+from endurl.envs.scenario import ring_rv_count
+from endurl.sim.networks import validate_penetration
 
 LeaderPolicy = Callable[[np.ndarray], np.ndarray]
 
@@ -56,8 +52,9 @@ def follower_agent_ids(n_rv: int) -> list[str]:
     return [f"follower_{j}" for j in range(1, n_rv)]
 
 
-class RingPlatoonEnv(MultiAgentEnv):
-    """Followers of a ring platoon (p > 5 %) behind a frozen leader policy (docs/method.md §5)."""
+class RingPlatoonEnv(TrainingEnv, MultiAgentEnv):
+    """Followers of a ring platoon (p > 5 %) behind a frozen leader policy (docs/method.md §5);
+    its ``step`` is the multi-agent env's own (dicts per agent)."""
 
     def __init__(self, leader_policy: LeaderPolicy | None = None, penetration: float = 0.2, csc=None,
                  ring_length_m: float = RING_LENGTH_M, warmup_steps: int = RING_WARMUP_STEPS,
@@ -67,9 +64,9 @@ class RingPlatoonEnv(MultiAgentEnv):
                  follower_time_headway_s: float = FOLLOWER_TIME_HEADWAY_S,
                  platoon_penetrations: tuple[float, ...] = ()) -> None:
         super().__init__()
-        self.follower_reward = check_follower_reward(follower_reward)
-        self.time_headway_s = check_time_headway(follower_time_headway_s)
-        self.override_penalty = check_weight(follower_override_penalty, "follower_override_penalty")
+        self.keep_options(follower_reward=check_follower_reward(follower_reward),
+                          time_headway_s=check_time_headway(follower_time_headway_s),
+                          override_penalty=check_weight(follower_override_penalty, "follower_override_penalty"))
         if leader_policy is None or not callable(leader_policy):
             raise ValueError("leader_policy: the platoon needs the frozen leader policy trained at 5 % "
                              "(a callable from (n, 9) observations to its (n, 1) normalised outputs, e.g. "
@@ -108,16 +105,15 @@ class RingPlatoonEnv(MultiAgentEnv):
         obs = self.adapter.observe(state, self.members)
         return {a: obs[i] for i, a in enumerate(self.agents)}
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        if seed is not None:
-            self.np_random = np.random.default_rng(seed)
-        episode_seed = int(self.np_random.integers(SEED_BOUND))
+    def _start(self, episode_seed: int):
         if len(self.sizes) > 1:
             n_rv = self.sizes[int(np.random.default_rng([episode_seed, 2]).integers(len(self.sizes)))]
             if self.runs[n_rv] is not self.run:
                 self.run.close()  # the next reset starts SUMO with this size's platoon
                 self.run = self.runs[n_rv]
-        state = self.run.reset(episode_seed)
+        return self.run.reset(episode_seed)
+
+    def _first_observation(self, state, episode_seed: int):
         self.leader.ring_length_m = self.adapter.ring_length_m = self.run.ring_length_m  # this episode's ring
         self.members = platoon_order(state)
         if len(self.members) != self.run.n_rv:
@@ -155,6 +151,3 @@ class RingPlatoonEnv(MultiAgentEnv):
         if done:
             self.agents = []
         return obs, rew, {"__all__": False}, {"__all__": done}, infos
-
-    def close(self) -> None:
-        self.run.close()

@@ -11,7 +11,7 @@ import numpy as np
 from endurl.drivers.base import RVInputs, bound_rv_accel
 from endurl.drivers.idm import IDMParams, idm_acceleration, idm_noise
 from endurl.drivers.perturbation import StepOverride  # lives in drivers; re-exported here
-from endurl.sim.networks import RING_VEHICLES, BottleneckNetwork, RingNetwork
+from endurl.sim.networks import RING_VEHICLES, BottleneckNetwork, RingNetwork, validate_penetration
 from endurl.sim.session import HV, RV, SumoSession, VehicleState
 
 Network = RingNetwork | BottleneckNetwork
@@ -43,12 +43,6 @@ def ring_rv_slots(n_rv: int, n_vehicles: int = RING_VEHICLES, layout: str = "pla
     return sorted({int(k * n_vehicles // n_rv) for k in range(n_rv)})
 
 
-def validate_penetration(penetration: float) -> float:
-    if not (0 <= penetration < 1):
-        raise ValueError(f"penetration: must be in [0, 1), got {penetration}")
-    return penetration
-
-
 class Scenario:
     """Ring or bottleneck with ``penetration`` RVs, seeded; one per process (libsumo)."""
 
@@ -56,12 +50,15 @@ class Scenario:
                  idm: IDMParams = IDMParams(), backend: str = "libsumo", sumo_args: tuple[str, ...] = (),
                  rv_layout: str = "platoon") -> None:
         self.network = network
-        self.penetration = validate_penetration(penetration)
+        if isinstance(network, BottleneckNetwork):  # the network checked its share of the inflow
+            if network.penetration != penetration:
+                raise ValueError("penetration: the bottleneck network and the scenario disagree")
+        else:
+            validate_penetration(penetration)
+        self.penetration = penetration
         self.seed = seed
         self.idm = idm
         self.dt = network.step_length_s
-        if isinstance(network, BottleneckNetwork) and network.penetration != penetration:
-            raise ValueError("penetration: the bottleneck network and the scenario disagree")
         self.is_ring = isinstance(network, RingNetwork)
         if rv_layout != "platoon" and not self.is_ring:
             raise ValueError(f"rv_layout: {rv_layout!r} is a ring layout; the bottleneck's RVs enter with the inflow")

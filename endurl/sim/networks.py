@@ -190,6 +190,22 @@ class RingNetwork:
 RV_FLOW_ID = "rv"  # the bottleneck's RV flow: SUMO names its vehicles rv.0, rv.1, …
 
 
+def penetration_problem(share: float, need_rvs: bool = False) -> str | None:
+    """Why ``share`` is not an RV penetration, or None: the one rule of every layer (a network,
+    a scenario, an evaluation request, a sweep's grid). [0, 1); with ``need_rvs`` (0, 1)."""
+    if need_rvs:
+        return None if 0 < share < 1 else f"penetration must be in (0, 1) (a share of RVs, 0.05 = 5 %), got {share:g}"
+    return None if 0 <= share < 1 else f"must be in [0, 1), got {share}"
+
+
+def validate_penetration(penetration: float) -> float:
+    """``penetration``, or ``ValueError`` "penetration: ..." (:func:`penetration_problem`)."""
+    problem = penetration_problem(penetration)
+    if problem:
+        raise ValueError(f"penetration: {problem}")
+    return penetration
+
+
 @dataclass(frozen=True)
 class BottleneckNetwork:
     """Straight 8→4→2-lane road of docs/method.md §1.2 with zipper merges at 550 m and 830 m.
@@ -218,8 +234,7 @@ class BottleneckNetwork:
     def __post_init__(self) -> None:
         if not (self.inflow_veh_per_h > 0):
             raise ValueError(f"inflow: must be positive, got {self.inflow_veh_per_h}")
-        if not (0 <= self.penetration < 1):
-            raise ValueError(f"penetration: must be in [0, 1), got {self.penetration}")
+        validate_penetration(self.penetration)
 
     @property
     def length_m(self) -> float:
