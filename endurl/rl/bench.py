@@ -43,7 +43,7 @@ def bench_training(seconds: float = 60.0, num_envs_per_env_runner: int | None = 
     import torch
 
     from endurl.rl.config import TrainSpec, ppo_config
-    from endurl.rl.train import _ensure_ray
+    from endurl.rl.loop import _ensure_ray
 
     if not (isinstance(seconds, (int, float)) and seconds > 0):
         raise ValueError(f"seconds: must be a positive number, got {seconds!r}")

@@ -1,5 +1,5 @@
 """Learned policies as :class:`endurl.drivers.base.RVController` s, so the evaluation protocol
-(``endurl.experiments.protocol.evaluate``) runs them like the classic controllers.
+(``endurl.experiments.protocol.run.evaluate``) runs them like the classic controllers.
 
 - ``endurl_safety`` / ``endurl_efficiency`` in the ring: the RVs form one platoon (docs/method.md §1.1);
   its leader acts with the 5 % leader policy on its 9-number observation (CSC included), the
@@ -17,14 +17,16 @@
 Observations and commands are those of the training envs: the role adapters of
 :mod:`endurl.envs.adapters` (the policy's normalised output mapped onto the action space once).
 
-The ``policy`` option names the trained policy: a policy directory (``policy.json`` inside,
-:mod:`endurl.rl.policy`), a sweep trial directory holding one (``<trial>/policy``), an MLflow
-run id of a training run (its ``policy`` artifacts, from ``tracking_uri`` or MLflow's default),
-a registered model version ``models:/NAME@ALIAS`` or ``models:/NAME/VERSION`` (:func:`registered_model_dir`,
-docs/sweeps.md "Model registry"), or ``train:<controller>`` — the policies the sweep's ``train`` stage produced, looked up among
-the trial directories in ``trials_dir``: the 5 % leader and, for platoons, the follower policy of
+The ``policy`` option names the trained policy on disk: a policy directory (``policy.json``
+inside, :mod:`endurl.rl.policy`), a sweep trial directory holding one (``<trial>/policy``), or
+``train:<controller>`` — the policies the sweep's ``train`` stage produced, looked up among the
+trial directories in ``trials_dir``: the 5 % leader and, for platoons, the follower policy of
 the lowest penetration above 5 %; in the bottleneck the policy trained at the penetration nearest
-the evaluated one. ``csc`` overrides the CSC the policy was trained with.
+the evaluated one. ``csc`` (a ``csc_state.pt`` path) overrides the CSC the policy was trained
+with. A policy or CSC in an MLflow store (an MLflow run id, ``models:/NAME@ALIAS`` or
+``models:/NAME/VERSION``, docs/sweeps.md "Model registry"; ``tracking_uri`` names the store) is
+fetched to local files by :mod:`endurl.experiments.tracking.fetch` first, which the controller
+factories of :mod:`endurl.experiments.protocol.controllers` do.
 
 ``endurl_safety_shielded`` drives the ``endurl_safety`` policy with its leader's actions under
 the hand-written safe-approach bound (:func:`endurl.drivers.base.safe_approach`): a row of its
@@ -38,78 +40,14 @@ from pathlib import Path
 import numpy as np
 
 from endurl.drivers.base import RVInputs, safe_approach
-from endurl.drivers.registry import LEARNED_CONTROLLERS, controller_envs, policy_of
+from endurl.drivers.registry import CONTROLLERS, LEARNED_CONTROLLERS
 from endurl.envs.adapters import DesiredSpeedCells, DispersedAdapter, FollowerAdapter, LeaderAdapter, LocalAdapter
 from endurl.envs.observations import platoon_order
 from endurl.rl.policy import POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
 
 BOTTLENECK_ROLES = ("dispersed", "global")
 OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri")
-_RUN_ID = re.compile(r"^[0-9a-f]{32}$")
-MODEL_REFERENCE = re.compile(r"^models:/(?P<name>[A-Za-z0-9][\w.\-]*)(?:@(?P<alias>[\w\-]+)|/(?P<version>[0-9]+))$")
-
-
-def registered_version(reference: str, tracking_uri: str | None = None):
-    """The :class:`mlflow.entities.model_registry.ModelVersion` that ``models:/NAME@ALIAS`` or
-    ``models:/NAME/VERSION`` names; ``ValueError`` with one line naming what does not exist."""
-    m = MODEL_REFERENCE.match(str(reference))
-    if m is None:
-        raise ValueError(f"{reference}: not a registered-model reference (models:/NAME@ALIAS or models:/NAME/VERSION)")
-    from mlflow import MlflowClient
-    from mlflow.exceptions import MlflowException
-
-    client = MlflowClient(tracking_uri=tracking_uri, registry_uri=tracking_uri)
-    name, alias, version = m["name"], m["alias"], m["version"]
-    try:
-        model = client.get_registered_model(name)
-    except MlflowException:
-        raise ValueError(f"{reference}: no registered model {name!r} in {client.tracking_uri}") from None
-    if alias is not None:
-        if alias not in model.aliases:
-            known = ", ".join(sorted(model.aliases)) or "none"
-            raise ValueError(f"{reference}: registered model {name!r} has no alias {alias!r} (its aliases: {known})")
-        version = str(model.aliases[alias])
-    try:
-        return client.get_model_version(name, version)
-    except MlflowException:
-        raise ValueError(f"{reference}: registered model {name!r} has no version {version}") from None
-
-
-def registered_model_dir(reference: str, tracking_uri: str | None = None) -> Path:
-    """A local directory with the files of the version ``reference`` names: its artifact directory
-    when the store is local, else a download cached under ``$ENDURL_CACHE/models`` (a version's
-    files never change)."""
-    import hashlib
-    import os
-    import shutil
-    import tempfile
-    from urllib.parse import unquote, urlparse
-
-    from mlflow import MlflowClient
-
-    mv = registered_version(reference, tracking_uri)
-    location = MlflowClient(tracking_uri=tracking_uri, registry_uri=tracking_uri).get_model_version_download_uri(
-        mv.name, mv.version)
-    parsed = urlparse(location)
-    if parsed.scheme in ("", "file") and Path(unquote(parsed.path)).is_dir():
-        return Path(unquote(parsed.path))
-    cache = Path(os.environ.get("ENDURL_CACHE", Path.home() / ".cache" / "endurl")) / "models"
-    target = cache / f"{mv.name}-v{mv.version}-{hashlib.sha1(location.encode()).hexdigest()[:10]}"
-    if not target.is_dir():
-        import mlflow.artifacts
-
-        cache.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=cache))
-        try:
-            local = mlflow.artifacts.download_artifacts(artifact_uri=location, dst_path=str(tmp / "files"),
-                                                        tracking_uri=tracking_uri)
-            os.replace(local, target)
-        except OSError:  # another process published it first
-            if not target.is_dir():
-                raise
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    return target
+_RUN_ID = re.compile(r"^[0-9a-f]{32}$")  # an MLflow run id (fetched by endurl.experiments.tracking.fetch)
 
 
 def _policy_dir(path: Path) -> Path | None:
@@ -143,7 +81,7 @@ def _from_trials(controller: str, env_name: str, trials_dir: Path, penetration: 
     return {role: path for role, (_, path) in found.items()}
 
 
-def resolve_policies(controller: str, env_name: str, policy, trials_dir=None, tracking_uri=None,
+def resolve_policies(controller: str, env_name: str, policy, trials_dir=None,
                      penetration: float | None = None) -> dict[str, Path]:
     """``{"leader"|"follower"|"local": policy directory}`` for ``policy`` (see the module doc)."""
     if policy is None or (isinstance(policy, str) and not policy.strip()):
@@ -161,12 +99,9 @@ def resolve_policies(controller: str, env_name: str, policy, trials_dir=None, tr
             raise ValueError(f"policy: no finished train trial of {controller} on the {env_name} in {trials_dir}")
         return out
     path = Path(text)
-    if text.startswith("models:/"):
-        path = registered_model_dir(text, tracking_uri)
-    elif not path.exists() and _RUN_ID.match(text):
-        import mlflow
-
-        path = Path(mlflow.artifacts.download_artifacts(run_id=text, artifact_path="policy", tracking_uri=tracking_uri))
+    if text.startswith("models:/") or (not path.exists() and _RUN_ID.match(text)):
+        raise ValueError(f"policy: {text} is in an MLflow store: fetch it to a directory first "
+                         f"(endurl.experiments.tracking.fetch.local_policy)")
     pdir = _policy_dir(path) if path.exists() else None
     if pdir is None:
         raise ValueError(f"policy: {text} is neither a policy directory, a trial directory with one, nor an MLflow run id")
@@ -197,7 +132,7 @@ class LearnedRVController:
         self.leader: LoadedPolicy | None = loaded.get("leader") or loaded.get("dispersed")
         self.follower: LoadedPolicy | None = loaded.get("follower")
         # the shielded controller: the leader's actions under the safe-approach bound (drivers/base.py)
-        self.leader_safe_approach = policy_of(name) != name and self.leader is not None
+        self.leader_safe_approach = CONTROLLERS[name].drives is not None and self.leader is not None
         if name == "rl_local" and self.local is None:
             raise ValueError("policy: rl_local needs its one-RV (local) policy")
         if name != "rl_local" and self.leader is None:
@@ -292,21 +227,27 @@ class GlobalSpeedController:
         return self.cells.rv_accelerations(state, idx)
 
 
-def make_learned_controller(name: str, env_name: str, network, **options) -> LearnedRVController:
-    """Registry factory of the learned controllers (``endurl.experiments.controllers``)."""
+def check_learned_options(name: str, env_name: str, options) -> None:
+    """``ValueError`` for an option learned controller ``name`` does not take, or a network it
+    does not drive (docs/method.md §3), before anything is read."""
     unknown = [k for k in options if k not in OPTIONS]
     if unknown:
         raise ValueError(f"{unknown[0]}: unknown option for controller {name!r} (choose from {', '.join(OPTIONS)})")
-    allowed = controller_envs(name)
+    allowed = CONTROLLERS[name].envs
     if env_name not in allowed:
         raise ValueError(f"env: {name} runs in the {' / '.join(allowed)} only (docs/method.md §3), got {env_name!r}")
-    policies = resolve_policies(policy_of(name), env_name, options.get("policy"), options.get("trials_dir"),
-                                options.get("tracking_uri"), getattr(network, "penetration", None))
+
+
+def make_learned_controller(name: str, env_name: str, network, **options) -> LearnedRVController:
+    """Registry factory of the learned controllers (``endurl.experiments.protocol.controllers``),
+    from local files: ``policy`` and ``csc`` as the module doc says."""
+    check_learned_options(name, env_name, options)
+    entry = CONTROLLERS[name]
+    policies = resolve_policies(entry.policy, env_name, options.get("policy"), options.get("trials_dir"),
+                                getattr(network, "penetration", None))
     if name == "rl_global":
         if "global" not in policies:
             raise ValueError(f"policy: rl_global needs its global policy (got {sorted(policies)})")
         return GlobalSpeedController(policies["global"], network)
-    csc = options.get("csc")
-    if isinstance(csc, str) and csc.startswith("models:/"):  # a registered CSC: its files, from this store
-        csc = registered_model_dir(csc, options.get("tracking_uri"))
-    return LearnedRVController(name, policies, getattr(network, "length_m", None), csc=csc, env_name=env_name)
+    return LearnedRVController(name, policies, getattr(network, "length_m", None), csc=options.get("csc"),
+                               env_name=env_name)

@@ -20,9 +20,9 @@ directly, with no connectors:
   steps), episodes and the fleet return (the sum of every RV's reward over an env episode, the
   multi-agent runner's episode return).
 
-Sub-envs (``num_envs_per_env_runner``): with 1 the fleet lives in the runner's process; with
-more, each is a process of its own (forked when the runner is built, before SUMO runs: libsumo
-allows one simulation per process), in two groups stepped in turn, so that while one group's
+Sub-envs (``num_envs_per_env_runner``, :mod:`endurl.rl.fleet_subenvs`): with 1 the fleet lives in
+the runner's process; with more, each is a process of its own (forked when the runner is built,
+before SUMO runs: libsumo allows one simulation per process), in two groups stepped in turn, so that while one group's
 SUMOs step the runner turns the other group's observations into actions. Sub-env ``i`` is
 seeded ``seed + i`` at its first reset (gymnasium's vector convention), its later episodes from
 its own generator. Remote runners (``num_env_runners ≥ 1``) each hold their own sub-envs.
@@ -30,9 +30,6 @@ its own generator. Remote runners (``num_env_runners ≥ 1``) each hold their ow
 from __future__ import annotations
 
 import contextlib
-import multiprocessing as mp
-import os
-import traceback
 from collections.abc import Collection
 from dataclasses import dataclass, field
 
@@ -61,89 +58,11 @@ from ray.rllib.utils.metrics import (
 )
 from ray.rllib.utils.spaces.space_utils import unsquash_action
 
+from endurl.rl.fleet_subenvs import fleet_env_kwargs, make_subenvs
+
 # what one sample() returns per RV life besides the module's outputs (metrics keys of our own)
 RV_LIVES_DONE = "rv_lives_done"
 RV_RETURN_MEAN = "rv_return_mean"  # mean return of an RV's whole life on the road (scaled reward)
-
-
-def fleet_env_kwargs(env_config: dict) -> tuple[dict, float]:
-    """``(BottleneckFleet kwargs, reward scale)`` from the train spec's env config."""
-    cfg = dict(env_config)
-    cfg.pop("kind", None)
-    scale = float(cfg.pop("reward_scale", 1.0))
-    return cfg, scale
-
-
-# -- sub-envs ---------------------------------------------------------------------------------------
-class _LocalFleet:
-    """A fleet in this process, with the call shape of :class:`_FleetProcess`."""
-
-    def __init__(self, kwargs: dict) -> None:
-        from endurl.envs.bottleneck_agents import BottleneckFleet
-
-        self.fleet = BottleneckFleet(**kwargs)
-
-    def send(self, cmd: str, arg=None) -> None:
-        self._pending = (cmd, arg)
-
-    def receive(self):
-        cmd, arg = self._pending
-        return self.fleet.reset(arg) if cmd == "reset" else self.fleet.step(arg)
-
-    def close(self) -> None:
-        self.fleet.close()
-
-
-def _serve_fleet(conn, kwargs: dict) -> None:
-    """A sub-env process: build the fleet, then answer reset / step / close until told to stop."""
-    fleet = None
-    try:
-        from endurl.envs.bottleneck_agents import BottleneckFleet
-
-        fleet = BottleneckFleet(**kwargs)
-        while True:
-            cmd, arg = conn.recv()
-            if cmd == "close":
-                break
-            try:
-                conn.send(("ok", fleet.reset(arg) if cmd == "reset" else fleet.step(arg)))
-            except Exception:  # noqa: BLE001 - the runner re-raises it with the sub-env's traceback
-                conn.send(("error", traceback.format_exc()))
-    except (EOFError, KeyboardInterrupt):
-        pass
-    finally:
-        if fleet is not None:
-            fleet.close()
-        conn.close()
-
-
-class _FleetProcess:
-    """A fleet in a process of its own (forked), spoken to through a pipe."""
-
-    def __init__(self, kwargs: dict, context: str) -> None:
-        ctx = mp.get_context(context)
-        self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_serve_fleet, args=(child, kwargs), daemon=True)
-        self.process.start()
-        child.close()
-
-    def send(self, cmd: str, arg=None) -> None:
-        self.conn.send((cmd, arg))
-
-    def receive(self):
-        status, out = self.conn.recv()
-        if status == "error":
-            raise RuntimeError(f"a bottleneck sub-env failed:\n{out}")
-        return out
-
-    def close(self) -> None:
-        try:
-            self.conn.send(("close", None))
-        except (BrokenPipeError, OSError):
-            pass
-        self.process.join(timeout=10)
-        if self.process.is_alive():
-            self.process.kill()
 
 
 # -- per-RV trajectories --------------------------------------------------------------------------
@@ -220,9 +139,7 @@ class FleetEnvRunner(EnvRunner, Checkpointable):
     def make_env(self) -> None:
         """The sub-envs: one fleet in this process, or (more than one) a process each."""
         self.stop()
-        context = os.environ.get("ENDURL_SUBENV_CONTEXT", "fork")
-        self._subenvs = ([_LocalFleet(self._env_kwargs)] if self.num_envs == 1 else
-                         [_FleetProcess(self._env_kwargs, context) for _ in range(self.num_envs)])
+        self._subenvs = make_subenvs(self._env_kwargs, self.num_envs)
         self._state = [_SubEnv() for _ in range(self.num_envs)]
 
     def assert_healthy(self) -> None:

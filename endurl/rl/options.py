@@ -3,7 +3,7 @@
 :class:`TrainOptions` holds each option's type, range, default and meaning (the text under it);
 :data:`ROLE_OPTIONS` says which roles may set it and whose env takes it as a keyword argument.
 :class:`endurl.rl.config.TrainSpec` is a ``TrainOptions`` plus the structure and budget of one
-policy; the sweep file's train stage (:mod:`endurl.experiments.schema`) and
+policy; the sweep file's train stage (:mod:`endurl.experiments.sweeps.schema`) and
 ``jobs/train_policy.py`` build their option fields from ``TrainOptions.model_fields``. Light to
 import (pydantic, no Ray, no SUMO): the sweep schema imports it.
 
