@@ -5,9 +5,10 @@
 a numpy forward pass over its weights). Output unit ``k`` is ``CongestionStage(k)``.
 
 A trained CSC is stored as ``csc_state.pt``: ``{"state_dict", "meta"}`` loaded with
-``torch.load(weights_only=True)`` (no pickled code). MLflow runs carry it next to the logged
-``mlflow.pytorch`` model, so ``load`` accepts a local file, a local model directory, or an
-MLflow URI (``runs:/<run_id>/model``, ``models:/…``) from the local tracking store.
+``torch.load(weights_only=True)`` (no pickled code). ``load`` reads a local file or a directory
+holding one; MLflow runs carry it next to the logged ``mlflow.pytorch`` model, and
+:func:`endurl.experiments.tracking.fetch.load_csc` fetches it from an MLflow URI
+(``runs:/<run_id>/model``, ``models:/…``) first.
 """
 from __future__ import annotations
 
@@ -116,56 +117,27 @@ class CongestionStageClassifier:
         return cls(net, blob.get("meta") or {}, num_threads=num_threads)
 
     @classmethod
-    def load(cls, path_or_uri: str | Path, tracking_uri: str | None = None,
-             num_threads: int | None = 1) -> CongestionStageClassifier:
-        """From a ``csc_state.pt`` file, a directory holding one (or an MLflow model), or an
-        MLflow URI resolved against ``tracking_uri`` (default: MLflow's current one)."""
-        text = str(path_or_uri)
+    def load(cls, path: str | Path, num_threads: int | None = 1) -> CongestionStageClassifier:
+        """From a ``csc_state.pt`` file or a directory holding one. A CSC in an MLflow store
+        (``runs:/…``, ``models:/…``) is fetched to such a file first:
+        :func:`endurl.experiments.tracking.fetch.load_csc`."""
+        text = str(path)
+        if "://" in text or ":/" in text:
+            raise ValueError(f"path: {text} is in an MLflow store; endurl.experiments.tracking.fetch.load_csc "
+                             f"fetches and loads it")
         local = Path(text)
-        if "://" not in text and ":/" not in text:
-            if not local.exists():
-                raise FileNotFoundError(f"path_or_uri: no CSC at {text}")
-            return cls._load_local(local, num_threads)
-        import tempfile
-
-        import mlflow
-
-        if text.startswith("file:"):
-            from urllib.parse import urlparse
-
-            return cls._load_local(Path(urlparse(text).path), num_threads)
-        client = mlflow.MlflowClient(tracking_uri)
-        with tempfile.TemporaryDirectory() as tmp:
-            if text.startswith("runs:/"):
-                # the run carries csc_state.pt itself: no model resolution through MLflow's
-                # global tracking URI (which would fall back to ./mlflow.db)
-                run_id = text[len("runs:/"):].split("/")[0]
-                local = client.download_artifacts(run_id, f"csc/{STATE_FILE}", tmp)
-            else:
-                previous = mlflow.get_tracking_uri()
-                if tracking_uri is not None:
-                    mlflow.set_tracking_uri(tracking_uri)
-                try:
-                    local = mlflow.artifacts.download_artifacts(artifact_uri=text, dst_path=tmp)
-                finally:
-                    mlflow.set_tracking_uri(previous)
-            return cls._load_local(Path(local), num_threads)
+        if not local.exists():
+            raise FileNotFoundError(f"path_or_uri: no CSC at {text}")
+        if local.is_dir():
+            found = sorted(local.rglob(STATE_FILE))
+            if not found:
+                raise FileNotFoundError(f"path_or_uri: {local} holds no {STATE_FILE} (an MLflow model of the "
+                                        f"network: endurl.experiments.tracking.fetch.load_csc)")
+            local = found[0]
+        return cls._load_state(local, num_threads)
 
     @classmethod
-    def _load_local(cls, path: Path, num_threads: int | None) -> CongestionStageClassifier:
-        if path.is_dir():
-            found = sorted(path.rglob(STATE_FILE))
-            if found:
-                path = found[0]
-            elif (path / "MLmodel").exists():
-                import mlflow.pytorch
-
-                module = mlflow.pytorch.load_model(str(path))
-                net = CSCNet()
-                net.load_state_dict(module.state_dict())
-                return cls(net, {}, num_threads=num_threads)
-            else:
-                raise FileNotFoundError(f"path_or_uri: {path} holds neither {STATE_FILE} nor an MLflow model")
+    def _load_state(cls, path: Path, num_threads: int | None) -> CongestionStageClassifier:
         blob = torch.load(path, map_location="cpu", weights_only=True)
         if not isinstance(blob, dict) or "state_dict" not in blob:
             raise ValueError(f"path_or_uri: {path} is not a CSC state file")

@@ -3,7 +3,7 @@
 ``train_csc`` takes the samples of several runs (:func:`endurl.envs.csc_collection.collect_run`) and
 returns the best-validation network and its held-out test accuracy. :class:`CSCConfig`
 describes a whole CSC (data grid + budget); its :meth:`CSCConfig.key` is how later stages
-find an existing CSC instead of retraining one (:func:`endurl.csc.tracking.find_existing_csc`).
+find an existing CSC instead of retraining one (:func:`endurl.experiments.tracking.csc.find_existing_csc`).
 
 Held-out data are whole runs (never steps of a training run: consecutive steps of one car are
 near copies of each other): runs are ordered by (condition, seed) and evenly spaced ones are set

@@ -1,6 +1,6 @@
 """The RV controllers of docs/method.md §3 and §5: what every layer knows about each one without
 building it (its name, table rows, networks, policy). Their factories are in
-``endurl.experiments.controllers``; the table in docs/developing.md lists these entries.
+``endurl.experiments.protocol.controllers``; the table in docs/developing.md lists these entries.
 """
 from __future__ import annotations
 
