@@ -20,7 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from endurl.experiments.schema import SweepError, load_sweep
+from endurl.experiments.sweeps.loading import load_sweep
+from endurl.experiments.sweeps.schema import SweepError
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -46,9 +47,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     address = args.address or os.environ.get("RAY_ADDRESS") or sweep.ray.address
-    from endurl.experiments.stages import build_plan
-    from endurl.experiments.sweep import _sigterm_as_interrupt, describe_plan, results_dir, run_sweep
-    from endurl.experiments.tracking import ResultStore
+    from endurl.experiments.sweeps.describe import describe_plan
+    from endurl.experiments.sweeps.driver import _sigterm_as_interrupt, run_sweep
+    from endurl.experiments.sweeps.plan import build_plan
+    from endurl.experiments.sweeps.records import ResultStore, results_dir
 
     if args.dry_run:
         plan = build_plan(sweep)

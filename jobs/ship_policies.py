@@ -38,20 +38,9 @@ def shipped_name(meta: dict) -> str:
 
 def training_lineage(store: Path, run_id: str | None) -> dict:
     """The git commit (and whether the checkout had changes) of the MLflow run that trained it."""
-    db = store / "mlflow.db"
-    if not run_id or not db.is_file():
-        return {}
-    from mlflow import MlflowClient
-    from mlflow.exceptions import MlflowException
+    from endurl.experiments.tracking.runs import run_lineage
 
-    try:
-        tags = MlflowClient(tracking_uri=f"sqlite:///{db.resolve()}").get_run(run_id).data.tags
-    except MlflowException:
-        return {}
-    out = {"git_commit": tags.get("mlflow.source.git.commit")}
-    if tags.get("lineage.git_dirty"):
-        out["git_dirty"] = tags["lineage.git_dirty"]
-    return {k: v for k, v in out.items() if v}
+    return run_lineage(store, run_id)
 
 
 def main(argv=None) -> int:

@@ -21,22 +21,19 @@ import argparse
 import json
 import math
 import sys
-import time
 from pathlib import Path
 
 import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from endurl.drivers.perturbation import PerturbationProfile, Perturber
-from endurl.envs.rollout import rollout
-from endurl.envs.scenario import BOTTLENECK_WARMUP_STEPS, RING_WARMUP_STEPS, Scenario, validate_penetration
-from endurl.experiments.controllers import check_controller, controller_names, make_controller
-from endurl.experiments.protocol import WindowMetrics, check_inputs, evaluate
-from endurl.experiments.request import PROTOCOLS
+from endurl.drivers.perturbation import PerturbationProfile
+from endurl.envs.scenario import BOTTLENECK_WARMUP_STEPS, RING_WARMUP_STEPS
+from endurl.experiments.protocol.controllers import check_controller, controller_names, make_controller
+from endurl.experiments.protocol.request import PROTOCOLS
+from endurl.experiments.protocol.run import check_inputs, evaluate, run_steps
 from endurl.metrics.safety import paper_basis
 from endurl.metrics.ssm import cross_check
-from endurl.metrics.traffic import window
 from endurl.sim.networks import (
     BOTTLENECK_INFLOW_VEH_PER_H,
     NETWORKS,
@@ -44,6 +41,7 @@ from endurl.sim.networks import (
     BottleneckNetwork,
     RingNetwork,
     check_network,
+    validate_penetration,
 )
 from endurl.sim.ssm import SSM_FILE, read_ssm, ssm_sumo_args
 
@@ -109,8 +107,6 @@ def protocol_call(args: argparse.Namespace) -> dict:
         raise ValueError("steps: the protocol sets its own budgets (use --warmup-steps, --horizon-s, --window-s)")
     if args.perturb:
         raise ValueError("perturb: with --protocol, use --protocol perturbed for perturbations")
-    if args.protocol == "perturbed" and args.n_rv is None and args.penetration == 0 and args.controller != "idm":
-        raise ValueError(f"penetration: controller {args.controller!r} needs RVs (penetration > 0 or --n-rv)")
     call = {"env": args.env, "controller": args.controller, "penetration": args.penetration, "seed": args.seed,
                 "density": args.density, "inflow": args.inflow, "protocol": args.protocol}
     for name, value in (("n_rv", args.n_rv), ("ring_length_m", args.length), ("profile", args.profile),
@@ -181,24 +177,16 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    perturber = None
-    if profile is not None:  # the measurement window: the last 3600 (ring) / 720 (bottleneck) steps
-        start = max(0, steps - SUMMARY_WINDOW_STEPS[args.env])
-        perturber = Perturber(profile, start, steps - start, network.step_length_s, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with Scenario(network, args.penetration, seed=args.seed, sumo_args=ssm_args(args)) as scenario:
-        vehicle_types = scenario.session.vehicle_types()
-        def progress(k: int) -> None:
-            if (k + 1) % max(1, steps // 10) == 0:
-                print(f"  step {k + 1}/{steps}  t={scenario.session.time_s:.1f}s  vehicles={scenario.state.n}", flush=True)
 
-        result = rollout(scenario, steps, controller, takeover_step=WARMUP_STEPS[args.env], progress=progress,
-                         override=perturber)
-    wall = time.perf_counter() - t0
-    traj = result.trajectory
-    last = window(traj, SUMMARY_WINDOW_STEPS[args.env])
-    metrics = WindowMetrics.of(last, network, args.controller, args.seed)
+    def progress(k: int, scenario) -> None:
+        if (k + 1) % max(1, steps // 10) == 0:
+            print(f"  step {k + 1}/{steps}  t={scenario.session.time_s:.1f}s  vehicles={scenario.state.n}", flush=True)
+
+    # perturbations and metrics over the last 3600 (ring) / 720 (bottleneck) steps
+    result = run_steps(network, args.controller, controller, args.penetration, args.seed, steps, WARMUP_STEPS[args.env],
+                       SUMMARY_WINDOW_STEPS[args.env], profile=profile, sumo_args=ssm_args(args), progress=progress)
+    traj, last, metrics, perturber = result.trajectory, result.window, result.metrics, result.perturber
     summary = {
         "env": args.env, "controller": args.controller, "penetration": args.penetration, "seed": args.seed,
         "ring_length_m": getattr(network, "length_m", None) if args.env == "ring" else None,
@@ -207,9 +195,9 @@ def main(argv: list[str] | None = None) -> int:
         "collisions": result.collisions, "overrides": result.overrides,
         "perturbed": perturber is not None,
         "perturbation_events": len(perturber.applied) if perturber is not None else 0,
-        "steps": steps, "wall_s": wall, "flags": metrics.flags(),
+        "steps": steps, "wall_s": result.wall_s, "flags": metrics.flags(),
         "window_start_step": int(last["step"].min()), "window_end_step": int(last["step"].max()) + 1,
-        "vehicle_types": vehicle_types,
+        "vehicle_types": result.vehicle_types,
         **ssm_check(args, last, network.step_length_s),
     }
     summary = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in summary.items()}

@@ -70,8 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from endurl.csc.tracking import default_artifact_root, default_tracking_uri
-    from endurl.experiments.csc_pipeline import obtain_csc
+    from endurl.experiments.tracking.store import default_artifact_root, default_tracking_uri
+    from endurl.experiments.training.csc import obtain_csc
 
     tracking_uri = args.tracking_uri or default_tracking_uri(ROOT)
     artifact_root = args.artifact_root or default_artifact_root(ROOT)

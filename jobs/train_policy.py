@@ -86,8 +86,8 @@ def parse(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse(argv)
     from endurl.rl.config import TrainSpec
+    from endurl.experiments.training.policy import train_and_log
     from endurl.rl.options import TrainOptions
-    from endurl.rl.train import train_policy
 
     options = {"num_envs_per_env_runner": args.num_envs_per_env_runner, "train_batch_size": args.train_batch_size,
                    "minibatch_size": args.minibatch_size, "csc": args.csc, "warmup_steps": args.warmup_steps,
@@ -105,19 +105,18 @@ def main(argv=None) -> int:
         return 2
     out = args.out or ROOT / "results" / "policies" / spec.key()
     if spec.select_seeds:
-        from endurl.experiments.selection import checkpoint_validator
+        from endurl.experiments.protocol.selection import checkpoint_validator
 
         options["validator"] = checkpoint_validator
     uri = None
     if not args.no_mlflow:
         uri = args.tracking_uri or f"sqlite:///{(ROOT / 'mlruns' / 'mlflow.db').resolve()}"
         (ROOT / "mlruns").mkdir(exist_ok=True)
-    result = train_policy(args.policy, env=args.env, penetration=args.penetration, iterations=args.iterations,
-                          num_env_runners=args.num_env_runners, seed=args.seed, reuse=not args.no_reuse,
-                          out_dir=out, cache_dir=args.cache_dir,
-                          mlflow_tracking_uri=uri, mlflow_experiment=args.experiment,
-                          mlflow_artifact_root=(ROOT / "mlruns" / "artifacts") if uri and not args.tracking_uri else None,
-                          echo=lambda m: print(m, flush=True), **options)
+    result = train_and_log(args.policy, env=args.env, penetration=args.penetration, iterations=args.iterations,
+                           num_env_runners=args.num_env_runners, seed=args.seed, reuse=not args.no_reuse,
+                           out_dir=out, cache_dir=args.cache_dir, tracking_uri=uri, experiment=args.experiment,
+                           artifact_root=(ROOT / "mlruns" / "artifacts") if uri and not args.tracking_uri else None,
+                           echo=lambda m: print(m, flush=True), **options)
     print(json.dumps(result.metrics, indent=1, default=str))
     return 0
 

@@ -10,8 +10,9 @@ import typing
 from conftest import ROOT
 
 from endurl.drivers.registry import CONTROLLER_NAMES, CONTROLLERS, TRAINABLE_CONTROLLERS
-from endurl.experiments import reports, schema
-from endurl.experiments.controllers import FACTORIES, controller_names
+from endurl.experiments.protocol.controllers import FACTORIES, controller_names
+from endurl.experiments.reports import tables as reports
+from endurl.experiments.sweeps import schema
 from endurl.sim.networks import NETWORKS
 
 
@@ -51,7 +52,7 @@ def test_report_rows_keep_the_paper_layout():
 
 def test_the_schema_stays_light():
     """Validating a sweep imports no Ray, torch or SUMO (the registry lives in drivers/)."""
-    code = ("import sys, endurl.experiments.schema; "
+    code = ("import sys, endurl.experiments.sweeps.loading; "
             "print(sorted(m for m in ('ray', 'torch', 'libsumo', 'traci', 'mlflow') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT,
                          env={"PYTHONPATH": str(ROOT), "PATH": ""})

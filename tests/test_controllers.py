@@ -11,7 +11,7 @@ from endurl.drivers.controllers import (
     VehicleMemory,
     ring_desired_speed,
 )
-from endurl.experiments.controllers import controller_names, desired_speed, make_controller
+from endurl.experiments.protocol.controllers import controller_names, desired_speed, make_controller
 from endurl.sim.networks import BottleneckNetwork, RingNetwork
 
 INF, NAN = np.inf, np.nan

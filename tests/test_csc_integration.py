@@ -31,14 +31,14 @@ def test_quick_job_logs_a_usable_model(quick_ring):
     assert set(s["class_counts"]["test"]) == {"leaving", "forming", "free_flow", "congested", "undefined", "no_vehicle"}
     code = (
         "import json, sys, mlflow, numpy as np\n"
-        "from endurl.csc.model import CongestionStageClassifier\n"
-        "from endurl.csc.tracking import find_existing_csc\n"
+        "from endurl.experiments.tracking.csc import find_existing_csc\n"
+        "from endurl.experiments.tracking.fetch import load_csc\n"
         "from endurl.csc.train import CSCConfig\n"
         f"uri = {quick_ring['uri']!r}\n"
         "c = mlflow.MlflowClient(uri); run = c.get_run(sys.argv[1])\n"
         "hist = c.get_metric_history(run.info.run_id, 'val_accuracy')\n"
         "arts = [a.path for a in c.list_artifacts(run.info.run_id, 'figures')]\n"
-        "clf = CongestionStageClassifier.load('runs:/' + sys.argv[1] + '/model', tracking_uri=uri)\n"
+        "clf = load_csc('runs:/' + sys.argv[1] + '/model', tracking_uri=uri)\n"
         "found = find_existing_csc(uri, 'ring', CSCConfig.preset('ring', 'quick').key())\n"
         "print(json.dumps({'tags': run.data.tags, 'test_accuracy': run.data.metrics['test_accuracy'],\n"
         "  'epochs': len(hist), 'figures': arts, 'pred': clf.predict(np.full((1, 20), -1, np.float32)).tolist(),\n"
@@ -69,12 +69,12 @@ FORMING_WAVE = r"""
 import json, sys
 import numpy as np
 from endurl.csc.labels import CongestionStage as S
-from endurl.csc.model import CongestionStageClassifier
 from endurl.csc.observation import zone_labels
 from endurl.envs.scenario import Scenario, StepOverride
+from endurl.experiments.tracking.fetch import load_csc
 from endurl.sim.networks import RingNetwork
 
-clf = CongestionStageClassifier.load(sys.argv[1], tracking_uri=sys.argv[2])
+clf = load_csc(sys.argv[1], tracking_uri=sys.argv[2])
 net = RingNetwork(length_m=260.0)
 P = 300  # 30 s: the ring has settled into uniform flow, no wave yet
 rows = []

@@ -8,12 +8,16 @@ import shutil
 import pandas as pd
 import pytest
 
-from endurl.experiments.progress import Progress, format_duration, training_work
-from endurl.experiments.reports import format_cell, main_table, stabilization_table, summarize, write_report
-from endurl.experiments.schema import parse_sweep
-from endurl.experiments.stages import budget_options, build_plan, check_metrics
-from endurl.experiments.sweep import describe_plan, short_error
-from endurl.experiments.tracking import ResultStore
+from endurl.experiments.protocol.request import budget_options
+from endurl.experiments.reports.tables import format_cell, main_table, stabilization_table, summarize
+from endurl.experiments.reports.write import write_report
+from endurl.experiments.sweeps.describe import describe_plan
+from endurl.experiments.sweeps.loading import parse_sweep
+from endurl.experiments.sweeps.plan import build_plan
+from endurl.experiments.sweeps.progress import Progress, format_duration, training_work
+from endurl.experiments.sweeps.recorder import short_error
+from endurl.experiments.sweeps.records import ResultStore
+from endurl.experiments.sweeps.trials import check_metrics
 
 
 # -- progress -------------------------------------------------------------------------------
@@ -145,7 +149,7 @@ def test_cells_from_runs_with_collisions_are_marked_and_counted():
 
 
 def test_companion_table_keeps_every_controller_alone():
-    from endurl.experiments.reports import COMPANION_METRICS
+    from endurl.experiments.reports.tables import COMPANION_METRICS
 
     df = _frame([
         {"env": "ring", "density": 84.615, "controller": c, "penetration": 0.05, "seed": 0,
@@ -219,8 +223,8 @@ def test_write_report_lists_failures(tmp_path):
 
 
 def test_vs_paper_sets_each_cell_beside_idm_and_the_paper():
-    from endurl.experiments.published import direction, main_comparison, published_cell, table_i_comparison
-    from endurl.experiments.reports import LABELS, ROW_NAMES, TABLE_METRICS
+    from endurl.experiments.reports.published import direction, main_comparison, published_cell, table_i_comparison
+    from endurl.experiments.reports.tables import LABELS, ROW_NAMES, TABLE_METRICS
 
     df = _frame([
         {"env": "bottleneck", "inflow": 3600.0, "controller": "idm", "penetration": 0.05, "seed": 0,
@@ -265,7 +269,7 @@ def test_nan_core_metrics_fail_the_trial():
 
 
 def test_budget_options_scale_every_budget():
-    from endurl.experiments import request as R
+    from endurl.experiments.protocol import request as R
 
     assert budget_options("ring", 1.0, 1200.0) == {"stabilization_horizon_s": 1200.0}
     ring = budget_options("ring", 0.1, 1200.0)
@@ -314,7 +318,7 @@ def test_evaluations_of_a_trained_policy_follow_its_training_configuration():
 
 
 def test_robustness_figures_draw_each_metric_against_density_per_penetration(tmp_path):
-    from endurl.experiments.reports import robustness_figures
+    from endurl.experiments.reports.figures import robustness_figures
 
     rows = [{"env": "ring", "density": d, "inflow": None, "controller": c, "penetration": p, "seed": s,
              "ttc_worst_s": d / 10 + s, "war": 0.5} for d in (70, 85, 100) for c in ("idm", "fs")
@@ -332,9 +336,9 @@ def test_robustness_figures_draw_each_metric_against_density_per_penetration(tmp
 
 
 def test_a_policy_directory_is_checked_before_the_sweep_and_found_from_the_root(tmp_path, root):
-    from endurl.experiments.schema import parse_sweep
-    from endurl.experiments.stages import _policy_options
-    from endurl.experiments.tracking import check_policy_paths
+    from endurl.experiments.sweeps.loading import parse_sweep
+    from endurl.experiments.sweeps.policies import check_policy_paths
+    from endurl.experiments.sweeps.trials import _policy_options
 
     data = {"name": "p", "stages": {"evaluate": {"envs": {"ring": {"densities": [85]}}, "controllers": ["rl_local"],
                                                  "penetrations": [0.05], "seeds": [0],

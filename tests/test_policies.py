@@ -146,8 +146,9 @@ def test_read_actor_names_the_file_and_what_is_wrong(tmp_path):
 def test_a_sweep_registers_a_shipped_policy_once_and_models_uri_resolves_it(tmp_path):
     from mlflow import MlflowClient
 
-    from endurl.experiments.tracking import Registry, tracking_uri
-    from endurl.rl.controller import registered_model_dir, resolve_policies
+    from endurl.experiments.tracking.registry import Registry, registered_model_dir
+    from endurl.experiments.tracking.store import tracking_uri
+    from endurl.rl.controller import resolve_policies
 
     ring = _copy_shipped(tmp_path)
     store = tmp_path / "store"

@@ -12,9 +12,11 @@ import pandas as pd
 import pytest
 from conftest import run_job
 
-from endurl.experiments import protocol
-from endurl.experiments.protocol import EvalResult, evaluate, min_stabilizing_rvs, platoon_neighbours
-from endurl.experiments.request import EvaluationRequest
+from endurl.experiments.protocol import measures, phases, run, stabilization
+from endurl.experiments.protocol.phases import platoon_neighbours
+from endurl.experiments.protocol.request import EvaluationRequest
+from endurl.experiments.protocol.run import EvalResult, evaluate
+from endurl.experiments.protocol.stabilization import min_stabilizing_rvs
 from endurl.sim.session import HV, RV, VehicleState, _followers
 
 METRIC_KEYS = ["ttc_worst_s", "drac_worst", "fuel_mpg", "throughput_veh_per_h", "cav", "war", "stable",
@@ -26,7 +28,7 @@ METRIC_KEYS = ["ttc_worst_s", "drac_worst", "fuel_mpg", "throughput_veh_per_h", 
 def no_sumo(monkeypatch):
     def refuse(*a, **k):
         raise AssertionError("SUMO was started before the inputs were validated")
-    monkeypatch.setattr(protocol, "Scenario", refuse)
+    monkeypatch.setattr(run, "Scenario", refuse)
 
 
 @pytest.mark.parametrize("kwargs,field", [
@@ -83,7 +85,7 @@ def test_platoon_neighbours_in_a_ring():
     s = ring_state([RV, RV, RV, HV, HV, HV])  # rv_00 (rear) … rv_02 (front), then hv_03 ahead
     front, lead, follow = platoon_neighbours(s, s.kind == RV)
     assert (s.ids[front], s.ids[lead], s.ids[follow]) == ("rv_02", "hv_03", "hv_05")
-    w = protocol.ring_wave_vehicles(s)
+    w = phases.ring_wave_vehicles(s)
     assert [s.ids[i] for i in w["rvs"]] == ["rv_02", "rv_01", "rv_00"]  # front first
     assert [s.ids[i] for i in w["behind"]] == ["hv_05", "hv_04", "hv_03"]
 
@@ -91,7 +93,7 @@ def test_platoon_neighbours_in_a_ring():
 def test_spread_rvs_measure_war_around_one_rv():
     # RL+L's RVs spread round the ring: WAR is measured on the first RV and the HVs around it
     s = ring_state([RV, HV, HV, RV, HV, HV])
-    w = protocol.ring_wave_vehicles(s)
+    w = phases.ring_wave_vehicles(s)
     assert [s.ids[i] for i in w["rvs"]] == ["rv_00"]
     assert (s.ids[w["lead"]], s.ids[w["follow"]]) == ("hv_01", "hv_05")
     assert [s.ids[i] for i in w["behind"]] == ["hv_05", "hv_04", "rv_03"]
@@ -113,7 +115,7 @@ def test_platoon_without_a_follower_has_no_follow_hv():
     s.follower[1] = -1  # e.g. the last vehicle of a bottleneck lane: nobody behind the RV
     assert platoon_neighbours(s, s.kind == RV) == (1, 2, None)
     none = ring_state([HV, HV])
-    assert protocol.ring_wave_vehicles(none)["lead"] == 1  # no RV: the slot is hv_00
+    assert phases.ring_wave_vehicles(none)["lead"] == 1  # no RV: the slot is hv_00
 
 
 def test_bottleneck_war_vehicle_is_an_rv_behind_a_fast_hv_before_the_merge():
@@ -125,30 +127,30 @@ def test_bottleneck_war_vehicle_is_an_rv_behind_a_fast_hv_before_the_merge():
     s.follower[:], s.follower_gap_m[:] = _followers(s.leader, s.gap_m)
     # rv_01 (x 300): HV ahead at 6 m/s, HV behind → chosen; rv_04 is past the merge (x 600);
     # rv_06's leader drives 2 m/s (not faster than the forced 3 m/s)
-    w = protocol.bottleneck_wave_vehicles(s, any_rv=True)
+    w = phases.bottleneck_wave_vehicles(s, any_rv=True)
     assert (w["lead"], w["rvs"], w["follow"]) == (2, [1], 0)
     s.speed_mps[2] = 3.0
-    assert protocol.bottleneck_wave_vehicles(s, any_rv=True)["lead"] is None
+    assert phases.bottleneck_wave_vehicles(s, any_rv=True)["lead"] is None
 
 
-def window_metrics(**values) -> protocol.WindowMetrics:
-    names = [f.name for f in dataclasses.fields(protocol.WindowMetrics)]
-    return protocol.WindowMetrics(**{n: 1.0 for n in names if n not in values}, **values)
+def window_metrics(**values) -> measures.WindowMetrics:
+    names = [f.name for f in dataclasses.fields(measures.WindowMetrics)]
+    return measures.WindowMetrics(**{n: 1.0 for n in names if n not in values}, **values)
 
 
-def run_metrics(**values) -> protocol.RunMetrics:
+def run_metrics(**values) -> measures.RunMetrics:
     facts = {"stable": False, "time_to_stabilize_s": None, "stable_mean_speed": None, "war": None, "collisions": 0,
              "collision_vehicles": 0, "sumo_collisions": 0, "overrides": 0, "perturbation_events": 0, "n_rv": 1,
              "steps": 10, "wall_s": 0.0}
-    return protocol.RunMetrics(window=window_metrics(), **{**facts, **values})
+    return measures.RunMetrics(window=window_metrics(), **{**facts, **values})
 
 
 def test_summary_is_json_safe():
-    metrics = protocol.RunMetrics(**{**dataclasses.asdict(run_metrics(collisions=np.int64(0))),
+    metrics = measures.RunMetrics(**{**dataclasses.asdict(run_metrics(collisions=np.int64(0))),
                                      "window": window_metrics(ttc_worst_s=float("inf")),
                                      "flags": {"ttc_worst_s": "inf: no RV closed in"}})
-    segments = protocol.Segments(protocol.WarmUp(0, 5), protocol.Settling(5, 10, False, None), None,
-                                 protocol.Window(10, 20))
+    segments = phases.Segments(phases.WarmUp(0, 5), phases.Settling(5, 10, False, None), None,
+                               phases.Window(10, 20))
     r = EvalResult(request=EvaluationRequest.of("ring", "fs", 0.05, 0), metrics=metrics, segments=segments,
                    trajectory=pd.DataFrame())
     s = json.loads(json.dumps(r.summary(), allow_nan=False))
@@ -160,7 +162,7 @@ def test_summary_is_json_safe():
 
 def test_run_metrics_row_is_flat_window_first():
     row = run_metrics(war=0.5).as_dict()
-    names = [f.name for f in dataclasses.fields(protocol.WindowMetrics)]
+    names = [f.name for f in dataclasses.fields(measures.WindowMetrics)]
     assert list(row)[:len(names)] == names and row["war"] == 0.5 and "flags" not in row and "window" not in row
     assert list(row)[len(names):] == ["stable", "time_to_stabilize_s", "stable_mean_speed", "war", "collisions",
                                       "collision_vehicles", "sumo_collisions", "overrides", "perturbation_events",
@@ -184,7 +186,7 @@ def test_min_stabilizing_rvs_searches_upwards(monkeypatch):
             stable=stable, time_to_stabilize_s=100.0 / n_rv if stable else None,
             stable_mean_speed=5.0 if stable else None, war=0.5 if stable else None))
 
-    monkeypatch.setattr(protocol, "evaluate", fake)
+    monkeypatch.setattr(stabilization, "evaluate", fake)
     study = min_stabilizing_rvs("bcm", density=81.0, max_rvs=13)
     assert calls == [1, 2, 3] and study.min_rvs == 3 and study.time_to_stabilize_s == pytest.approx(100 / 3)
     calls.clear()

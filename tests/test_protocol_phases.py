@@ -3,9 +3,9 @@ without SUMO: the phases run over a stand-in scenario whose speeds the test sets
 import numpy as np
 import pytest
 
-from endurl.experiments import protocol
-from endurl.experiments.request import EvaluationRequest
-from endurl.experiments.schema import parse_sweep
+from endurl.experiments.protocol import phases as protocol
+from endurl.experiments.protocol.request import EvaluationRequest
+from endurl.experiments.sweeps.loading import parse_sweep
 from endurl.sim.session import HV, RV, VehicleState, _followers
 
 

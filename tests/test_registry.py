@@ -19,9 +19,11 @@ import yaml
 from conftest import PYTHON, ROOT
 from test_launch_integration import _alive, _descendants
 
-from endurl.experiments.schema import SweepError, parse_sweep
-from endurl.experiments.stages import build_plan
-from endurl.experiments.tracking import CHAMPION, KIND, PARENT, Tracker, resolve_references
+from endurl.experiments.sweeps.loading import parse_sweep
+from endurl.experiments.sweeps.plan import build_plan
+from endurl.experiments.sweeps.schema import SweepError
+from endurl.experiments.tracking.registry import CHAMPION, resolve_references
+from endurl.experiments.tracking.runs import KIND, PARENT, Tracker
 
 LEADER = "endurl-ring-safety-leader"
 
@@ -55,11 +57,11 @@ def train_record(tracker: Tracker, policy_dir: Path, reused: bool) -> dict:
 
 
 def fake_csc(tracker: Tracker) -> dict:
-    """A CSC logged by ``endurl.csc.tracking.log_csc_run`` into the tracker's experiment (an
+    """A CSC logged by ``endurl.experiments.tracking.csc.log_csc_run`` into the tracker's experiment (an
     untrained network, a few samples; tags ``stage=csc``, ``env``: the train stage's ``csc: auto``
     finds it) and the driver's record of its train trial."""
     from endurl.csc.model import CongestionStageClassifier, CSCNet
-    from endurl.csc.tracking import log_csc_run
+    from endurl.experiments.tracking.csc import log_csc_run
     from endurl.csc.train import CSCConfig, CSCTrainResult
 
     rng = np.random.default_rng(0)
@@ -82,7 +84,7 @@ def fake_csc(tracker: Tracker) -> dict:
 
 def test_csc_is_a_version_with_its_dataset_key_budget_and_lineage_and_loads_from_the_registry(lab):
     from endurl.csc.model import CongestionStageClassifier
-    from endurl.rl.controller import registered_model_dir
+    from endurl.experiments.tracking.registry import registered_model_dir
 
     _, t = lab
     rec = fake_csc(t)
@@ -107,7 +109,9 @@ def test_csc_is_a_version_with_its_dataset_key_budget_and_lineage_and_loads_from
 
 
 def test_policy_versions_one_per_trained_policy_never_one_per_reuse(lab):
-    from endurl.rl.controller import registered_model_dir, resolve_policies
+    from endurl.experiments.tracking.fetch import local_policy
+    from endurl.experiments.tracking.registry import registered_model_dir
+    from endurl.rl.controller import resolve_policies
 
     root, t = lab
     policy = fake_policy(root, "ring-endurl_safety-leader-p5-aaaa", csc="runs:/0123/csc/csc_state.pt")
@@ -126,7 +130,7 @@ def test_policy_versions_one_per_trained_policy_never_one_per_reuse(lab):
     for ref in (f"models:/{LEADER}@champion", f"models:/{LEADER}/{mv.version}"):
         d = registered_model_dir(ref, t.uri)
         assert json.loads((d / "policy.json").read_text())["key"] == policy.name
-        assert resolve_policies("endurl_safety", "ring", ref, tracking_uri=t.uri) == {"leader": d}
+        assert resolve_policies("endurl_safety", "ring", local_policy(ref, t.uri)) == {"leader": d}
     used = {"policies": {"leader": {"key": policy.name, "csc": None}}, "pinned": f"{LEADER}/{retrained.version}"}
     assert t.registry.describe_used(used) == {"policy.leader": f"{LEADER}/{retrained.version}",
                                               "csc": "none (ground-truth labels)"}
@@ -139,7 +143,7 @@ def _sweep(store: Path, results: Path, name: str, policy: str) -> dict:
 
 
 def test_references_are_pinned_and_bad_ones_refused_before_anything_starts(lab, tmp_path):
-    from endurl.experiments.sweep import run_sweep
+    from endurl.experiments.sweeps.driver import run_sweep
 
     root, t = lab
     if not t.client.search_model_versions(f"name = '{LEADER}'"):

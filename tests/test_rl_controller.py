@@ -62,7 +62,7 @@ def test_factory_rejects_unknown_options_and_the_wrong_environment():
 
 
 def test_learned_controllers_are_registered():
-    from endurl.experiments.controllers import controller_names
+    from endurl.experiments.protocol.controllers import controller_names
 
     assert {"endurl_safety", "endurl_efficiency", "rl_local", "rl_global"} <= set(controller_names())
 
@@ -81,7 +81,7 @@ def test_train_stage_finds_the_csc_its_sweep_trained_or_reused(tmp_path):
     train stage must follow it to the run that holds the classifier."""
     from mlflow import MlflowClient
 
-    from endurl.rl.train import find_csc
+    from endurl.experiments.tracking.csc import find_csc
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     c = MlflowClient(uri)

@@ -14,7 +14,7 @@ import numpy as np
 def main(tmp):
     import ray
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    from endurl.rl.train import train_policy
+    from endurl.experiments.training.policy import train_and_log as train_policy  # figures included
     tiny = dict(num_envs_per_env_runner=2, train_batch_size=400, minibatch_size=100, warmup_steps=50,
                 horizon_steps=200, cache_dir=str(tmp / "cache"), echo=lambda m: None)
     out = {}
@@ -90,7 +90,7 @@ def main(tmp):
     out["retrained_same"] = bool(np.array_equal(last_actions("leader_anew"), last_actions("leader")))
     out["rerun_same"] = bool(np.array_equal(last_actions("cut"), last_actions("leader")))
     # the protocol's validator runs SUMO in the training process, beside the live algorithm
-    from endurl.experiments.selection import ring_checkpoint_validator
+    from endurl.experiments.protocol.selection import ring_checkpoint_validator
     short = dict(warmup_steps=300, stabilization_horizon_s=15, window_s=10, response_s=5)
     real = train_policy("endurl_safety", iterations=1, out_dir=tmp / "validated", select_seeds=[3],
                         validator=lambda spec: ring_checkpoint_validator("endurl_safety", [3], 260.0, **short), **tiny)
@@ -327,7 +327,7 @@ from pathlib import Path
 def main(tmp):
     import ray
     from endurl.envs.ring_platoon import follower_agent_ids
-    from endurl.rl.train import _ensure_ray
+    from endurl.rl.loop import _ensure_ray
     _ensure_ray(2)  # as train_policy starts Ray outside a sweep: its workers get the fixed hash seed
 
     @ray.remote

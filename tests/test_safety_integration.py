@@ -17,7 +17,7 @@ BCM_RING = """
 import json
 from endurl.envs.rollout import rollout
 from endurl.envs.scenario import Scenario
-from endurl.experiments.controllers import make_controller
+from endurl.experiments.protocol.controllers import make_controller
 from endurl.metrics.safety import collision_counts
 from endurl.sim.networks import RingNetwork
 

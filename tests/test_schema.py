@@ -8,8 +8,9 @@ import pytest
 import yaml
 from conftest import ROOT, run_job
 
-from endurl.experiments.schema import SweepError, load_sweep, parse_sweep
-from endurl.experiments.stages import build_plan, trial_key
+from endurl.experiments.sweeps.loading import load_sweep, parse_sweep
+from endurl.experiments.sweeps.plan import build_plan, trial_key
+from endurl.experiments.sweeps.schema import SweepError
 
 BASE = {
     "name": "t",
@@ -169,8 +170,8 @@ def test_trial_keys_are_readable_stable_and_change_with_any_parameter():
 
 def test_stage_not_implemented_is_refused_before_anything_starts(tmp_path, monkeypatch):
     """An enabled stage whose code has not landed stops the sweep before any directory, store or Ray."""
-    from endurl.experiments import stages
-    from endurl.experiments.sweep import run_sweep
+    from endurl.experiments.sweeps import plan as stages
+    from endurl.experiments.sweeps.driver import run_sweep
 
     data = with_("stages.train", {"policies": ["endurl_safety"], "envs": ["ring"]})
     data["results_dir"] = str(tmp_path / "results")
@@ -217,7 +218,7 @@ def test_launcher_rejects_bad_sweeps_fast_with_one_line(tmp_path, edit, field):
 def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_grids():
     """docs/method.md §7: CSC collection + evaluation + stabilisation (+ PPO training episodes, each a
     full SUMO run, counted once per distinct policy) ≥ 1500."""
-    from endurl.experiments.sweep import simulation_runs, training_env_steps
+    from endurl.experiments.sweeps.describe import simulation_runs, training_env_steps
 
     paper = load_sweep(ROOT / "tune_configs" / "paper.yaml")
     runs = simulation_runs(build_plan(paper, check_available=False))

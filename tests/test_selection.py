@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from endurl.experiments.selection import selection_score
+from endurl.experiments.protocol.selection import selection_score
 
 
 def run(stable=True, war=0.9, ttc=6.0, speed=4.0):
@@ -70,7 +70,7 @@ def clean(extra=None, **kw):
 
 
 def test_a_platoon_checkpoint_must_be_clean_and_keep_its_gaps():
-    from endurl.experiments.selection import platoon_selection_score
+    from endurl.experiments.protocol.selection import platoon_selection_score
 
     ok = platoon_selection_score([clean(war=0.85), clean(war=0.95)], [IDM, IDM])
     assert ok["score"] == pytest.approx(1.9) and ok["min_gap_rv_behind_rv_m"] == 3.0
@@ -83,7 +83,7 @@ def test_a_platoon_checkpoint_must_be_clean_and_keep_its_gaps():
 
 
 def test_an_efficiency_checkpoint_scores_its_throughput_over_idms():
-    from endurl.experiments.selection import efficiency_selection_score
+    from endurl.experiments.protocol.selection import efficiency_selection_score
 
     idm = {"throughput_veh_per_h": 1000.0}
     fast = [clean({"throughput_veh_per_h": 1300.0}), clean({"throughput_veh_per_h": 1100.0})]
@@ -94,7 +94,7 @@ def test_an_efficiency_checkpoint_scores_its_throughput_over_idms():
 
 
 def test_rl_local_checkpoints_must_also_stabilise_the_ring():
-    from endurl.experiments.selection import efficiency_selection_score
+    from endurl.experiments.protocol.selection import efficiency_selection_score
 
     idm = {"throughput_veh_per_h": 1000.0}
     runs = [clean({"throughput_veh_per_h": 1050.0}), clean({"throughput_veh_per_h": 1050.0}, stable=False)]
@@ -108,7 +108,7 @@ def test_rl_local_checkpoints_must_also_stabilise_the_ring():
 def test_the_selection_figure_draws_whatever_criterion_ran(tmp_path):
     import pandas as pd
 
-    from endurl.rl.train import selection_figure
+    from endurl.viz.training import selection_figure
 
     for rows in ([{"iteration": 10, "score": None, "throughput_ratio": 1.3, "override_share_max": 0.14}],
                  [{"iteration": 5, "score": 1.0}]):
@@ -125,7 +125,7 @@ BN_IDM = bn(flow=1700.0, drac=3.2)  # the human baseline at 3600 veh/h on a vali
 
 
 def test_bottleneck_throughput_checkpoints_score_their_outflow_over_idms_when_collision_free():
-    from endurl.experiments.selection import bottleneck_selection_score as score
+    from endurl.experiments.protocol.selection import bottleneck_selection_score as score
 
     out = score([bn(flow=1870.0), bn(flow=2040.0)], [BN_IDM] * 2)
     assert out["score"] == pytest.approx(1955 / 1700) and out["note"] == "eligible"
@@ -134,7 +134,7 @@ def test_bottleneck_throughput_checkpoints_score_their_outflow_over_idms_when_co
 
 
 def test_bottleneck_safety_checkpoints_must_keep_the_road_moving_and_rank_by_drac():
-    from endurl.experiments.selection import bottleneck_selection_score as score
+    from endurl.experiments.protocol.selection import bottleneck_selection_score as score
 
     stopped = score([bn(flow=300.0, drac=0.5)] * 2, [BN_IDM] * 2, kind="safety")  # standing still: safe but useless
     assert stopped["score"] is None and "throughput 0.18 × IDM's < 0.9" in stopped["note"]
@@ -154,7 +154,7 @@ def test_bottleneck_safety_checkpoints_must_keep_the_road_moving_and_rank_by_dra
 
 
 def test_bottleneck_policies_select_on_validation_seeds_with_the_bottleneck_protocol(monkeypatch):
-    from endurl.experiments import selection
+    from endurl.experiments.protocol import selection
     from endurl.rl.config import TrainSpec
 
     jobs = []
@@ -174,7 +174,7 @@ def test_bottleneck_policies_select_on_validation_seeds_with_the_bottleneck_prot
 
 
 def test_a_platoon_earns_the_bonus_only_with_a_mean_worst_ttc_of_4_s():
-    from endurl.experiments.selection import platoon_selection_score
+    from endurl.experiments.protocol.selection import platoon_selection_score
 
     # safe on every seed against IDM's 2.2 s, WAR above 0.8, but the platoon leader's TTC 3 s < 4 s
     close = platoon_selection_score([clean(war=0.9, ttc=3.0), clean(war=0.9, ttc=3.2)], [IDM, IDM])
@@ -186,7 +186,7 @@ def test_a_platoon_earns_the_bonus_only_with_a_mean_worst_ttc_of_4_s():
 
 
 def test_a_follower_validated_at_several_platoon_sizes_must_pass_at_each():
-    from endurl.experiments.selection import at_each_penetration
+    from endurl.experiments.protocol.selection import at_each_penetration
 
     def fixed(score, note="eligible", war=0.9):
         return lambda policy_dir: {"score": score, "war_mean": war, "note": note}
@@ -201,7 +201,7 @@ def test_a_follower_validated_at_several_platoon_sizes_must_pass_at_each():
 
 
 def test_a_follower_is_validated_at_the_sizes_it_asks_for_and_never_alone():
-    from endurl.experiments.selection import checkpoint_validator
+    from endurl.experiments.protocol.selection import checkpoint_validator
     from endurl.rl.config import TrainSpec
 
     with pytest.raises(ValueError, match=r"select_penetrations: \[0.05\] put one RV on the ring"):
@@ -216,7 +216,7 @@ def test_the_selection_figure_draws_one_line_per_platoon_size(tmp_path, monkeypa
     import matplotlib.pyplot as plt
     import pandas as pd
 
-    from endurl.rl.train import selection_figure
+    from endurl.viz.training import selection_figure
 
     rows = [{"iteration": i, "score": s, "war_mean_p20": 0.9, "war_mean_p60": 0.6, "ttc_worst_mean_s_p20": 5.0,
              "idm_ttc_worst_mean_s_p20": 1.0} for i, s in ((5, None), (10, 1.4))]

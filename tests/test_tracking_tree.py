@@ -12,7 +12,8 @@ import subprocess
 import pytest
 from conftest import ROOT
 
-from endurl.experiments.tracking import BUILD_LINEAGE, KIND, NOTE, PARENT, Tracker, lineage_tags
+from endurl.experiments.tracking.lineage import BUILD_LINEAGE, lineage_tags
+from endurl.experiments.tracking.runs import KIND, NOTE, PARENT, Tracker
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,9 @@ from endurl.envs.rewards import ACCEL_CHARGES, FOLLOWER_REWARDS, FORMING_PENALTI
 from endurl.envs.rewards import FOLLOWER_TIME_HEADWAY_S as REWARDS_FOLLOWER_TIME_HEADWAY_S
 from endurl.envs.rewards import RL_LOCAL_ACCEL_WEIGHT as REWARDS_LOCAL_ACCEL_WEIGHT
 from endurl.envs.rewards import SAFETY_SPEED_WEIGHT as REWARDS_SAFETY_SPEED_WEIGHT
-from endurl.experiments.schema import PPOOptions, SweepError, TrainStage, parse_sweep
-from endurl.experiments.stages import plan_train
+from endurl.experiments.sweeps.loading import parse_sweep
+from endurl.experiments.sweeps.plan import plan_train
+from endurl.experiments.sweeps.schema import PPOOptions, SweepError, TrainStage
 from endurl.metrics.safety import CRITICAL_TTC_S
 from endurl.rl.config import TrainSpec
 from endurl.rl.options import (
@@ -317,9 +318,9 @@ def test_cli_has_a_flag_per_option_and_passes_only_those_given(monkeypatch):
         seen.update(kwargs, policy=policy)
         raise SystemExit(0)
 
-    import endurl.rl.train
+    import endurl.experiments.training.policy
 
-    monkeypatch.setattr(endurl.rl.train, "train_policy", fake_train_policy)
+    monkeypatch.setattr(endurl.experiments.training.policy, "train_and_log", fake_train_policy)
     with pytest.raises(SystemExit):
         job.main(["--policy", "endurl_safety", "--penetration", "0.2", "--follower-reward", "headway", "--no-mlflow",
                   "--out", "unused"])

@@ -1,12 +1,12 @@
-"""The sweep's trial recorder (endurl.experiments.sweep.TrialRecorder) driven by hand, as Tune
+"""The sweep's trial recorder (endurl.experiments.sweeps.recorder.TrialRecorder) driven by hand, as Tune
 would call it, with fake trials, a fake driver and a fake clock: no Ray, no MLflow."""
 from __future__ import annotations
 
 from types import SimpleNamespace
 
-from endurl.experiments.progress import Progress
-from endurl.experiments.stages import Trial
-from endurl.experiments.sweep import HEARTBEAT_S, TrialRecorder
+from endurl.experiments.sweeps.plan import Trial
+from endurl.experiments.sweeps.progress import Progress
+from endurl.experiments.sweeps.recorder import HEARTBEAT_S, TrialRecorder
 
 
 class FakeTracker:
