@@ -1,7 +1,7 @@
 # The bottleneck's learned RVs (docs/method.md §5, §3): EnduRL's dispersed safety+stability and
 # efficiency RVs (one shared policy per kind, every RV an agent) and RL+G, each trained at 20 %
 # and 3600 veh/h for a budget of env steps and kept at its best checkpoint on the validation
-# seeds 1000-1001 (never the evaluation's 0-1; endurl/experiments/selection.py: no collision,
+# seeds 1000-1001 (never the evaluation's 0-1; endurl/experiments/protocol/selection.py: no collision,
 # safety+stability at ≥ 0.9 × IDM's throughput), then the perturbed protocol at 5-60 % against
 # IDM. Results: results/bottleneck-rl/ (a copy of one run is in docs/results/bottleneck-rl/).
 #

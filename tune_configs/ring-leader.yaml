@@ -8,7 +8,7 @@
 # Budget: 250 PPO iterations of 9000 env steps (two 4500-step episodes) with 16 sub-envs (2.25 M
 # steps). Every 20 iterations (and the last) the checkpoint, the policy alone, runs the perturbed
 # protocol on the validation seeds 1000-1003 (never the evaluation's 0-2) and the policy keeps the
-# best one (endurl/experiments/selection.py).
+# best one (endurl/experiments/protocol/selection.py).
 # Where the recipe leaves the paper's settings (docs/rl.md says what each choice fixed):
 # - initial_action_std 0.3 m/s²: RLlib starts a Gaussian policy at std 3 m/s² on ±3 m/s², whose
 #   noise alone costs ~10 per step under the −4|a| penalty, so the policy learns to crawl;
