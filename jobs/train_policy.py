@@ -85,8 +85,8 @@ def parse(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse(argv)
-    from endurl.rl.config import TrainSpec
     from endurl.experiments.training.policy import train_and_log
+    from endurl.rl.config import TrainSpec
     from endurl.rl.options import TrainOptions
 
     options = {"num_envs_per_env_runner": args.num_envs_per_env_runner, "train_batch_size": args.train_batch_size,

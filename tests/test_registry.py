@@ -61,8 +61,8 @@ def fake_csc(tracker: Tracker) -> dict:
     untrained network, a few samples; tags ``stage=csc``, ``env``: the train stage's ``csc: auto``
     finds it) and the driver's record of its train trial."""
     from endurl.csc.model import CongestionStageClassifier, CSCNet
-    from endurl.experiments.tracking.csc import log_csc_run
     from endurl.csc.train import CSCConfig, CSCTrainResult
+    from endurl.experiments.tracking.csc import log_csc_run
 
     rng = np.random.default_rng(0)
     config = CSCConfig.preset("ring", "quick")

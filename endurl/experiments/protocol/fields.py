@@ -68,8 +68,11 @@ Seed = Annotated[int, Field(ge=0, lt=2**31)]
 Seeds = Annotated[list[Seed], Field(min_length=1), AfterValidator(_unique)]
 
 
+STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    model_config = STRICT
 
 
 # -- errors as lines ----------------------------------------------------------------------------

@@ -14,7 +14,12 @@ from endurl.experiments.protocol.phases import Segments
 from endurl.experiments.protocol.request import EvaluationRequest
 from endurl.metrics import safety
 from endurl.metrics.fuel import fleet_fuel_economy_mpg, fuel_economy_mpg
-from endurl.metrics.stability import cav_vehicle, controller_acceleration_variation, stabilization, wave_attenuation_ratio
+from endurl.metrics.stability import (
+    cav_vehicle,
+    controller_acceleration_variation,
+    stabilization,
+    wave_attenuation_ratio,
+)
 from endurl.metrics.traffic import (
     exit_throughput_veh_per_h,
     mean_speed,

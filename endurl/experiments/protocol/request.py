@@ -17,7 +17,16 @@ from pydantic import ConfigDict, Field, ValidationError, ValidationInfo, field_v
 
 from endurl.drivers.perturbation import PerturbationProfile
 from endurl.envs.scenario import BOTTLENECK_WARMUP_STEPS, RING_WARMUP_STEPS, ring_rv_count
-from endurl.experiments.protocol.fields import Density, EnvName, FieldError, Inflow, Seed, Share, Strict, validation_errors
+from endurl.experiments.protocol.fields import (
+    Density,
+    EnvName,
+    FieldError,
+    Inflow,
+    Seed,
+    Share,
+    Strict,
+    validation_errors,
+)
 from endurl.metrics.stability import STABLE_RUN_STEPS
 from endurl.sim.networks import (
     BOTTLENECK_INFLOW_VEH_PER_H,

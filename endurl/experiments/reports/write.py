@@ -5,7 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from endurl.experiments.reports import published
-from endurl.experiments.reports.figures import copy_run_figures, metric_figures, robustness_figures, stabilization_figure
+from endurl.experiments.reports.figures import (
+    copy_run_figures,
+    metric_figures,
+    robustness_figures,
+    stabilization_figure,
+)
 from endurl.experiments.reports.files import atomic_write_text
 from endurl.experiments.reports.tables import (
     COMPANION_METRICS,

@@ -6,6 +6,7 @@ import time
 from collections.abc import Callable
 from contextlib import suppress
 from pathlib import Path
+
 from endurl.experiments.sweeps.plan import Trial
 from endurl.experiments.sweeps.progress import Progress, training_work
 

@@ -20,7 +20,7 @@ import re
 from copy import copy
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, Field, create_model, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, Field, create_model, field_validator, model_validator
 
 from endurl.drivers.registry import (
     CLASSIC_CONTROLLERS,
@@ -32,6 +32,7 @@ from endurl.drivers.registry import (
     policy_of,
 )
 from endurl.experiments.protocol.fields import (
+    STRICT,
     Density,
     EnvName,
     FieldError,
@@ -39,7 +40,6 @@ from endurl.experiments.protocol.fields import (
     Penetration,
     Seed,
     Seeds,
-    Strict,
     _unique,
 )
 from endurl.experiments.protocol.request import EvaluationRequest, budget_options
@@ -51,6 +51,13 @@ ControllerName = Literal[CONTROLLER_NAMES]
 # what the train stage trains; a filter such as endurl_safety_shielded drives a trained policy
 TrainableName = Literal[TRAINABLE_CONTROLLERS]
 LearnedControllerName = Literal[LEARNED_CONTROLLERS]
+
+
+class Strict(BaseModel):
+    """The base of the sweep file's models: the evaluation request's rules (unknown keys refused,
+    strict types, frozen: :data:`endurl.experiments.protocol.fields.STRICT`)."""
+
+    model_config = STRICT
 
 
 class SweepError(ValueError):
