@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from endurl.experiments.sweeps.schema import Sweep
-from endurl.experiments.tracking.registry import SHIPPED
+from endurl.experiments.tracking.registry import SHIPPED, named_policies
 
 
 def local_policy_path(ref: str, root: Path) -> Path | None:
@@ -26,14 +26,10 @@ def local_policy_path(ref: str, root: Path) -> Path | None:
 def local_policy_dirs(sweep, root: Path) -> list[tuple[str, str, Path]]:
     """``(field: reference, controller, directory)`` of every policy directory the sweep's stages name."""
     out = []
-    for stage_name in ("evaluate", "stability"):
-        stage = getattr(sweep.stages, stage_name)
-        if stage is None or not stage.enabled:
-            continue
-        for controller, ref in stage.policies.items():
-            path = local_policy_path(ref, root)
-            if path is not None:
-                out.append((f"stages.{stage_name}.policies.{controller}: {ref}", controller, path))
+    for field, controller, ref in named_policies(sweep):
+        path = local_policy_path(ref, root)
+        if path is not None:
+            out.append((f"{field}: {ref}", controller, path))
     return out
 
 

@@ -268,17 +268,23 @@ class Registry:
         return mv, new
 
 
-def model_references(sweep) -> list[tuple[str, str, str]]:
-    """``(field, controller, reference)`` for every ``models:/`` policy the sweep names."""
+def named_policies(sweep) -> list[tuple[str, str, str]]:
+    """``(field, controller, reference)`` for every policy the enabled stages of ``sweep`` name
+    (``stages.evaluate.policies``, ``stages.stability.policies``)."""
     out = []
     for stage_name in ("evaluate", "stability"):
         stage = getattr(sweep.stages, stage_name)
         if stage is None or not stage.enabled:
             continue
-        for controller, ref in stage.policies.items():
-            if str(ref).startswith("models:"):
-                out.append((f"stages.{stage_name}.policies.{controller}", controller, str(ref)))
+        out += [(f"stages.{stage_name}.policies.{controller}", controller, ref)
+                for controller, ref in stage.policies.items()]
     return out
+
+
+def model_references(sweep) -> list[tuple[str, str, str]]:
+    """``(field, controller, reference)`` for every ``models:/`` policy the sweep names."""
+    return [(field, controller, str(ref)) for field, controller, ref in named_policies(sweep)
+            if str(ref).startswith("models:")]
 
 
 def resolve_references(sweep, store_dir: Path) -> dict[str, str]:
