@@ -184,9 +184,9 @@ def test_keys_of_cached_policies_stay_as_they_were():
     ({"controller": "rl_local", "penetration": 0.2, "perturb": True}, "ring-rl_local-local-p5-d301df316c"),
     ({"controller": "rl_local", "penetration": 0.2, "initial_action_std": 0.3}, "ring-rl_local-local-p5-438efc443e"),
     ({"controller": "endurl_efficiency", "env": "bottleneck", "penetration": 0.4},
-     "bottleneck-endurl_efficiency-dispersed-p40-a5e214a932"),  # dispersed format 4: the fleet sampler
+     "bottleneck-endurl_efficiency-dispersed-p40-eca2a20554"),  # the fleet sampler: 8 sub-envs, 10,400-step batches
     ({"controller": "endurl_efficiency", "env": "bottleneck", "penetration": 0.4, "iterations": 7, "seed": 3},
-     "bottleneck-endurl_efficiency-dispersed-p40-abc572aad7"),
+     "bottleneck-endurl_efficiency-dispersed-p40-75148f745e"),
     ({"controller": "rl_global", "env": "bottleneck"}, "bottleneck-rl_global-global-p5-002ccb9b6b"),
     ({"controller": "rl_global", "env": "bottleneck", "penetration": 0.1, "reward_scale": 0.05},
      "bottleneck-rl_global-global-p10-2f9f5f8e62"),

@@ -16,10 +16,6 @@ results_dir: results
 ray:
   cpus_per_trial: 1
 stages:
-  csc:
-    enabled: false
-  train:
-    enabled: false
   evaluate:
     protocol: perturbed
     envs:

@@ -41,7 +41,7 @@ from endurl.drivers.base import RVInputs, safe_approach
 from endurl.drivers.registry import LEARNED_CONTROLLERS, controller_envs, policy_of
 from endurl.envs.adapters import DesiredSpeedCells, DispersedAdapter, FollowerAdapter, LeaderAdapter, LocalAdapter
 from endurl.envs.observations import platoon_order
-from endurl.rl.policy import POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
+from endurl.rl.policy import ACTOR_FILE, CHECKPOINT_DIR, POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
 
 BOTTLENECK_ROLES = ("dispersed", "global")
 OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri")
@@ -113,11 +113,14 @@ def registered_model_dir(reference: str, tracking_uri: str | None = None) -> Pat
 
 
 def _policy_dir(path: Path) -> Path | None:
-    """``path`` itself, or the ``policy`` directory of a training output / trial directory."""
-    for d in (path, path / "policy"):
-        if (d / POLICY_FILE).is_file():  # what else it holds: read_policy_info
+    """``path`` itself, or the ``policy`` directory of a training output / trial directory: the
+    first holding ``policy.json`` with its actor or checkpoint, else the first holding
+    ``policy.json`` (read_policy_info then names the file it lacks)."""
+    candidates = [d for d in (path, path / "policy") if (d / POLICY_FILE).is_file()]
+    for d in candidates:
+        if (d / ACTOR_FILE).is_file() or (d / CHECKPOINT_DIR).is_dir():
             return d
-    return None
+    return candidates[0] if candidates else None
 
 
 def _from_trials(controller: str, env_name: str, trials_dir: Path, penetration: float | None = None) -> dict[str, Path]:
