@@ -4,7 +4,7 @@
     python jobs/ship_policies.py results/ring-rl --out policies/ring
     python jobs/ship_policies.py results/bottleneck-rl --out policies/bottleneck
 
-Each finished train trial's kept policy becomes ``<out>/<name>/`` with ``policy.json``,
+Each finished train trial's kept policy (the last finished of each name) becomes ``<out>/<name>/`` with ``policy.json``,
 ``actor.npz`` (endurl/rl/policy.py) and the CSC it observes with. ``policy.json`` gains the
 observation and action spaces, the action mapping, the git commit the policy was trained at
 (its MLflow training run's lineage), the trial it came from and a check: a fixed observation and
@@ -63,6 +63,13 @@ def main(argv=None) -> int:
     if not found:
         print(f"{args.results}: no finished train trials", file=sys.stderr)
         return 2
+    # a results directory keeps the trials of earlier recipes too: per name, the last one finished
+    newest: dict[str, tuple] = {}
+    for item in found:
+        name = shipped_name(json.loads((item[1] / "policy.json").read_text()))
+        if name not in newest or str(item[2].get("ended_at")) > str(newest[name][2].get("ended_at")):
+            newest[name] = item
+    found = sorted(newest.values(), key=lambda item: item[0].name)
     shipped: dict[str, Path] = {}
     followers = []
     for trial, pdir, rec in found:
