@@ -340,14 +340,14 @@ def test_a_policy_directory_is_checked_before_the_sweep_and_found_from_the_root(
     from endurl.experiments.sweeps.policies import check_policy_paths
     from endurl.experiments.sweeps.trials import _policy_options
 
-    data = {"name": "p", "stages": {"evaluate": {"envs": {"ring": {"densities": [85]}}, "controllers": ["rl_local"],
+    data = {"name": "p", "stages": {"evaluate": {"envs": {"ring": {"densities": [85]}}, "controllers": ["endurl_safety"],
                                                  "penetrations": [0.05], "seeds": [0],
-                                                 "policies": {"rl_local": "results/.policies/mine"}}}}
+                                                 "policies": {"endurl_safety": "results/.policies/mine"}}}}
     sweep = parse_sweep(data, "p.yaml")
-    with pytest.raises(ValueError, match=r"^stages\.evaluate\.policies\.rl_local: results/\.policies/mine: there is no"):
+    with pytest.raises(ValueError, match=r"^stages\.evaluate\.policies\.endurl_safety: results/\.policies/mine: there is no"):
         check_policy_paths(sweep, tmp_path)
     (tmp_path / "results" / ".policies").mkdir(parents=True)
-    shutil.copytree(root / "policies" / "ring" / "rl-local", tmp_path / "results" / ".policies" / "mine")
+    shutil.copytree(root / "policies" / "ring" / "safety-leader", tmp_path / "results" / ".policies" / "mine")
     check_policy_paths(sweep, tmp_path)  # now it exists (and its files are whole: tests/test_policies.py)
     # the trial runs in its own directory: the relative path is taken from the sweep's root
     options = _policy_options({"policy": "results/.policies/mine"}, {"root": str(tmp_path)})

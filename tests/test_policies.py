@@ -88,9 +88,14 @@ print("RESULT" + json.dumps({{"rvs": m["n_rv"], "speed": m["mean_speed"], "colli
 
 
 def _copy_shipped(tmp_path: Path) -> Path:
+    """A shipped leader and a follower behind it (the leader's actor under a follower's
+    policy.json: what the checks read is the same files)."""
     dst = tmp_path / "policies" / "ring"
-    for name in ("safety-leader", "safety-follower"):
-        shutil.copytree(SHIPPED / "ring" / name, dst / name)
+    shutil.copytree(SHIPPED / "ring" / "safety-leader", dst / "safety-leader")
+    shutil.copytree(SHIPPED / "ring" / "safety-leader", dst / "safety-follower")
+    meta = json.loads((dst / "safety-follower" / POLICY_FILE).read_text())
+    meta.update(role="follower", leader="../safety-leader", key=meta["key"].replace("leader", "follower"))
+    (dst / "safety-follower" / POLICY_FILE).write_text(json.dumps(meta))
     return dst
 
 
