@@ -105,8 +105,6 @@ def _sweep(tmp_path: Path, follower: Path) -> Path:
 tracking: {{store: {tmp_path / 'store'}}}
 results_dir: {tmp_path / 'results'}
 stages:
-  csc: {{enabled: false}}
-  train: {{enabled: false}}
   evaluate:
     envs: {{ring: {{densities: [84.615]}}}}
     controllers: [endurl_safety]
