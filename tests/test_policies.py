@@ -20,7 +20,7 @@ def test_the_shipped_set_is_what_its_readme_lists_and_within_10_mb():
     import re
 
     names = {f"{p.parent.name}/{p.name}" for p in SHIPPED_DIRS}
-    listed = set(re.findall(r"^\| `((?:ring|bottleneck)/[\w-]+)` \|", (SHIPPED / "README.md").read_text(), re.M))
+    listed = set(re.findall(r"^\| `((?:ring|bottleneck)/[\w-]+)` \|", (SHIPPED / "README.md").read_text(), re.MULTILINE))
     assert listed and names == listed
     size = sum(f.stat().st_size for f in SHIPPED.rglob("*") if f.is_file())
     assert size <= MAX_SHIPPED_BYTES
@@ -59,15 +59,25 @@ def test_a_loaded_actor_equals_rllibs_module_bit_for_bit(tmp_path):
     module.save_to_path(str(d / "checkpoint" / "learner_group" / "learner" / "rl_module" / MODULE_ID["leader"]))
     (d / POLICY_FILE).write_text(json.dumps({"controller": "endurl_safety", "role": "leader", "module_id":
                                              MODULE_ID["leader"], "obs_size": 9}))
-    policy = load_policy(d)  # no actor.npz yet: read from the checkpoint once, and written beside it
-    assert (d / ACTOR_FILE).is_file()
-    again = load_policy(d)
+    from endurl.rl.policy import export_actor, read_policy_info
+
+    state = torch.random.get_rng_state()
+    export_actor(read_policy_info(d))  # what training writes beside its kept checkpoint
+    assert torch.equal(torch.random.get_rng_state(), state)  # training's random state untouched
+    shipped = tmp_path / "shipped"  # policy.json + actor.npz only: no RLlib checkpoint
+    shipped.mkdir()
+    for f in (POLICY_FILE, ACTOR_FILE):
+        shutil.copy(d / f, shipped / f)
+    from_checkpoint = load_policy(d)  # RLlib's module, built as training builds it
+    state = torch.random.get_rng_state()
+    from_actor = load_policy(shipped)
+    assert torch.equal(torch.random.get_rng_state(), state)  # loading the shipped actor draws nothing
     for n in (1, 5, 64, 257):
         obs = np.random.default_rng(n).normal(size=(n, 9)).astype(np.float32)
         with torch.no_grad():
             ref = module.forward_inference({"obs": torch.from_numpy(obs)})["action_dist_inputs"].numpy()
-        assert np.array_equal(policy.dist_inputs(obs), ref) and np.array_equal(again.dist_inputs(obs), ref)
-        assert np.array_equal(policy.normalized_actions(obs), ref[:, :1])
+        assert np.array_equal(from_actor.dist_inputs(obs), ref) and np.array_equal(from_checkpoint.dist_inputs(obs), ref)
+        assert np.array_equal(from_actor.normalized_actions(obs), ref[:, :1])
 
 
 def test_a_shipped_policy_drives_a_short_real_sumo_evaluation():

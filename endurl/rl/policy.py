@@ -12,12 +12,11 @@ A **policy directory** holds::
 
 The actor is RLlib's default PPO network (endurl/rl/config.py ``model_config``): linear layers
 with tanh between them, and a linear head whose output is ``[mean, log_std]`` of a diagonal
-Gaussian in RLlib's normalised action space [−1, 1]. :class:`LoadedPolicy` rebuilds it with the
-same torch layers from ``actor.npz`` and returns the mean (deterministic: no sampling), so a
-loaded policy's actions equal the RLModule's ``forward_inference`` bit for bit
-(tests/test_policies.py); the role's adapter (:mod:`endurl.envs.adapters`) maps them onto the
-env's action space. A directory that only has the checkpoint (written before ``actor.npz``
-existed) is read through ``RLModule.from_checkpoint`` once, and its actor written beside it.
+Gaussian in RLlib's normalised action space [−1, 1]. :class:`LoadedPolicy` runs RLlib's module
+where the checkpoint is there, else rebuilds the same torch layers from ``actor.npz``, and
+returns the mean (deterministic: no sampling); the two give the same actions bit for bit
+(tests/test_policies.py). The role's adapter (:mod:`endurl.envs.adapters`) maps them onto the
+env's action space.
 """
 from __future__ import annotations
 
@@ -141,20 +140,29 @@ def read_actor(path, obs_size: int | None = None) -> list[tuple[np.ndarray, np.n
 
 def export_actor(info: PolicyInfo) -> list[tuple[np.ndarray, np.ndarray]]:
     """The actor's layers from the policy's RLModule checkpoint (RLlib needed once, here),
-    written to ``actor.npz`` beside it where the directory is writable."""
+    written to ``actor.npz`` beside it where the directory is writable. Torch's random state is
+    left as it was (training calls this between iterations)."""
+    import torch
     from ray.rllib.core.rl_module.rl_module import RLModule
 
-    module = RLModule.from_checkpoint(str(info.module_dir))
+    with torch.random.fork_rng(devices=[]):
+        module = RLModule.from_checkpoint(str(info.module_dir))
     layers = actor_layers_of_state({k: v.detach().cpu().numpy() for k, v in module.state_dict().items()})
     try:
         write_actor(info.actor_file, layers)
-    except OSError:  # a read-only copy: load from the checkpoint each time
+    except OSError:  # a read-only copy: the layers above serve this load
         pass
     return layers
 
 
 class LoadedPolicy:
-    """A trained actor: ``(n, obs_size)`` observations → its ``(n, action size)`` normalised outputs."""
+    """A trained actor: ``(n, obs_size)`` observations → its ``(n, action size)`` normalised outputs.
+
+    A directory with its RLlib checkpoint (a training output: the policy cache, a trial, a
+    checkpoint being validated) loads RLlib's module from it, as training always has, so that
+    loading a leader inside a training env draws torch's random state as it did when the
+    published policies were trained. A directory with ``actor.npz`` only (the shipped set) loads
+    the same layers from it. The two give the same actions bit for bit (tests/test_policies.py)."""
 
     def __init__(self, info: PolicyInfo, num_threads: int | None = 1) -> None:
         import torch
@@ -164,17 +172,27 @@ class LoadedPolicy:
         self._torch = torch
         self.info = info
         self.obs_size = int(info.meta["obs_size"])
-        layers = read_actor(info.actor_file, self.obs_size) if info.actor_file.is_file() else export_actor(info)
+        if info.module_dir.is_dir():
+            from ray.rllib.core.rl_module.rl_module import RLModule
+
+            module = RLModule.from_checkpoint(str(info.module_dir))
+            module.eval()
+            self.module = module
+            self._forward = lambda x: module.forward_inference({"obs": x})["action_dist_inputs"]
+            return
+        layers = read_actor(info.actor_file, self.obs_size)
         modules = []
-        for k, (w, b) in enumerate(layers):
-            linear = torch.nn.Linear(w.shape[1], w.shape[0])
-            with torch.no_grad():
-                linear.weight.copy_(torch.from_numpy(w))
-                linear.bias.copy_(torch.from_numpy(b))
-            modules.append(linear)
-            if k < len(layers) - 1:
-                modules.append(torch.nn.Tanh())
+        with torch.random.fork_rng(devices=[]):  # the layers' own initialisation draws nothing of the caller's
+            for k, (w, b) in enumerate(layers):
+                linear = torch.nn.Linear(w.shape[1], w.shape[0])
+                with torch.no_grad():
+                    linear.weight.copy_(torch.from_numpy(w))
+                    linear.bias.copy_(torch.from_numpy(b))
+                modules.append(linear)
+                if k < len(layers) - 1:
+                    modules.append(torch.nn.Tanh())
         self.module = torch.nn.Sequential(*modules).eval()
+        self._forward = self.module
 
     @property
     def role(self) -> str:
@@ -188,7 +206,7 @@ class LoadedPolicy:
         if x.ndim != 2 or x.shape[1] != self.obs_size:
             raise ValueError(f"obs: expected shape (n, {self.obs_size}), got {np.shape(obs)}")
         with self._torch.no_grad():
-            return self.module(self._torch.from_numpy(np.ascontiguousarray(x))).numpy()
+            return self._forward(self._torch.from_numpy(np.ascontiguousarray(x))).numpy()
 
     def normalized_actions(self, obs: np.ndarray) -> np.ndarray:
         """The Gaussian mean in RLlib's normalised space, (n, action size)."""
