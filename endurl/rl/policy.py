@@ -138,16 +138,21 @@ def read_actor(path, obs_size: int | None = None) -> list[tuple[np.ndarray, np.n
     return layers
 
 
-def export_actor(info: PolicyInfo) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The actor's layers from the policy's RLModule checkpoint (RLlib needed once, here),
-    written to ``actor.npz`` beside it where the directory is writable. Torch's random state is
-    left as it was (training calls this between iterations)."""
+def _checkpoint_actor(info: PolicyInfo):
+    """``(RLModule, actor layers)`` of the policy's RLlib checkpoint; torch's random state is left
+    as it was (training exports between iterations)."""
     import torch
     from ray.rllib.core.rl_module.rl_module import RLModule
 
     with torch.random.fork_rng(devices=[]):
         module = RLModule.from_checkpoint(str(info.module_dir))
-    layers = actor_layers_of_state({k: v.detach().cpu().numpy() for k, v in module.state_dict().items()})
+    return module, actor_layers_of_state({k: v.detach().cpu().numpy() for k, v in module.state_dict().items()})
+
+
+def export_actor(info: PolicyInfo) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The actor's layers from the policy's RLModule checkpoint (RLlib needed once, here),
+    written to ``actor.npz`` beside it where the directory is writable."""
+    layers = _checkpoint_actor(info)[1]
     try:
         write_actor(info.actor_file, layers)
     except OSError:  # a read-only copy: the layers above serve this load
@@ -236,11 +241,8 @@ def _space(space) -> dict:
 def ship_policy(policy_dir, target, *, source: str, lineage: dict, leader: Path | None = None) -> Path:
     """Copy the policy of ``policy_dir`` (a training output) to ``target`` as ``policy.json`` +
     ``actor.npz`` (+ its CSC), with its spaces, action mapping, lineage and recorded check."""
-    from ray.rllib.core.rl_module.rl_module import RLModule
-
     info = read_policy_info(policy_dir)
-    module = RLModule.from_checkpoint(str(info.module_dir))
-    layers = actor_layers_of_state({k: v.detach().cpu().numpy() for k, v in module.state_dict().items()})
+    module, layers = _checkpoint_actor(info)
     target = Path(target)
     if target.exists():
         shutil.rmtree(target)

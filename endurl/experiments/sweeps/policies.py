@@ -4,7 +4,6 @@ anything starts (:func:`check_policy_paths`) and registered in the sweep's store
 (:func:`register_named_policies`, docs/sweeps.md "Model registry")."""
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -37,16 +36,13 @@ def check_policy_paths(sweep, root: Path) -> None:
     """``ValueError`` "<field>: <what is wrong>" for the first policy directory the sweep names
     that does not exist, or whose files (``policy.json``, ``actor.npz``, its CSC, a follower's
     leader) are missing or corrupt: checked before anything starts."""
-    from endurl.drivers.registry import policy_of
-    from endurl.rl.controller import resolve_policies
     from endurl.rl.policy import read_actor, read_policy_info
 
     for field_name, controller, path in local_policy_dirs(sweep, root):
         if not path.exists():
             raise ValueError(f"{field_name}: there is no such policy directory (relative paths start at {root})")
         try:
-            dirs = resolve_policies(policy_of(controller), _policy_env(path), str(path))
-            for pdir in dirs.values():
+            for pdir in _policy_dirs(controller, path).values():
                 info = read_policy_info(pdir)
                 if info.actor_file.is_file():
                     read_actor(info.actor_file, int(info.meta["obs_size"]))
@@ -57,28 +53,23 @@ def check_policy_paths(sweep, root: Path) -> None:
             raise ValueError(f"{field_name}: {e}") from None
 
 
-def _policy_env(path: Path) -> str:
-    """The env a policy directory (or a trial directory holding one) was trained in."""
-    for d in (path, path / "policy"):
-        if (d / "policy.json").is_file():
-            try:
-                return str(json.loads((d / "policy.json").read_text()).get("env", "ring"))
-            except ValueError:
-                break
-    return "ring"
+def _policy_dirs(controller: str, path: Path) -> dict[str, Path]:
+    """``{role: policy directory}`` of a directory a sweep names (a follower's with its leader)."""
+    from endurl.drivers.registry import policy_of
+    from endurl.rl.controller import resolve_policies
+
+    return resolve_policies(policy_of(controller), "ring", str(path))  # the env matters for train: only
 
 
 def register_named_policies(sweep: Sweep, root: Path, tracker, echo: Callable[[str], None] = print) -> None:
     """Register the policy directories the sweep names (the shipped set, policies/) in its store
     on first use, alias ``shipped`` (docs/sweeps.md, "Model registry"); a tracking failure is a
     warning, never a stop."""
-    from endurl.drivers.registry import policy_of
-    from endurl.rl.controller import resolve_policies
     from endurl.rl.policy import ACTOR_FILE
 
     seen: set[Path] = set()
     for _, controller, path in local_policy_dirs(sweep, root):
-        for pdir in resolve_policies(policy_of(controller), "ring", str(path)).values():
+        for pdir in _policy_dirs(controller, path).values():
             pdir = Path(pdir).resolve()
             if pdir in seen or not (pdir / ACTOR_FILE).is_file():
                 continue

@@ -18,7 +18,7 @@ def format_duration(seconds: float | None) -> str:
     """``75`` → ``1m15s``, ``3700`` → ``1h01m``; ``None`` → ``?``."""
     if seconds is None or not math.isfinite(seconds):
         return "?"
-    s = int(round(max(0.0, seconds)))
+    s = round(max(0.0, seconds))
     if s < 60:
         return f"{s}s"
     if s < 3600:
