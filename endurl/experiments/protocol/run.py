@@ -37,6 +37,9 @@ class EvalResult:
     trajectory: pd.DataFrame
     vehicle_types: dict[str, dict] = field(default_factory=dict)
     figures: dict[str, Path] = field(default_factory=dict)
+    # seconds of each part of the run: setup (the RV controller, e.g. loading a policy), simulation
+    # (SUMO and the controllers, the metrics' ``wall_s``), metrics, figures (jobs/bench.py --evaluation)
+    timings: dict[str, float] = field(default_factory=dict)
 
     def summary(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         """A JSON-safe record: non-finite numbers become null (the reason is in ``flags``).
@@ -73,7 +76,7 @@ def check_inputs(env: str, controller: str, penetration: float, seed: int, densi
 def evaluate(env: str | EvaluationRequest, controller: str | None = None, penetration: float | None = None,
              seed: int | None = None, density: float | None = None, inflow: float | None = None,
              protocol: str = "perturbed", out_dir: Path | None = None, sumo_args: tuple[str, ...] = (),
-             **options) -> EvalResult:
+             figures: bool = True, **options) -> EvalResult:
     """Run one cell of the paper's tables under the protocol of docs/method.md §7 and measure its §6.
 
     ``env``: the cell's request (an :class:`EvaluationRequest`, validated when it was built: a
@@ -82,7 +85,8 @@ def evaluate(env: str | EvaluationRequest, controller: str | None = None, penetr
     ``profile``, ``warmup_steps``, ``fill_steps``, ``window_s``, ``stabilization_horizon_s``,
     ``response_s``, ``hold_s``, ``record_from_step``), and any other goes to the controller's
     factory (e.g. a learned policy's checkpoint) and is an error there if unknown. All inputs are
-    validated (``ValueError`` naming the field) before SUMO starts.
+    validated (``ValueError`` naming the field) before SUMO starts. The run's figures go to
+    ``out_dir`` unless ``figures`` is false.
     """
     if isinstance(env, EvaluationRequest):
         given = (controller, penetration, seed, density, inflow)
@@ -91,6 +95,7 @@ def evaluate(env: str | EvaluationRequest, controller: str | None = None, penetr
         request = env
     else:
         request = EvaluationRequest.of(env, controller, penetration, seed, density, inflow, protocol, **options)
+    t_setup = time.perf_counter()
     network = request.network
     rv_controller = _rv_controller(request, network)
     layout = ring_rv_layout(request.controller) if request.env == "ring" else "platoon"
@@ -106,8 +111,11 @@ def evaluate(env: str | EvaluationRequest, controller: str | None = None, penetr
     segments = driver.segments
     result = EvalResult(request=request, metrics=RunMetrics.of(request, network, run, segments, wall),
                         segments=segments, trajectory=run.trajectory, vehicle_types=vehicle_types)
-    if out_dir is not None:
+    t_metrics = time.perf_counter()
+    if out_dir is not None and figures:
         result.figures = write_figures(result, Path(out_dir))
+    result.timings = {"setup_s": t0 - t_setup, "simulation_s": wall, "metrics_s": t_metrics - t0 - wall,
+                      "figures_s": time.perf_counter() - t_metrics}
     return result
 
 

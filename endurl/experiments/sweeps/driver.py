@@ -16,12 +16,16 @@ In MLflow the sweep is one run, each stage a run under it and each trial a run u
 :func:`endurl.experiments.tracking.lineage.lineage_tags`. The plan is :mod:`.plan`'s, what runs
 in each trial :mod:`.trials`', the record of each trial :mod:`.recorder`'s.
 
-**One process per trial.** libsumo holds one simulation per process (a second `libsumo.start` in a process fails), so every
-trial runs in a fresh Ray actor: Tune's ``reuse_actors=False`` starts a new worker process
-per trial and ends it afterwards, and the protocol closes its simulation in ``finally``
-(``with Scenario``). This costs about 2 s of process start and imports per trial, and buys
-isolation: a trial that crashes SUMO (or leaks state) takes only its own process down and is
-recorded as failed.
+**Processes.** libsumo holds one simulation per process (a second ``libsumo.start`` in a process
+fails), and the protocol closes its simulation in ``finally`` (``with Scenario``), so a process
+can run one simulation after another. Simulation-only phases (evaluation, stabilisation, CSC
+collection) run in **warm workers**: Tune reuses each trial's actor for the next trial
+(``reuse_actors``), so the imports (Ray Tune, pandas, libsumo, torch, matplotlib) and the worker's
+start are paid once per worker, not once per run. Nothing of a run outlives it: every run builds
+its network, controllers and random generators from its own seed, and tests/test_warm_workers.py
+checks that a reused worker gives the same metrics as a fresh one. Training trials keep a fresh
+process each (their hash seed, their sub-env processes, RLlib's state). A trial that crashes
+SUMO takes its worker down; it is recorded as failed, and Tune starts a new worker.
 
 A failed trial (an exception, NaN core metrics, a dead worker) is recorded with its error and
 the sweep goes on; rerunning the sweep retries it. ``ENDURL_FAIL_TRIALS`` (comma-separated
@@ -135,6 +139,7 @@ class Driver:
                 "ended_at": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
 
     def on_finished(self, t: Trial, run_id: str | None, result: dict, self_tracked: bool = False) -> None:
+        t_tracking = time.perf_counter()
         out_dir = self.store.out_dir(t.key)
         figures = {}
         for name, path in (result.get("figures") or {}).items():
@@ -153,6 +158,9 @@ class Driver:
                 extra["models"] = self.tracker.registry.describe_used(result["models"])
             except Exception as e:  # noqa: BLE001 -- the record is written without the model names
                 self.echo(f"  warning: could not name the registered models {t.key} used: {e}")
+        for name in ("timings", "worker"):  # where the trial's time went, and the process that ran it
+            if result.get(name):
+                extra[name] = result[name]
         rec = self.make_record(t, "finished", metrics=result.get("metrics") or {}, figures=figures,
                                wall_s=result.get("wall_s"), run_id=own_run or run_id, **extra)
         self.store.write(rec)
@@ -160,6 +168,8 @@ class Driver:
         self.write_runs_csv()
         if run_id and not own_run:
             self.tracker.finish(run_id, rec, self.store.record_files(rec))
+        rec["tracking_s"] = round(time.perf_counter() - t_tracking, 4)  # this record's files and MLflow run
+        self.store.write(rec)
 
     def on_failed(self, t: Trial, run_id: str | None, error_text: str) -> None:
         if run_id is None:  # a self-tracked trial: the driver records its failure
@@ -219,8 +229,9 @@ class Driver:
             self.ray_started = False
 
     def run_phase(self, stage: str, phase: str, trials: list[Trial], previous: int, total: int,
-                  self_tracked: bool = False) -> None:
-        """Run ``trials`` as one Tune grid; each is recorded as it ends (:class:`TrialRecorder`)."""
+                  self_tracked: bool = False, warm_workers: bool = False) -> None:
+        """Run ``trials`` as one Tune grid; each is recorded as it ends (:class:`TrialRecorder`).
+        ``warm_workers``: Tune reuses each trial's actor for the next (``reuse_actors``)."""
         self.ensure_ray()
         parent = self.tracker.stage_run(stage)
         payload = self.trial_payload(trials, parent)
@@ -228,7 +239,7 @@ class Driver:
                             rate=stage in RATE_STAGES)
         recorder = tune_recorder(self, {t.key: t for t in trials}, progress, self.tracker.runs(), parent, self_tracked)
         self.echo(progress.line(time.monotonic()))
-        self.run_grid(f"{stage}-{phase}", payload, recorder)
+        self.run_grid(f"{stage}-{phase}", payload, recorder, reuse_workers=warm_workers)
 
     def trial_payload(self, trials: list[Trial], parent: str | None) -> list[dict]:
         """What each trial's process gets: its function and params, its directory, the tracking
@@ -239,11 +250,12 @@ class Driver:
                    "artifact_root": self.tracker.artifact_root, "trials_dir": str(self.store.trials_dir),
                    "run_tags": self.tracker.run_tags(parent)}
         return [{"key": t.key, "function": t.function, "params": t.params, "context": context,
-                 "out_dir": str(self.store.out_dir(t.key)), "request": t.request,
+                 "out_dir": str(self.store.out_dir(t.key)), "request": t.request, "figures": t.figures,
                  "inject_failure": any(fnmatch.fnmatchcase(t.key, p) for p in patterns)} for t in trials]
 
-    def run_grid(self, name: str, payload: list[dict], recorder: TrialRecorder) -> None:
-        """One Tune grid over ``payload``, one fresh process per trial (``reuse_actors=False``)."""
+    def run_grid(self, name: str, payload: list[dict], recorder: TrialRecorder, reuse_workers: bool = False) -> None:
+        """One Tune grid over ``payload``: a fresh process per trial, or with ``reuse_workers``
+        warm workers that run trial after trial (Tune's ``reuse_actors``)."""
         from ray import tune
 
         from endurl.experiments.sweeps.trials import run_trial, trial_resources
@@ -253,7 +265,7 @@ class Driver:
         tuner = tune.Tuner(
             tune.with_resources(run_trial, partial(trial_resources, cpus_per_trial=self.sweep.ray.cpus_per_trial)),
             param_space={"trial": tune.grid_search(payload)},
-            tune_config=tune.TuneConfig(max_concurrent_trials=self.concurrency, reuse_actors=False,
+            tune_config=tune.TuneConfig(max_concurrent_trials=self.concurrency, reuse_actors=reuse_workers,
                                         trial_name_creator=lambda tr: tr.config["trial"]["key"],
                                         trial_dirname_creator=lambda tr: tr.config["trial"]["key"][:120]),
             run_config=tune.RunConfig(name=name, storage_path=str(tune_dir), verbose=0,
@@ -361,7 +373,7 @@ class Driver:
                 retry = sum(self.records.get(t.key, {}).get("status") == "failed" for t in todo)
                 self.echo(f"[{label}] {len(todo)} of {len(ph.trials)} trials to run"
                           + (f" ({retry} failed before, retried)" if retry else ""))
-                self.run_phase(sp.name, ph.name, todo, len(done), len(ph.trials), ph.self_tracked)
+                self.run_phase(sp.name, ph.name, todo, len(done), len(ph.trials), ph.self_tracked, ph.warm_workers)
             self.register(label, ph)
 
     def report(self) -> None:

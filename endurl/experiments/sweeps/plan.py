@@ -42,6 +42,7 @@ class Trial:
     params: dict
     tags: dict[str, str]
     request: EvaluationRequest | None = field(default=None, compare=False)
+    figures: bool = field(default=True, compare=False)  # whether the run draws its own figures (not in the key)
 
 
 @dataclass
@@ -53,6 +54,9 @@ class Phase:
     name: str
     trials: list[Trial]
     self_tracked: bool = False
+    # simulation-only trials run in warm workers: one Ray actor runs trial after trial (docs/sweeps.md,
+    # "Warm workers"); training trials keep a fresh process each
+    warm_workers: bool = False
 
 
 @dataclass
@@ -157,8 +161,10 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
         tags = {"stage": "evaluate", **_level_tags(r.env, level, value), "controller": r.controller,
                 "penetration": _num(r.penetration), "seed": str(r.seed), "protocol": r.protocol}
         readable = f"{r.env}-{_level_code(level, value)}-{r.controller}-{penetration_code(r.penetration)}-s{r.seed}"
-        trials.append(Trial("evaluate", "evaluate", "evaluate", trial_key(readable, params), params, tags, r))
-    return [Phase("evaluate", "evaluate", trials)]
+        figures = cfg.run_figures == "all" or (cfg.run_figures == "lowest_seed" and r.seed == min(cfg.seeds))
+        trials.append(Trial("evaluate", "evaluate", "evaluate", trial_key(readable, params), params, tags, r,
+                            figures=figures))
+    return [Phase("evaluate", "evaluate", trials, warm_workers=True)]
 
 
 def plan_stability(sweep: Sweep) -> list[Phase]:
@@ -187,7 +193,7 @@ def plan_stability(sweep: Sweep) -> list[Phase]:
                     name = f"{controller}-{penetration_code(platoon)}"
                 readable = f"stability-{_level_code('density', cfg.density)}-{name}-s{seed}"
                 trials.append(Trial("stability", "stability", "stability", trial_key(readable, params), params, tags))
-    return [Phase("stability", "stability", trials)]
+    return [Phase("stability", "stability", trials, warm_workers=True)]
 
 
 # -- csc ---------------------------------------------------------------------------------------
@@ -236,7 +242,7 @@ def plan_csc(sweep: Sweep) -> list[Phase]:
         params = {"env": env, "config": conf, "collection_trials": runs, "reuse": sweep.stages.csc.reuse}
         tags = {"stage": "csc", "phase": "train", "env": env, "csc_config_key": config.key()}
         fit.append(Trial("csc", "train", "csc_train", trial_key(f"csc-{env}-train", params), params, tags))
-    return [Phase("csc", "collect", collect), Phase("csc", "train", fit, self_tracked=True)]
+    return [Phase("csc", "collect", collect, warm_workers=True), Phase("csc", "train", fit, self_tracked=True)]
 
 
 def csc_reused(sweep: Sweep, tracking_uri: str) -> dict[str, str]:

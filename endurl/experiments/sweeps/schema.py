@@ -279,6 +279,10 @@ class EvaluateStage(Stage):
     # registered version models:/NAME@ALIAS | models:/NAME/VERSION (checked in the store before
     # the sweep starts: endurl.experiments.tracking.registry.resolve_references)
     policies: dict[LearnedControllerName, str] = {}
+    # which runs draw their own time-space and wave-attenuation figures: those of the lowest seed
+    # (the ones the report copies to figures/runs/), every run, or none; a figure costs about as
+    # much as a short run's simulation
+    run_figures: Literal["lowest_seed", "all", "none"] = "lowest_seed"
 
     @model_validator(mode="after")
     def _penetrations_of_known_controllers(self) -> EvaluateStage:

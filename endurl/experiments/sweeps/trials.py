@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -87,12 +89,12 @@ def evaluate_trial(params: dict, out_dir: Path, context: dict) -> dict:
     from endurl.experiments.protocol.run import evaluate
 
     request = context["request"].model_copy(update={"controller_options": _policy_options(params, context)})
-    result = evaluate(request, out_dir=out_dir)
+    result = evaluate(request, out_dir=out_dir, figures=context.get("figures", True))
     metrics = {k: _plain(v) for k, v in result.metrics.as_dict().items()}
     check_metrics(metrics)
     (out_dir / "summary.json").write_text(json.dumps(result.summary(), indent=1, default=str))
     return {"metrics": metrics, "figures": {k: str(v) for k, v in (result.figures or {}).items()},
-            "models": models_used(params, context)}
+            "models": models_used(params, context), "timings": result.timings}
 
 
 def stability_trial(params: dict, out_dir: Path, context: dict) -> dict:
@@ -200,23 +202,28 @@ def trial_resources(config: dict, cpus_per_trial: float):
     return training_resources(runners, spec["params"].get("cpus_per_env_runner", 1.0), cpus_per_trial)
 
 
+_WORKER = {"started": time.time(), "trials": 0}  # this worker process: when it started, trials it ran
+
+
 def run_trial(config: dict) -> dict:
-    """The Tune trainable: run one trial in this (fresh) worker process and return its outputs."""
+    """The Tune trainable: run one trial in this worker process and return its outputs, with the
+    process (``worker``: pid, its start, how many trials it ran before this one: a warm worker
+    has run others)."""
     spec = config["trial"]
     if spec.get("inject_failure"):
         raise InjectedFailure(f"injected failure for trial {spec['key']} (ENDURL_FAIL_TRIALS)")
     out_dir = Path(spec["out_dir"])
     out_dir.mkdir(parents=True, exist_ok=True)
     fn = TRIAL_FUNCTIONS[spec["function"]]
-    import time
-
     t0 = time.perf_counter()
+    worker = {"pid": os.getpid(), "started": _WORKER["started"], "trials_before": _WORKER["trials"]}
+    _WORKER["trials"] += 1
     from ray import tune
 
     def report(progress: dict) -> None:  # how far a long trial is, for the driver's progress line
         tune.report({"progress": progress})
 
     out = fn(spec["params"], out_dir, {**spec.get("context", {}), "key": spec["key"], "report": report,
-                                       "request": spec.get("request")})
+                                       "request": spec.get("request"), "figures": spec.get("figures", True)})
     return {"endurl": {**out, "metrics": out.get("metrics", {}), "figures": out.get("figures", {}),
-                       "wall_s": time.perf_counter() - t0}}
+                       "wall_s": time.perf_counter() - t0, "worker": worker}}
