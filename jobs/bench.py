@@ -10,6 +10,8 @@ measured after the road has filled. Each measurement runs in a fresh process.
     python jobs/bench.py --json     # one JSON object
     python jobs/bench.py --training 120   # + PPO training throughput of the ring leader (endurl.rl.bench)
     python jobs/bench.py --training --env ring bottleneck --json   # + the bottleneck's RVs (120 s each)
+    python jobs/bench.py --evaluation --json   # evaluation runs per hour of a small sweep, seconds per run split
+    python jobs/bench.py --evaluation --code ../old-checkout   # the same grid on another checkout's launcher
 """
 from __future__ import annotations
 
@@ -20,7 +22,8 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 SCENARIOS = {
     # name: (warm-up steps before timing, timed steps for libsumo modes, timed steps for traci)
@@ -140,6 +143,25 @@ def bench_csc() -> dict:
     return {f"us_per_rv_step_{n}_rv": round(bench_csc_inference(n), 2) for n in (1, 4, 13)}
 
 
+def _evaluation(args) -> int:
+    import tempfile
+
+    from endurl.experiments.sweeps.bench import bench_evaluation
+
+    if not (args.code / "jobs" / "launch.py").is_file():
+        sys.exit(f"error: --code: {args.code} has no jobs/launch.py (not a checkout of this project)")
+    with tempfile.TemporaryDirectory(prefix="bench-evaluation-") as tmp:
+        out = bench_evaluation(args.code, args.work or Path(tmp), ROOT / "policies")
+    if args.json:
+        print(json.dumps({"evaluation": out}))
+        return 0
+    split = out["seconds_per_run"]
+    print(f"evaluation: {out['runs']} runs in {out['evaluate_stage_wall_s']:.0f} s, {out['trials_at_a_time']} at a time: "
+          f"{out['runs_per_hour']:.0f} runs/h ({out['code']})")
+    print("  seconds per run: " + ", ".join(f"{k[:-2]} {v}" for k, v in split.items() if v is not None))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -148,7 +170,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--env", nargs="+", choices=tuple(TRAINING_KEYS), default=["ring"],
                     help="with --training: the ring leader, the bottleneck's dispersed RVs (20 %%), or both")
     ap.add_argument("--only", choices=("core", "csc"), help="run one part only")
+    ap.add_argument("--evaluation", action="store_true",
+                    help="only the evaluation throughput: a small sweep (ring and bottleneck, classic and learned, "
+                         "18 runs) through jobs/launch.py (endurl.experiments.sweeps.bench)")
+    ap.add_argument("--code", type=Path, default=ROOT, metavar="DIR",
+                    help="with --evaluation: the checkout whose launcher runs it (default: this one)")
+    ap.add_argument("--work", type=Path, default=None, metavar="DIR",
+                    help="with --evaluation: where its results and store go (default: a temporary directory)")
     args = ap.parse_args(argv)
+    if args.evaluation:
+        return _evaluation(args)
     if args.training is not None and not args.training > 0:
         ap.error(f"--training: SECONDS must be positive, got {args.training:g}")
     if args.env != ["ring"] and args.training is None:
