@@ -80,6 +80,27 @@ def test_a_loaded_actor_equals_rllibs_module_bit_for_bit(tmp_path):
         assert np.array_equal(from_actor.normalized_actions(obs), ref[:, :1])
 
 
+@pytest.mark.parametrize("policy_dir", SHIPPED_DIRS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_the_numpy_forward_equals_the_torch_forward_to_float32_rounding(policy_dir):
+    from endurl.rl.policy import actor_forward, read_actor
+
+    torch_forward = load_policy(policy_dir)
+    numpy_forward = load_policy(policy_dir, forward="numpy")
+    assert numpy_forward._torch is None  # torch is not called
+    for n in (1, 13, 200):
+        obs = np.random.default_rng(n).uniform(-1.0, 2.0, size=(n, torch_forward.obs_size)).astype(np.float32)
+        ref = torch_forward.dist_inputs(obs)
+        out = numpy_forward.dist_inputs(obs)
+        assert out.dtype == np.float32 and out.shape == ref.shape
+        np.testing.assert_allclose(out, ref, rtol=0, atol=2e-6)
+    layers = read_actor(policy_dir / ACTOR_FILE)
+    w, b = layers[-1]  # the head alone is the affine map it says
+    x = np.ones((1, w.shape[1]), np.float32)
+    np.testing.assert_allclose(actor_forward([(w, b)], x), x @ w.T + b)
+    with pytest.raises(ValueError, match="policy_forward"):
+        load_policy(policy_dir, forward="jax")
+
+
 def test_a_shipped_policy_drives_a_short_real_sumo_evaluation():
     leader = SHIPPED / "ring" / "safety-leader"
     out = run_result_script(f"""
@@ -182,3 +203,47 @@ def test_a_sweep_registers_a_shipped_policy_once_and_models_uri_resolves_it(tmp_
     obs = check_observations(9)
     assert np.array_equal(load_policy(roles["leader"]).normalized_actions(obs),
                           load_policy(ring / "safety-leader").normalized_actions(obs))
+
+
+def test_a_sweep_asks_for_the_numpy_forward_and_the_controller_gets_it(tmp_path):
+    from endurl.experiments.protocol.controllers import make_controller
+    from endurl.experiments.sweeps.loading import parse_sweep
+    from endurl.experiments.sweeps.plan import build_plan
+    from endurl.sim.networks import RingNetwork
+
+    leader = SHIPPED / "ring" / "safety-leader"
+    ctrl = make_controller("endurl_safety", "ring", RingNetwork(), policy=str(leader), policy_forward="numpy")
+    assert ctrl.leader._torch is None
+    with pytest.raises(ValueError, match="policy_forward"):
+        make_controller("endurl_safety", "ring", RingNetwork(), policy=str(leader), policy_forward="fast")
+
+    def trials(**evaluate):
+        sweep = parse_sweep({"name": "fwd", "stages": {"evaluate": {
+            "envs": {"ring": {"densities": [85]}}, "controllers": ["idm", "endurl_safety"], "penetrations": [0.05],
+            "seeds": [0], "policies": {"endurl_safety": str(leader)}, **evaluate}}})
+        return {t.params["controller"]: t for sp in build_plan(sweep) for t in sp.trials}
+
+    default, numpy = trials(), trials(policy_forward="numpy")
+    assert "policy_forward" not in default["endurl_safety"].params  # the keys of earlier sweeps stand
+    assert numpy["endurl_safety"].params["policy_forward"] == "numpy"
+    assert numpy["endurl_safety"].key != default["endurl_safety"].key and numpy["idm"].key == default["idm"].key
+
+
+def test_one_controller_drives_its_ring_and_its_bottleneck_policy_in_one_sweep():
+    from endurl.experiments.sweeps.loading import parse_sweep
+    from endurl.experiments.sweeps.plan import build_plan
+    from endurl.experiments.sweeps.schema import SweepError
+
+    ring, bottleneck = str(SHIPPED / "ring" / "safety-leader"), str(SHIPPED / "bottleneck" / "safety")
+
+    def sweep(policies):
+        return parse_sweep({"name": "per-env", "stages": {"evaluate": {
+            "envs": {"ring": {"densities": [85]}, "bottleneck": {"inflows": [3600]}},
+            "controllers": ["idm", "endurl_safety"], "penetrations": [0.05], "seeds": [0],
+            "policies": {"endurl_safety": policies}}}})
+
+    trials = [t for sp in build_plan(sweep({"ring": ring, "bottleneck": bottleneck})) for t in sp.trials]
+    used = {t.params["env"]: t.params["policy"] for t in trials if t.params["controller"] == "endurl_safety"}
+    assert used == {"ring": ring, "bottleneck": bottleneck}
+    with pytest.raises(SweepError, match=r"stages\.evaluate\.policies\.endurl_safety: .*no policy for it"):
+        sweep({"ring": ring})

@@ -61,7 +61,7 @@ def _summary(path: Path) -> dict:
 def test_a_reused_worker_gives_the_metrics_of_a_fresh_one(tmp_path):
     sweep = _sweep(tmp_path)
     done = subprocess.run([PYTHON, "jobs/launch.py", str(sweep)], cwd=ROOT, capture_output=True, text=True,
-                          timeout=900)
+                          timeout=900, check=False)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     trials = tmp_path / "results" / "warm" / "trials"
     records = [json.loads(p.read_text()) for p in sorted(trials.glob("*/record.json"))]
@@ -79,7 +79,7 @@ def test_a_reused_worker_gives_the_metrics_of_a_fresh_one(tmp_path):
     for r in reused:
         out = tmp_path / "fresh" / r["key"]
         fresh = subprocess.run([PYTHON, "-c", FRESH, str(sweep), r["key"], str(out), json.dumps(context)],
-                               cwd=ROOT, capture_output=True, text=True, timeout=600)
+                               cwd=ROOT, capture_output=True, text=True, timeout=600, check=False)
         assert fresh.returncode == 0, fresh.stderr[-3000:]
         warm, cold = _summary(trials / r["key"] / "summary.json"), _summary(out / "summary.json")
         assert warm == cold, (r["key"], {k: (warm.get(k), cold.get(k)) for k in warm if warm.get(k) != cold.get(k)})

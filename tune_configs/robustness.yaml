@@ -1,41 +1,22 @@
 # Robustness: how every controller behaves away from the paper's operating points (ring 85 veh/km,
 # bottleneck 3600 veh/h). Ring densities 60-120 veh/km (ring lengths 367-183 m with 22 vehicles)
-# and bottleneck inflows 2400-4200 veh/h, x every controller x 5/20/40/60 % RVs x 5 seeds, under the
-# perturbed protocol (docs/method.md §7). The ring's learned policies train on ring lengths drawn
-# per episode from 220-270 m (ring_length_range_m), as the reference code did; the report draws
-# each metric against density and inflow (figures/robustness_ring.png, robustness_bottleneck.png).
-# Sized for a cluster (docs/sweeps.md, "Clusters"):
-#   python jobs/launch.py tune_configs/robustness.yaml --dry-run     # counts the runs
-#   python jobs/launch.py tune_configs/robustness.yaml --address HEAD_IP:6379
-# tune_configs/robustness-small.yaml is the copy that runs on one small machine.
+# and bottleneck inflows 2400-4200 veh/h, x every controller x 5/20/40/60 % RVs x 5 seeds, under
+# the perturbed protocol (docs/method.md §7): 2,080 runs. The learned rows drive the shipped
+# policies (policies/: the ring's trained on the 260 m ring by tune_configs/ring-rl.yaml, the
+# bottleneck's at 3600 veh/h by tune_configs/bottleneck-rl.yaml), so nothing is trained here;
+# tune_configs/robustness-train.yaml is the same grid with policies trained on drawn ring
+# lengths, a cluster's job. The report draws each metric against density and inflow
+# (figures/robustness_ring.png, robustness_bottleneck.png). On 2 cores:
+#   .venv/bin/python jobs/launch.py tune_configs/robustness.yaml
+# Results: results/robustness/ (a copy is in docs/results/robustness/).
 name: robustness
-description: every controller across ring densities and bottleneck inflows, 5-60 % RVs, 5 seeds
+description: every controller across ring densities and bottleneck inflows, 5-60 % RVs, 5 seeds, shipped policies
 tracking:
   store: mlruns
 results_dir: results
 ray:
   cpus_per_trial: 1
 stages:
-  csc:
-    preset: paper
-    envs: [ring, bottleneck]
-  train:
-    policies: [endurl_safety, endurl_efficiency, rl_local, rl_global]
-    envs: [ring, bottleneck]
-    penetrations: [0.05, 0.2]                        # ring: 5 % leaders, one follower policy for every platoon
-    bottleneck_penetrations: [0.05, 0.2, 0.4, 0.6]
-    iterations: 200
-    checkpoint_every: 10
-    num_env_runners: 4                               # remote env runners per policy, on any node
-    cpus_per_env_runner: 1
-    perturb: true
-    reward_accel: larger
-    follower_reward: headway
-    ring_length_range_m: [220, 270]
-    select_seeds: [1000, 1001, 1002, 1003, 1004, 1005]
-    ppo:
-      entropy_coeff: [0.01, 0.001]
-      initial_action_std: 0.3
   evaluate:
     protocol: perturbed
     envs:
@@ -45,8 +26,11 @@ stages:
                   endurl_efficiency]
     penetrations: [0.05, 0.2, 0.4, 0.6]
     seeds: [0, 1, 2, 3, 4]
-  stability:
-    enabled: false
-    controllers: [idm]
+    policies:
+      endurl_safety: {ring: policies/ring/safety-follower, bottleneck: policies/bottleneck/safety}  # the ring's with its 5 % leader
+      endurl_safety_shielded: {ring: policies/ring/safety-follower, bottleneck: policies/bottleneck/safety}
+      endurl_efficiency: {ring: policies/ring/efficiency-follower, bottleneck: policies/bottleneck/efficiency}
+      rl_local: policies/ring/rl-local
+      rl_global: policies/bottleneck/rl-global
   report:
     figures: true

@@ -26,7 +26,8 @@ the evaluated one. ``csc`` (a ``csc_state.pt`` path) overrides the CSC the polic
 with. A policy or CSC in an MLflow store (an MLflow run id, ``models:/NAME@ALIAS`` or
 ``models:/NAME/VERSION``, docs/sweeps.md "Model registry"; ``tracking_uri`` names the store) is
 fetched to local files by :mod:`endurl.experiments.tracking.fetch` first, which the controller
-factories of :mod:`endurl.experiments.protocol.controllers` do.
+factories of :mod:`endurl.experiments.protocol.controllers` do. ``policy_forward`` (``torch``,
+the default, or ``numpy``) is the actor's forward pass (:class:`endurl.rl.policy.LoadedPolicy`).
 
 ``endurl_safety_shielded`` drives the ``endurl_safety`` policy with its leader's actions under
 the hand-written safe-approach bound (:func:`endurl.drivers.base.safe_approach`): a row of its
@@ -43,10 +44,18 @@ from endurl.drivers.base import RVInputs, safe_approach
 from endurl.drivers.registry import CONTROLLERS, LEARNED_CONTROLLERS
 from endurl.envs.adapters import DesiredSpeedCells, DispersedAdapter, FollowerAdapter, LeaderAdapter, LocalAdapter
 from endurl.envs.observations import platoon_order
-from endurl.rl.policy import ACTOR_FILE, CHECKPOINT_DIR, POLICY_FILE, LoadedPolicy, load_policy, read_policy_info
+from endurl.rl.policy import (
+    ACTOR_FILE,
+    CHECKPOINT_DIR,
+    FORWARDS,
+    POLICY_FILE,
+    LoadedPolicy,
+    load_policy,
+    read_policy_info,
+)
 
 BOTTLENECK_ROLES = ("dispersed", "global")
-OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri")
+OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri", "policy_forward")
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")  # an MLflow run id (fetched by endurl.experiments.tracking.fetch)
 
 
@@ -122,14 +131,14 @@ class LearnedRVController:
     role adapters the training envs use (:mod:`endurl.envs.adapters`)."""
 
     def __init__(self, name: str, policies: dict[str, Path], ring_length_m: float | None, csc=None,
-                 env_name: str = "ring") -> None:
+                 env_name: str = "ring", forward: str = "torch") -> None:
         if name not in LEARNED_CONTROLLERS:
             raise ValueError(f"controller: {name!r} is not a learned controller ({', '.join(LEARNED_CONTROLLERS)})")
         self.name = name
         self.env_name = env_name
         self.ring_length_m = ring_length_m
         self.policy_dirs = dict(policies)
-        loaded = {role: load_policy(path) for role, path in policies.items()}
+        loaded = {role: load_policy(path, forward=forward) for role, path in policies.items()}
         self.local: LoadedPolicy | None = loaded.get("local")
         # the ring's 5 % leader, or the bottleneck's shared policy of the dispersed RVs
         self.leader: LoadedPolicy | None = loaded.get("leader") or loaded.get("dispersed")
@@ -201,9 +210,9 @@ class GlobalSpeedController:
 
     name = "rl_global"
 
-    def __init__(self, policy_dir: Path, network) -> None:
+    def __init__(self, policy_dir: Path, network, forward: str = "torch") -> None:
         self.policy_dirs = {"global": policy_dir}
-        self.policy = load_policy(policy_dir)
+        self.policy = load_policy(policy_dir, forward=forward)
         # the action space it was trained on (policies from before the option: FLOW's)
         self.cells = DesiredSpeedCells(network, self.policy.info.meta.get("spec", {}).get("global_action", "flow"))
         if self.policy.obs_size != self.cells.obs_size:
@@ -246,11 +255,14 @@ def make_learned_controller(name: str, env_name: str, network, **options) -> Lea
     from local files: ``policy`` and ``csc`` as the module doc says."""
     check_learned_options(name, env_name, options)
     entry = CONTROLLERS[name]
+    forward = options.get("policy_forward", "torch")
+    if forward not in FORWARDS:
+        raise ValueError(f"policy_forward: must be one of {', '.join(FORWARDS)}, got {forward!r}")
     policies = resolve_policies(entry.policy, env_name, options.get("policy"), options.get("trials_dir"),
                                 getattr(network, "penetration", None))
     if name == "rl_global":
         if "global" not in policies:
             raise ValueError(f"policy: rl_global needs its global policy (got {sorted(policies)})")
-        return GlobalSpeedController(policies["global"], network)
+        return GlobalSpeedController(policies["global"], network, forward=forward)
     return LearnedRVController(name, policies, getattr(network, "length_m", None), csc=options.get("csc"),
-                               env_name=env_name)
+                               env_name=env_name, forward=forward)

@@ -25,6 +25,7 @@ import os
 import shutil
 import zipfile
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -160,23 +161,53 @@ def export_actor(info: PolicyInfo) -> list[tuple[np.ndarray, np.ndarray]]:
     return layers
 
 
+def actor_forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+    """The actor's forward pass in numpy (float32): ``tanh(x·Wᵀ + b)`` per hidden layer, then the
+    linear head's ``[mean, log_std]``. It equals RLlib's torch module to float32 rounding (about
+    1e-7, tests/test_policies.py), not bit for bit: BLAS libraries sum in their own order."""
+    h = x
+    for k, (w, b) in enumerate(layers):
+        h = h @ w.T + b
+        if k < len(layers) - 1:
+            h = np.tanh(h)
+    return h
+
+
+FORWARDS = ("torch", "numpy")
+
+
 class LoadedPolicy:
     """A trained actor: ``(n, obs_size)`` observations → its ``(n, action size)`` normalised outputs.
 
-    A directory with its RLlib checkpoint (a training output: the policy cache, a trial, a
-    checkpoint being validated) loads RLlib's module from it, as training always has, so that
-    loading a leader inside a training env draws torch's random state as it did when the
-    published policies were trained. A directory with ``actor.npz`` only (the shipped set) loads
-    the same layers from it. The two give the same actions bit for bit (tests/test_policies.py)."""
+    ``forward="torch"`` (the default): a directory with its RLlib checkpoint (a training output:
+    the policy cache, a trial, a checkpoint being validated) loads RLlib's module from it, as
+    training always has, so that loading a leader inside a training env draws torch's random
+    state as it did when the published policies were trained. A directory with ``actor.npz``
+    only (the shipped set) loads the same layers from it. The two give the same actions bit for
+    bit (tests/test_policies.py), and the published tables reproduce from either.
 
-    def __init__(self, info: PolicyInfo, num_threads: int | None = 1) -> None:
+    ``forward="numpy"``: :func:`actor_forward` on the layers of ``actor.npz`` (exported from the
+    checkpoint where it is missing): no torch, and a third of the time per call; its actions
+    differ from torch's in the last float32 bits, so a run's trajectory, and its metrics, are
+    not bit for bit those of the torch forward."""
+
+    def __init__(self, info: PolicyInfo, num_threads: int | None = 1, forward: str = "torch") -> None:
+        if forward not in FORWARDS:
+            raise ValueError(f"policy_forward: must be one of {', '.join(FORWARDS)}, got {forward!r}")
+        self.info = info
+        self.obs_size = int(info.meta["obs_size"])
+        if forward == "numpy":
+            layers = (read_actor(info.actor_file, self.obs_size) if info.actor_file.is_file()
+                      else export_actor(info))
+            self.module = layers
+            self._forward = partial(actor_forward, layers)
+            self._torch = None
+            return
         import torch
 
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         self._torch = torch
-        self.info = info
-        self.obs_size = int(info.meta["obs_size"])
         if info.module_dir.is_dir():
             from ray.rllib.core.rl_module.rl_module import RLModule
 
@@ -210,6 +241,8 @@ class LoadedPolicy:
             x = x[None, :]
         if x.ndim != 2 or x.shape[1] != self.obs_size:
             raise ValueError(f"obs: expected shape (n, {self.obs_size}), got {np.shape(obs)}")
+        if self._torch is None:
+            return self._forward(x)
         with self._torch.no_grad():
             return self._forward(self._torch.from_numpy(np.ascontiguousarray(x))).numpy()
 
@@ -219,9 +252,10 @@ class LoadedPolicy:
         return inputs[:, : inputs.shape[1] // 2]
 
 
-def load_policy(policy_dir, num_threads: int | None = 1) -> LoadedPolicy:
-    """Load a policy directory for inference (no Ray, no training process)."""
-    return LoadedPolicy(read_policy_info(policy_dir), num_threads=num_threads)
+def load_policy(policy_dir, num_threads: int | None = 1, forward: str = "torch") -> LoadedPolicy:
+    """Load a policy directory for inference (no Ray, no training process); ``forward`` as
+    :class:`LoadedPolicy` says."""
+    return LoadedPolicy(read_policy_info(policy_dir), num_threads=num_threads, forward=forward)
 
 
 # -- the shipped set (policies/) -------------------------------------------------------------------

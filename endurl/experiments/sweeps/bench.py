@@ -93,7 +93,7 @@ def bench_evaluation(code: Path, work: Path, policies: Path, python: str = sys.e
            "PYTHONPATH": str(code)}
     t0 = time.perf_counter()
     done = subprocess.run([python, str(code / "jobs" / "launch.py"), str(sweep), "--fresh"], cwd=code, env=env,
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, check=False)
     launch_wall = time.perf_counter() - t0
     if done.returncode != 0:
         raise RuntimeError(f"bench --evaluation: the sweep failed (exit {done.returncode}):\n{done.stdout[-2000:]}"

@@ -106,11 +106,15 @@ def penetration_code(p: float) -> str:
 
 
 # -- evaluate ----------------------------------------------------------------------------------
-def _policy_param(sweep: Sweep, stage_cfg, controller: str) -> str | None:
-    """The policy a learned controller drives: given in the stage, or this sweep's trained one
-    (a shielded controller drives the policy of its base controller, ``policy_of``)."""
-    if controller in stage_cfg.policies:
-        return stage_cfg.policies[controller]
+def _policy_param(sweep: Sweep, stage_cfg, controller: str, env: str) -> str | None:
+    """The policy a learned controller drives on ``env``: given in the stage (for every network,
+    or for this one), or this sweep's trained one (a shielded controller drives the policy of its
+    base controller, ``policy_of``)."""
+    given = stage_cfg.policies.get(controller)
+    if isinstance(given, dict):
+        given = given.get(env)
+    if given is not None:
+        return given
     base = policy_of(controller)
     if sweep.stages.train is not None and sweep.stages.train.enabled and base in sweep.stages.train.policies:
         return f"train:{base}"
@@ -129,21 +133,23 @@ def _train_digests(sweep: Sweep) -> dict[str, str]:
     return {c: hashlib.sha1(json.dumps(sorted(k)).encode()).hexdigest()[:10] for c, k in keys.items()}
 
 
-def _learned_params(sweep: Sweep, stage_cfg, controller: str, train_digests: dict[str, str]) -> dict:
+def _learned_params(sweep: Sweep, stage_cfg, controller: str, env: str, train_digests: dict[str, str]) -> dict:
     """``policy`` (and, for a policy of this sweep's train stage, ``trained_by``: the digest of the
     train trials that make it, so that retraining with another configuration re-runs the
     evaluation instead of reusing results of the old policy)."""
-    policy = _policy_param(sweep, stage_cfg, controller)
+    policy = _policy_param(sweep, stage_cfg, controller, env)
     out = {"policy": policy}
     if policy is not None and policy.startswith("train:"):
         out["trained_by"] = train_digests.get(policy_of(controller), "")
+    if policy is not None and getattr(stage_cfg, "policy_forward", "torch") != "torch":  # the default keeps old keys
+        out["policy_forward"] = stage_cfg.policy_forward
     return out
 
 
 def _trained_for(sweep: Sweep, stage_cfg, controller: str, env: str) -> bool:
     """False when ``controller``'s policy comes from this sweep's train stage but that stage does
     not train it for ``env``."""
-    policy = _policy_param(sweep, stage_cfg, controller)
+    policy = _policy_param(sweep, stage_cfg, controller, env)
     return not (policy or "").startswith("train:") or env in sweep.stages.train.envs
 
 
@@ -157,7 +163,7 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
         level, value = ("density", r.density) if r.env == "ring" else ("inflow", r.inflow)
         params = {"env": r.env, level: value, "controller": r.controller, "penetration": r.penetration,
                   "seed": r.seed, "protocol": r.protocol, "horizon_s": cfg.horizon_s,
-                  "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, r.controller, digests)}
+                  "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, r.controller, r.env, digests)}
         tags = {"stage": "evaluate", **_level_tags(r.env, level, value), "controller": r.controller,
                 "penetration": _num(r.penetration), "seed": str(r.seed), "protocol": r.protocol}
         readable = f"{r.env}-{_level_code(level, value)}-{r.controller}-{penetration_code(r.penetration)}-s{r.seed}"
@@ -183,7 +189,7 @@ def plan_stability(sweep: Sweep) -> list[Phase]:
                 params = {"env": "ring", "density": cfg.density, "controller": controller, "seed": seed,
                           "protocol": "stability", "rvs_from": rvs_from, "rvs_to": rvs_to,
                           "horizon_s": cfg.horizon_s,
-                          "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller, digests)}
+                          "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, controller, "ring", digests)}
                 tags = {"stage": "stability", "env": "ring", "density": _num(cfg.density), "controller": controller,
                         "seed": str(seed), "protocol": "stability"}
                 name = controller

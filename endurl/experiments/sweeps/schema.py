@@ -278,11 +278,16 @@ class EvaluateStage(Stage):
     # explicit policies for learned controllers: an MLflow run id, a checkpoint directory or a
     # registered version models:/NAME@ALIAS | models:/NAME/VERSION (checked in the store before
     # the sweep starts: endurl.experiments.tracking.registry.resolve_references)
-    policies: dict[LearnedControllerName, str] = {}
+    # (a mapping network → policy where one controller drives other policies on the ring and the
+    # bottleneck, e.g. {ring: policies/ring/safety-follower, bottleneck: policies/bottleneck/safety})
+    policies: dict[LearnedControllerName, str | dict[Literal["ring", "bottleneck"], str]] = {}
     # which runs draw their own time-space and wave-attenuation figures: those of the lowest seed
     # (the ones the report copies to figures/runs/), every run, or none; a figure costs about as
     # much as a short run's simulation
     run_figures: Literal["lowest_seed", "all", "none"] = "lowest_seed"
+    # the learned controllers' forward pass: RLlib's torch module (the published tables' numbers,
+    # bit for bit) or numpy (no torch; equal to float32 rounding: endurl.rl.policy.LoadedPolicy)
+    policy_forward: Literal["torch", "numpy"] = "torch"
 
     @model_validator(mode="after")
     def _penetrations_of_known_controllers(self) -> EvaluateStage:
@@ -399,10 +404,18 @@ class Sweep(Strict):
             stage = getattr(self.stages, stage_name)
             if stage is None or not stage.enabled:
                 continue
-            for name in stage.policies:
+            for name, ref in stage.policies.items():
                 if name not in stage.controllers:
                     raise FieldError(("stages", stage_name, "policies", name),
                                       f"{name} is not one of this stage's controllers")
+                if isinstance(ref, dict) and name not in trained:  # every network it runs on has its policy
+                    envs = stage.envs.names if stage_name == "evaluate" else [RING]
+                    for env in envs:
+                        runs_there = stage_name != "evaluate" or name in stage.controllers_of(env)
+                        if runs_there and env in controller_envs(name) and env not in ref:
+                            raise FieldError(("stages", stage_name, "policies", name),
+                                              f"{name} runs on the {env} but has no policy for it "
+                                              f"(given for: {', '.join(ref)})")
             for i, c in enumerate(stage.controllers):
                 base = policy_of(c)  # a shielded controller drives its policy's
                 if c in LEARNED_CONTROLLERS and base not in trained and c not in stage.policies:

@@ -57,6 +57,8 @@ def _policy_options(params: dict, context: dict | None = None) -> dict:
         out["trials_dir"] = context["trials_dir"]
     if context and context.get("tracking_uri"):
         out["tracking_uri"] = context["tracking_uri"]
+    if params.get("policy_forward"):
+        out["policy_forward"] = params["policy_forward"]
     return out
 
 

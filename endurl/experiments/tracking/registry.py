@@ -276,8 +276,10 @@ def named_policies(sweep) -> list[tuple[str, str, str]]:
         stage = getattr(sweep.stages, stage_name)
         if stage is None or not stage.enabled:
             continue
-        out += [(f"stages.{stage_name}.policies.{controller}", controller, ref)
-                for controller, ref in stage.policies.items()]
+        for controller, ref in stage.policies.items():
+            per_env = ref if isinstance(ref, dict) else {None: ref}
+            out += [(f"stages.{stage_name}.policies.{controller}" + (f".{env}" if env else ""), controller, r)
+                    for env, r in per_env.items()]
     return out
 
 
