@@ -22,7 +22,7 @@ inside, :mod:`endurl.rl.policy`), a sweep trial directory holding one (``<trial>
 ``train:<controller>`` — the policies the sweep's ``train`` stage produced, looked up among the
 trial directories in ``trials_dir``: the 5 % leader and, for platoons, the follower policy of
 the lowest penetration above 5 %; in the bottleneck the policy trained at the penetration nearest
-the evaluated one. ``csc`` (a ``csc_state.pt`` path) overrides the CSC the policy was trained
+the evaluated one; with ``train_seed``, those trained under that seed (else the lowest). ``csc`` (a ``csc_state.pt`` path) overrides the CSC the policy was trained
 with. A policy or CSC in an MLflow store (an MLflow run id, ``models:/NAME@ALIAS`` or
 ``models:/NAME/VERSION``, docs/sweeps.md "Model registry"; ``tracking_uri`` names the store) is
 fetched to local files by :mod:`endurl.experiments.tracking.fetch` first, which the controller
@@ -55,7 +55,7 @@ from endurl.rl.policy import (
 )
 
 BOTTLENECK_ROLES = ("dispersed", "global")
-OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri", "policy_forward")
+OPTIONS = ("policy", "trials_dir", "csc", "tracking_uri", "policy_forward", "train_seed")
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")  # an MLflow run id (fetched by endurl.experiments.tracking.fetch)
 
 
@@ -70,14 +70,16 @@ def _policy_dir(path: Path) -> Path | None:
     return candidates[0] if candidates else None
 
 
-def _from_trials(controller: str, env_name: str, trials_dir: Path, penetration: float | None = None) -> dict[str, Path]:
-    """The policies of the sweep's train trials ``train-<env>-<controller>-p<pct>-<hash>``."""
+def _from_trials(controller: str, env_name: str, trials_dir: Path, penetration: float | None = None,
+                 train_seed: int | None = None) -> dict[str, Path]:
+    """The policies of the sweep's train trials ``train-<env>-<controller>-p<pct>[-t<seed>]-<hash>``:
+    those trained under ``train_seed`` when given, else the lowest training seed."""
     import json
 
-    def rank(role: str, p: float) -> float:  # lower is preferred
+    def rank(role: str, p: float, seed: int) -> tuple[float, int]:  # lower is preferred
         if role in BOTTLENECK_ROLES and penetration is not None:
-            return abs(p - penetration) + 1e-9 * p
-        return p
+            return abs(p - penetration) + 1e-9 * p, seed
+        return p, seed
 
     found: dict[str, tuple[float, Path]] = {}
     for d in sorted(Path(trials_dir).glob(f"train-{env_name}-{controller}-p*")):
@@ -86,15 +88,17 @@ def _from_trials(controller: str, env_name: str, trials_dir: Path, penetration: 
         if pdir is None or (record.is_file() and json.loads(record.read_text()).get("status") != "finished"):
             continue
         meta = json.loads((pdir / POLICY_FILE).read_text())
-        role, p = meta["role"], float(meta["penetration"])
-        r = rank(role, p)
+        role, p, seed = meta["role"], float(meta["penetration"]), int(meta.get("spec", {}).get("seed", 0))
+        if train_seed is not None and seed != train_seed:
+            continue
+        r = rank(role, p, seed)
         if role not in found or r < found[role][0] or (r == found[role][0] and d.stat().st_mtime > found[role][1].stat().st_mtime):
             found[role] = (r, pdir)
     return {role: path for role, (_, path) in found.items()}
 
 
 def resolve_policies(controller: str, env_name: str, policy, trials_dir=None,
-                     penetration: float | None = None) -> dict[str, Path]:
+                     penetration: float | None = None, train_seed: int | None = None) -> dict[str, Path]:
     """``{"leader"|"follower"|"local": policy directory}`` for ``policy`` (see the module doc)."""
     if policy is None or (isinstance(policy, str) and not policy.strip()):
         raise ValueError(f"policy: controller {controller!r} needs a trained policy (a policy directory, an MLflow "
@@ -106,9 +110,10 @@ def resolve_policies(controller: str, env_name: str, policy, trials_dir=None,
             raise ValueError(f"policy: {text!r} names another controller than {controller!r}")
         if trials_dir is None:
             raise ValueError(f"trials_dir: {text!r} is resolved among a sweep's trial directories; give trials_dir")
-        out = _from_trials(controller, env_name, Path(trials_dir), penetration)
+        out = _from_trials(controller, env_name, Path(trials_dir), penetration, train_seed)
         if not out:
-            raise ValueError(f"policy: no finished train trial of {controller} on the {env_name} in {trials_dir}")
+            seed = "" if train_seed is None else f" under training seed {train_seed}"
+            raise ValueError(f"policy: no finished train trial of {controller} on the {env_name}{seed} in {trials_dir}")
         return out
     path = Path(text)
     if text.startswith("models:/") or (not path.exists() and _RUN_ID.match(text)):
@@ -259,7 +264,7 @@ def make_learned_controller(name: str, env_name: str, network, **options) -> Lea
     if forward not in FORWARDS:
         raise ValueError(f"policy_forward: must be one of {', '.join(FORWARDS)}, got {forward!r}")
     policies = resolve_policies(entry.policy, env_name, options.get("policy"), options.get("trials_dir"),
-                                getattr(network, "penetration", None))
+                                getattr(network, "penetration", None), options.get("train_seed"))
     if name == "rl_global":
         if "global" not in policies:
             raise ValueError(f"policy: rl_global needs its global policy (got {sorted(policies)})")

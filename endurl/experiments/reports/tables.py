@@ -3,7 +3,9 @@ written by :func:`endurl.experiments.reports.write.write_report`.
 
 - ``table.md`` / ``table.csv``: the paper's main table. Rows are penetration × controller,
   columns per environment (and density/inflow) the six metrics TTC, DRAC, FE, throughput,
-  CAV, WAR; each cell ``mean ± std (n)`` over the seeds (sample std, ddof = 1). RL+L (ring)
+  CAV, WAR; each cell ``mean ± std (n)`` over the seeds (sample std, ddof = 1); a learned cell
+  trained under several training seeds gives the mean ± std over the trainings of each
+  training's mean over the seeds, ``(3 trainings × 3 seeds)``. RL+L (ring)
   and RL+G (bottleneck) share the ``RL`` row; the ``EnduRL`` row takes its safety and
   stability cells (TTC, DRAC, CAV, WAR) from the safety+stability RV and its efficiency cells
   (FE, throughput) from the efficiency RV (docs/method.md §7); the safety policy under the
@@ -113,6 +115,22 @@ def summarize(values, metric: str, stable=None) -> dict:
             "std": float(finite.std(ddof=1)) if len(finite) > 1 else math.nan}
 
 
+def summarize_trainings(g: pd.DataFrame, metric: str) -> dict:
+    """A cell over several training seeds (Henderson et al., "Deep RL that matters"): the mean
+    and sample std over the trainings of each training's mean over its evaluation seeds
+    (:func:`summarize`), with the counts of every run."""
+    per = []
+    for _, sub in g.groupby("train_seed"):
+        stable = list(sub["stable"]) if metric == "war" and "stable" in sub else None
+        per.append(summarize(sub[metric].tolist(), metric, stable))
+    means = np.array([t["mean"] for t in per if t["n_valid"]])
+    return {"n": sum(t["n"] for t in per), "n_valid": sum(t["n_valid"] for t in per),
+            "n_inf": sum(t["n_inf"] for t in per), "n_unstable": sum(t["n_unstable"] for t in per),
+            "mean": float(means.mean()) if len(means) else math.nan,
+            "std": float(means.std(ddof=1)) if len(means) > 1 else math.nan,
+            "n_trainings": len(per), "n_trainings_valid": len(means)}
+
+
 def format_cell(s: dict, metric: str, decimals: int) -> str:
     n = s["n"]
     if n == 0:
@@ -122,6 +140,12 @@ def format_cell(s: dict, metric: str, decimals: int) -> str:
             return f"∞ ({n})"
         return f"Unstable ({n})" if metric == "war" and s.get("n_unstable") == n else f"n/a ({n})"
     body = f"{s['mean']:.{decimals}f}"
+    trainings = s.get("n_trainings") or 0
+    if trainings > 1:  # the spread is over the trainings: "(3 trainings × 3 seeds)"
+        if s["n_trainings_valid"] > 1:
+            body += f" ± {s['std']:.{decimals}f}"
+        body += f" ({trainings} trainings × {n // trainings} seeds)"
+        return body + (f" [{s['n_inf']} ∞]" if s["n_inf"] else "")
     if s["n_valid"] > 1:
         body += f" ± {s['std']:.{decimals}f}"
     if metric == "war" and s["n_valid"] < n:
@@ -166,7 +190,10 @@ def main_table(df: pd.DataFrame, metrics: dict = TABLE_METRICS, merge_rows: bool
                 continue
             stable = [None if isinstance(v, float) and math.isnan(v) else v for v in g["stable"]] \
                 if metric == "war" and "stable" in g else None
-            s = summarize(g[metric].tolist(), metric, stable)
+            if "train_seed" in g and g["train_seed"].nunique() > 1:
+                s = summarize_trainings(g, metric)
+            else:
+                s = summarize(g[metric].tolist(), metric, stable)
             long_rows.append({"env": label, "row": row, "controller": controller, "penetration": p,
                               "metric": metric, **s, **hit})
     long = pd.DataFrame(long_rows)

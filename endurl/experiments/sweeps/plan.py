@@ -153,6 +153,39 @@ def _trained_for(sweep: Sweep, stage_cfg, controller: str, env: str) -> bool:
     return not (policy or "").startswith("train:") or env in sweep.stages.train.envs
 
 
+def _training_seeds(sweep: Sweep, controller: str, env: str, penetration: float) -> list[int]:
+    """The training seeds of the policies a ``train:`` cell drives, when this sweep trains them
+    under more than one (else ``[]``): those of the trained penetrations the cell uses
+    (``endurl.rl.controller.resolve_policies``: the ring's 5 % leader and, for a platoon, the
+    follower of the lowest penetration above it; RL+L's one; the bottleneck's nearest), in common."""
+    from endurl.rl.config import LEADER_PENETRATION
+
+    cfg, base = sweep.stages.train, policy_of(controller)
+    if cfg is None or not cfg.enabled or base not in cfg.policies:
+        return []
+    trained = {p: set(cfg.seeds_of(base, env, p)) for p in _train_penetrations(cfg, base, env)}
+    if not trained:
+        return []
+    if env != "ring":
+        used = [min(trained, key=lambda q: (abs(q - penetration), q))]
+    elif base == "rl_local" or penetration <= LEADER_PENETRATION:
+        used = [min(trained)]
+    else:
+        used = [min(trained)] + [q for q in [min((q for q in trained if q > LEADER_PENETRATION), default=None)]
+                                 if q is not None]
+    seeds = sorted(set.intersection(*(trained[q] for q in used)))
+    return seeds if len(seeds) > 1 else []
+
+
+def _train_penetrations(cfg, policy: str, env: str) -> list[float]:
+    """The penetrations the train stage trains ``policy`` at in ``env`` (as :func:`plan_train`)."""
+    if env not in cfg.envs or env not in controller_envs(policy):
+        return []
+    recipe = cfg.recipe(policy, env)
+    rates = cfg.bottleneck_penetrations if env == "bottleneck" and cfg.bottleneck_penetrations else cfg.penetrations
+    return list(recipe.penetrations if recipe is not None and recipe.penetrations else rates)
+
+
 def plan_evaluate(sweep: Sweep) -> list[Phase]:
     cfg = sweep.stages.evaluate
     trials: list[Trial] = []
@@ -161,15 +194,23 @@ def plan_evaluate(sweep: Sweep) -> list[Phase]:
         if not _trained_for(sweep, cfg, r.controller, r.env):
             continue  # this sweep trains the controller's policy for other environments only
         level, value = ("density", r.density) if r.env == "ring" else ("inflow", r.inflow)
-        params = {"env": r.env, level: value, "controller": r.controller, "penetration": r.penetration,
-                  "seed": r.seed, "protocol": r.protocol, "horizon_s": cfg.horizon_s,
-                  "steps_scale": cfg.steps_scale, **_learned_params(sweep, cfg, r.controller, r.env, digests)}
-        tags = {"stage": "evaluate", **_level_tags(r.env, level, value), "controller": r.controller,
-                "penetration": _num(r.penetration), "seed": str(r.seed), "protocol": r.protocol}
-        readable = f"{r.env}-{_level_code(level, value)}-{r.controller}-{penetration_code(r.penetration)}-s{r.seed}"
-        figures = cfg.run_figures == "all" or (cfg.run_figures == "lowest_seed" and r.seed == min(cfg.seeds))
-        trials.append(Trial("evaluate", "evaluate", "evaluate", trial_key(readable, params), params, tags, r,
-                            figures=figures))
+        learned = _learned_params(sweep, cfg, r.controller, r.env, digests)
+        train_seeds = _training_seeds(sweep, r.controller, r.env, r.penetration) \
+            if str(learned.get("policy") or "").startswith("train:") else []
+        for train_seed in train_seeds or [None]:  # one run per training seed, each its own trial
+            params = {"env": r.env, level: value, "controller": r.controller, "penetration": r.penetration,
+                      "seed": r.seed, "protocol": r.protocol, "horizon_s": cfg.horizon_s,
+                      "steps_scale": cfg.steps_scale, **learned}
+            tags = {"stage": "evaluate", **_level_tags(r.env, level, value), "controller": r.controller,
+                    "penetration": _num(r.penetration), "seed": str(r.seed), "protocol": r.protocol}
+            readable = f"{r.env}-{_level_code(level, value)}-{r.controller}-{penetration_code(r.penetration)}-s{r.seed}"
+            if train_seed is not None:
+                params["train_seed"], tags["train_seed"] = train_seed, str(train_seed)
+                readable += f"-t{train_seed}"
+            figures = cfg.run_figures == "all" or (cfg.run_figures == "lowest_seed" and r.seed == min(cfg.seeds)
+                                                   and train_seed in (None, *train_seeds[:1]))
+            trials.append(Trial("evaluate", "evaluate", "evaluate", trial_key(readable, params), params, tags, r,
+                                figures=figures))
     return [Phase("evaluate", "evaluate", trials, warm_workers=True)]
 
 
@@ -280,12 +321,10 @@ def plan_train(sweep: Sweep) -> list[Phase]:
             recipe = cfg.recipe(policy, env)
             own_options, own_batch = recipe.overrides() if recipe is not None else ({}, {})
             iterations = recipe.iterations if recipe is not None and recipe.iterations else cfg.iterations
-            rates = cfg.bottleneck_penetrations if env == "bottleneck" and cfg.bottleneck_penetrations else cfg.penetrations
-            if recipe is not None and recipe.penetrations:
-                rates = recipe.penetrations
-            for p in rates:
+            rates = _train_penetrations(cfg, policy, env)
+            for p, seed in ((p, seed) for p in rates for seed in cfg.seeds_of(policy, env, p)):
                 params = {"policy": policy, "env": env, "penetration": p, "iterations": iterations,
-                          "num_env_runners": cfg.num_env_runners, "seed": cfg.seed, "reuse": cfg.reuse}
+                          "num_env_runners": cfg.num_env_runners, "seed": seed, "reuse": cfg.reuse}
                 if cfg.num_env_runners:  # only then: other sweeps keep their trial keys
                     params["cpus_per_env_runner"] = cfg.cpus_per_env_runner
                 if recipe is not None and recipe.follower_iterations and role_of(policy, env, p) == "follower":
@@ -302,8 +341,8 @@ def plan_train(sweep: Sweep) -> list[Phase]:
 
                     params["selection_format"] = SELECTION_FORMAT  # a new selection code trains anew
                 tags = {"stage": "train", "env": env, "controller": policy, "penetration": _num(p),
-                        "seed": str(cfg.seed)}
-                readable = f"train-{env}-{policy}-{penetration_code(p)}"
+                        "seed": str(seed)}
+                readable = f"train-{env}-{policy}-{penetration_code(p)}" + (f"-t{seed}" if seed != cfg.seed else "")
                 trials.append(Trial("train", "train", "train_policy", trial_key(readable, params), params, tags))
     # lowest penetrations first: a follower trial waits for its 5 % leader, so leaders train first
     # and the waiting never holds a slot while the leader itself is still queued

@@ -17,7 +17,7 @@ from pathlib import Path
 from endurl.experiments.reports.files import atomic_write_text
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
-RUN_COLUMNS = ("stage", "env", "controller", "penetration", "density", "inflow", "seed",
+RUN_COLUMNS = ("stage", "env", "controller", "penetration", "density", "inflow", "seed", "train_seed",
                "protocol", "status")
 
 

@@ -182,6 +182,10 @@ class _TrainRecipe(Strict):
     penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] | None = None
     # its platoon followers' budget (default: iterations); their leader keeps ``iterations``
     follower_iterations: Annotated[int, Field(ge=1)] | None = None
+    # this policy's training seeds (default: the stage's ``train_seeds``), and the penetrations
+    # trained under every one of them (default: all; the others under the first seed only)
+    train_seeds: Seeds | None = None
+    train_seeds_at: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] | None = None
     ppo: PPOOptions | None = None
 
     def overrides(self) -> tuple[dict, dict]:
@@ -211,6 +215,9 @@ class _TrainStage(Stage):
     num_env_runners: Annotated[int, Field(ge=0)] = 0
     cpus_per_env_runner: Annotated[float, Field(gt=0)] = 1.0
     seed: Seed = 0
+    # independent trainings of every policy, one per seed (default: [seed]): a learned result is
+    # one draw, and the report gives the spread over these (docs/sweeps.md, "Training seeds")
+    train_seeds: Seeds | None = None
     reuse: bool = True  # reuse a policy trained earlier with the same configuration
     ppo: PPOOptions | None = None
     # per policy: what its recipe sets differently from the stage (budget, options)
@@ -236,6 +243,15 @@ class _TrainStage(Stage):
                 except ValueError as exc:
                     raise FieldError(("stages", "train", field, policy), str(exc)) from None
         return self
+
+    def seeds_of(self, policy: str, env: str, penetration: float) -> list[int]:
+        """The training seeds of ``policy`` at ``penetration`` in ``env``: its recipe's
+        ``train_seeds``, else the stage's, else ``[seed]``; only the first where the recipe's
+        ``train_seeds_at`` leaves this penetration out."""
+        recipe = self.recipe(policy, env)
+        seeds = (recipe.train_seeds if recipe is not None else None) or self.train_seeds or [self.seed]
+        at = recipe.train_seeds_at if recipe is not None else None
+        return list(seeds) if at is None or penetration in at else list(seeds[:1])
 
     def recipe(self, policy: str, env: str) -> TrainRecipe | None:
         """``policy``'s recipe in ``env``: its ``recipes`` entry, overridden key by key in the

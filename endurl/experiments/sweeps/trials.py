@@ -59,6 +59,8 @@ def _policy_options(params: dict, context: dict | None = None) -> dict:
         out["tracking_uri"] = context["tracking_uri"]
     if params.get("policy_forward"):
         out["policy_forward"] = params["policy_forward"]
+    if params.get("train_seed") is not None:
+        out["train_seed"] = params["train_seed"]
     return out
 
 
@@ -76,7 +78,7 @@ def models_used(params: dict, context: dict | None = None) -> dict:
     controller = params["controller"]
     policy = local_policy(options["policy"], options.get("tracking_uri"))  # a models:/ one: its files
     dirs = resolve_policies(policy_of(controller), params["env"], policy, options.get("trials_dir"),
-                            params.get("penetration"))
+                            params.get("penetration"), options.get("train_seed"))
     policies = {}
     for role, path in dirs.items():
         meta = read_policy_info(path).meta
