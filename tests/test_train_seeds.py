@@ -93,7 +93,7 @@ def test_the_table_gives_the_spread_over_trainings_with_the_seeds_nested():
     assert s["n"] == 6 and s["n_trainings"] == 3
     assert s["mean"] == pytest.approx(7 / 3) and s["std"] == pytest.approx(np.std([1.0, 2.0, 4.0], ddof=1))
     assert format_cell(s, "ttc_worst_s", 2) == f"2.33 ± {np.std([1.0, 2.0, 4.0], ddof=1):.2f} (3 trainings × 2 seeds)"
-    table, long = main_table(df, {"ttc_worst_s": ("TTC (s)", 2)}, merge_rows=False)
+    table = main_table(df, {"ttc_worst_s": ("TTC (s)", 2)}, merge_rows=False)[0]
     assert "(3 trainings × 2 seeds)" in table.iloc[0].iloc[2]
     one = main_table(df[df["train_seed"] == 0], {"ttc_worst_s": ("TTC (s)", 2)}, merge_rows=False)[0]
     assert one.iloc[0].iloc[2] == "1.00 ± 0.71 (2)"  # one training: the spread over the seeds, as before

@@ -322,7 +322,7 @@ def plan_train(sweep: Sweep) -> list[Phase]:
             own_options, own_batch = recipe.overrides() if recipe is not None else ({}, {})
             iterations = recipe.iterations if recipe is not None and recipe.iterations else cfg.iterations
             rates = _train_penetrations(cfg, policy, env)
-            for p, seed in ((p, seed) for p in rates for seed in cfg.seeds_of(policy, env, p)):
+            for p, seed in [(q, s) for q in rates for s in cfg.seeds_of(policy, env, q)]:
                 params = {"policy": policy, "env": env, "penetration": p, "iterations": iterations,
                           "num_env_runners": cfg.num_env_runners, "seed": seed, "reuse": cfg.reuse}
                 if cfg.num_env_runners:  # only then: other sweeps keep their trial keys
