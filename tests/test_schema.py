@@ -246,14 +246,19 @@ def test_paper_counts_1500_plus_simulation_runs_and_paper_small_has_the_same_gri
 
 
 def test_paper_small_trains_the_policies_of_ring_rl_and_bottleneck_rl():
-    """Same recipes, same trial keys: paper-small reuses every policy they train."""
-    def train_keys(name):
+    """Same recipes, same trial keys: paper-small reuses every policy they train (seed 0), and
+    trains the headline policies under seeds 1 and 2 as well."""
+    def train_trials(name):
         plan = build_plan(load_sweep(ROOT / "tune_configs" / name), check_available=False)
-        return {t.key for sp in plan if sp.name == "train" for t in sp.trials}
+        return [t for sp in plan if sp.name == "train" for t in sp.trials]
 
-    small = train_keys("paper-small.yaml")
-    shared = train_keys("ring-rl.yaml") | train_keys("bottleneck-rl.yaml")
-    assert small and small - shared == set()
+    small = train_trials("paper-small.yaml")
+    shared = {t.key for name in ("ring-rl.yaml", "bottleneck-rl.yaml") for t in train_trials(name)}
+    assert small and {t.key for t in small if t.params["seed"] == 0} - shared == set()
+    again = {(t.params["env"], t.params["policy"], t.params["penetration"]) for t in small if t.params["seed"] == 1}
+    assert again == {(env, policy, p) for policy in ("endurl_safety", "endurl_efficiency")
+                     for env, p in (("ring", 0.05), ("ring", 0.2), ("bottleneck", 0.2))}
+    assert {t.params["seed"] for t in small if t.params["seed"]} == {1, 2}
     assert load_sweep(ROOT / "tune_configs" / "paper-small.yaml").stages.csc.preset == \
         load_sweep(ROOT / "tune_configs" / "ring-rl.yaml").stages.csc.preset
 

@@ -39,11 +39,13 @@ stages:
     follower_reward: headway
     select_seeds: [1000, 1001, 1002, 1003, 1004, 1005]
     recipes:                              # every recipe but the bottleneck RVs': ppo entropy 0.01 → 0.001, std 0.3
-      endurl_safety: {follower_iterations: 50, forming_penalty: beyond_zone, follower_override_penalty: 20,
+      # the headline learned cells' policies train under three seeds each: their cells give the
+      # spread over the trainings (docs/sweeps.md, "Training seeds"); seed 0 is ring-rl's and bottleneck-rl's
+      endurl_safety: {train_seeds: [0, 1, 2], follower_iterations: 50, forming_penalty: beyond_zone, follower_override_penalty: 20,
                       accel_charge: square, ttc_penalty: true, select_penetrations: [0.2, 0.4, 0.6],
                       platoon_penetrations: [0.2, 0.4, 0.6],
                       ppo: {critic_lr: 1.0e-4, entropy_coeff: [0.01, 0.001], initial_action_std: 0.3}}
-      endurl_efficiency: {iterations: 150, checkpoint_every: 10, follower_iterations: 40, follower_override_penalty: 10,
+      endurl_efficiency: {train_seeds: [0, 1, 2], iterations: 150, checkpoint_every: 10, follower_iterations: 40, follower_override_penalty: 10,
                           follower_time_headway_s: 0.8, select_seeds: [1000, 1001, 1002, 1003], override_penalty: 10,
                           select_penetrations: [0.2, 0.4, 0.6],
                           ppo: {critic_lr: 1.0e-3, entropy_coeff: [0.01, 0.001], initial_action_std: 0.3}}
