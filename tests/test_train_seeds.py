@@ -97,3 +97,24 @@ def test_the_table_gives_the_spread_over_trainings_with_the_seeds_nested():
     assert "(3 trainings × 2 seeds)" in table.iloc[0].iloc[2]
     one = main_table(df[df["train_seed"] == 0], {"ttc_worst_s": ("TTC (s)", 2)}, merge_rows=False)[0]
     assert one.iloc[0].iloc[2] == "1.00 ± 0.71 (2)"  # one training: the spread over the seeds, as before
+
+
+def test_vs_paper_counts_the_cells_that_go_the_papers_way_per_network():
+    from endurl.experiments.reports.published import direction_summary
+
+    def row(env, pen, name, metric, ours, paper):
+        return {"Environment": env, "Penetration": pen, "Row": name, "Metric": metric, "Ours": "x",
+                "Ours vs IDM": ours, "Ours network-wide": "", "Paper": "1.03",
+                "Paper vs IDM": paper}
+    main = pd.DataFrame([
+        row("Ring 84.6 veh/km", "5 %", "EnduRL", "Throughput (veh/h)", "+23% (better)", "+29% (better)"),
+        row("Ring 84.6 veh/km", "40 %", "EnduRL", "Throughput (veh/h)", "-3% (worse)", "+47% (better)"),
+        row("Ring 84.6 veh/km", "5 %", "BCM", "TTC (s)", "-16% (worse)", "—"),
+        row("Bottleneck 3600 veh/h", "5 %", "EnduRL", "FE (mpg)", "-5% (worse)", "+10% (better)"),
+        row("Bottleneck 3600 veh/h", "5 %", "EnduRL", "DRAC (m/s²)", "-87% (better)", "-55% (better)"),
+        {**row("Bottleneck 3600 veh/h", "5 %", "FS", "CAV (m/s²)", "-8% (better)", "—"), "Paper": "—"},  # not published
+    ])
+    text = direction_summary(main)
+    assert "**Ring**: 1 of 2 cells go the paper's way" in text and "3 cells published here, 1 of them without" in text
+    assert "40 % EnduRL Throughput (veh/h): ours -3% (worse), the paper +47% (better)" in text
+    assert "**Bottleneck**: 1 of 2 cells" in text and "speed limit" in text  # a known reason is given

@@ -223,16 +223,56 @@ def table_i_comparison(stab: pd.DataFrame, labels: dict[str, str]) -> pd.DataFra
     return out
 
 
+# why a cell's direction against IDM can differ from the paper's, where it is known:
+# (network, the main table's column) → the reason (docs/method.md)
+KNOWN_REASONS = {
+    ("bottleneck", "FE (mpg)"): "our bottleneck's IDM runs at 10.4 mpg against the paper's 15.8: the paper's road "
+                                "has a 23 m/s speed limit and a tighter merge (docs/method.md §8)",
+}
+
+
+def _verdict(text: str) -> str | None:
+    for word in ("better", "worse", "same"):
+        if word in text:
+            return word
+    return "better" if text.startswith("stable (IDM Unstable)") else None
+
+
+def direction_summary(main: pd.DataFrame) -> str:
+    """Per network: of the cells whose direction against IDM the paper's values give, how many
+    of ours go the same way, and which do not (with the reason where it is known)."""
+    if main.empty:
+        return ""
+    lines = []
+    for env in ("ring", "bottleneck"):
+        here = main[[e.lower().startswith(env) for e in main["Environment"]]]
+        published = here[here["Paper"] != "—"]
+        both = [(r, _verdict(r["Ours vs IDM"]), _verdict(r["Paper vs IDM"])) for _, r in published.iterrows()]
+        both = [(r, o, q) for r, o, q in both if o is not None and q is not None]
+        if published.empty:
+            continue
+        agree = [r for r, o, q in both if o == q]
+        lines.append(f"- **{env.capitalize()}**: {len(agree)} of {len(both)} cells go the paper's way against IDM "
+                     f"({len(published)} cells published here, {len(published) - len(both)} of them without a "
+                     "direction against IDM in the paper).")
+        for r, o, q in both:
+            if o != q:
+                reason = KNOWN_REASONS.get((env, r["Metric"]))
+                lines.append(f"  - {r['Penetration']} {r['Row']} {r['Metric']}: ours {r['Ours vs IDM']}, the paper "
+                             f"{r['Paper vs IDM']}" + (f": {reason}" if reason else ""))
+    return "## Summary\n\n" + "\n".join(lines) + "\n\n" if lines else ""
+
+
 def vs_paper_markdown(sweep_name: str, main: pd.DataFrame, table_i: pd.DataFrame, markdown) -> str:
-    """``vs_paper.md``: the two comparisons and what in the paper is ambiguous."""
+    """``vs_paper.md``: a summary of the directions, the two comparisons and what in the paper is ambiguous."""
     known = int((main["Paper"] != "—").sum()) if len(main) else 0
     parts = [(f"# {sweep_name}: beside the paper\n\n"
               "Every cell of our main table and Table I beside the EnduRL paper's published value where this "
               f"project has it ({known} of {len(main)} main-table cells here; “—”: not known here, never zero; "
               "the values are in endurl/experiments/reports/published.py). “vs IDM”: the change against IDM's "
               "cell at the same penetration, and whether it is better or worse (higher is better for TTC, FE, "
-              "throughput and WAR; lower for DRAC and CAV). “Ours network-wide”: TTC / DRAC over all vehicles.\n\n"
-              "## Main table\n\n"), markdown(main) if len(main) else "_no evaluation runs_\n",
+              "throughput and WAR; lower for DRAC and CAV). “Ours network-wide”: TTC / DRAC over all vehicles.\n\n"),
+             direction_summary(main), "## Main table\n\n", markdown(main) if len(main) else "_no evaluation runs_\n",
              "\n## Table I (ring 81 veh/km)\n\n", markdown(table_i) if len(table_i) else "_no stabilisation runs_\n",
              "\n## Where the paper is ambiguous\n\n", "".join(f"- {a}\n" for a in AMBIGUITIES)]
     return "".join(parts)
