@@ -79,12 +79,15 @@ def check_complete(tmp_path: Path, name: str, n_trials: int) -> pd.DataFrame:
     keys = [r.data.tags["trial_key"] for r in found]
     assert len(keys) == len(set(keys)) == n_trials + 1 and "report" in keys
     assert all(r.info.status == "FINISHED" for r in found)
+    lowest_seed = int(runs["seed"].min())
     for r in found:
         if r.data.tags["trial_key"] == "report":
             continue
         assert {"stage", "env", "controller", "penetration", "density", "seed"} <= set(r.data.tags)
         assert {"fuel_mpg", "ttc_worst_s", "throughput_veh_per_h", "cav"} <= set(r.data.metrics)
-        assert [a.path for a in client.list_artifacts(r.info.run_id, "figures")], "per-run figure missing"
+        figures = [a.path for a in client.list_artifacts(r.info.run_id, "figures")]
+        # the runs of the lowest seed draw their figures (the report's), the others none (run_figures)
+        assert bool(figures) == (int(r.data.tags["seed"]) == lowest_seed), (r.data.tags["seed"], figures)
     assert set(runs["run_id"]) == {r.info.run_id for r in found if r.data.tags["trial_key"] != "report"}
     return runs
 
