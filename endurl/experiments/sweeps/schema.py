@@ -182,8 +182,7 @@ class _TrainRecipe(Strict):
     penetrations: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] | None = None
     # its platoon followers' budget (default: iterations); their leader keeps ``iterations``
     follower_iterations: Annotated[int, Field(ge=1)] | None = None
-    # this policy's training seeds (default: the stage's ``train_seeds``), and the penetrations
-    # trained under every one of them (default: all; the others under the first seed only)
+    # its training seeds (default: the stage's), and the penetrations trained under all of them (default: all)
     train_seeds: Seeds | None = None
     train_seeds_at: Annotated[list[Penetration], Field(min_length=1), AfterValidator(_unique)] | None = None
     ppo: PPOOptions | None = None
@@ -215,8 +214,7 @@ class _TrainStage(Stage):
     num_env_runners: Annotated[int, Field(ge=0)] = 0
     cpus_per_env_runner: Annotated[float, Field(gt=0)] = 1.0
     seed: Seed = 0
-    # independent trainings of every policy, one per seed (default: [seed]): a learned result is
-    # one draw, and the report gives the spread over these (docs/sweeps.md, "Training seeds")
+    # one independent training of every policy per seed (default: [seed]; docs/sweeps.md, "Training seeds")
     train_seeds: Seeds | None = None
     reuse: bool = True  # reuse a policy trained earlier with the same configuration
     ppo: PPOOptions | None = None
@@ -297,12 +295,9 @@ class EvaluateStage(Stage):
     # (a mapping network → policy where one controller drives other policies on the ring and the
     # bottleneck, e.g. {ring: policies/ring/safety-follower, bottleneck: policies/bottleneck/safety})
     policies: dict[LearnedControllerName, str | dict[Literal["ring", "bottleneck"], str]] = {}
-    # which runs draw their own time-space and wave-attenuation figures: those of the lowest seed
-    # (the ones the report copies to figures/runs/), every run, or none; a figure costs about as
-    # much as a short run's simulation
+    # the runs that draw their own figures: the lowest seed's (those the report copies), all, none
     run_figures: Literal["lowest_seed", "all", "none"] = "lowest_seed"
-    # the learned controllers' forward pass: RLlib's torch module (the published tables' numbers,
-    # bit for bit) or numpy (no torch; equal to float32 rounding: endurl.rl.policy.LoadedPolicy)
+    # the learned controllers' forward pass (endurl.rl.policy.LoadedPolicy; docs/sweeps.md)
     policy_forward: Literal["torch", "numpy"] = "torch"
 
     @model_validator(mode="after")
@@ -316,6 +311,11 @@ class EvaluateStage(Stage):
                 if name not in self.controllers:
                     raise FieldError(("stages", "evaluate", "envs", env, "controllers"),
                                       f"{name} is not one of this stage's controllers")
+            for name, ref in self.policies.items():  # a policy per network: one for every network it runs on
+                if isinstance(ref, dict) and env not in ref and name in self.controllers_of(env) \
+                        and env in controller_envs(name):
+                    raise FieldError(("stages", "evaluate", "policies", name),
+                                      f"{name} runs on the {env} but has no policy for it (given for: {', '.join(ref)})")
         return self
 
     def controllers_of(self, env: str) -> list[str]:
@@ -420,18 +420,10 @@ class Sweep(Strict):
             stage = getattr(self.stages, stage_name)
             if stage is None or not stage.enabled:
                 continue
-            for name, ref in stage.policies.items():
+            for name in stage.policies:
                 if name not in stage.controllers:
                     raise FieldError(("stages", stage_name, "policies", name),
                                       f"{name} is not one of this stage's controllers")
-                if isinstance(ref, dict) and name not in trained:  # every network it runs on has its policy
-                    envs = stage.envs.names if stage_name == "evaluate" else [RING]
-                    for env in envs:
-                        runs_there = stage_name != "evaluate" or name in stage.controllers_of(env)
-                        if runs_there and env in controller_envs(name) and env not in ref:
-                            raise FieldError(("stages", stage_name, "policies", name),
-                                              f"{name} runs on the {env} but has no policy for it "
-                                              f"(given for: {', '.join(ref)})")
             for i, c in enumerate(stage.controllers):
                 base = policy_of(c)  # a shielded controller drives its policy's
                 if c in LEARNED_CONTROLLERS and base not in trained and c not in stage.policies:
