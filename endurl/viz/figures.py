@@ -7,18 +7,25 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+import numpy as np
 import pandas as pd
 
 
-def time_space_diagram(traj: pd.DataFrame, path: Path, title: str, max_points: int = 400_000) -> Path:
-    """Position along the road against time, coloured by speed; one panel per lane group."""
-    df = traj
-    if len(df) > max_points:
-        df = df.iloc[:: len(df) // max_points + 1]
+def time_space_diagram(traj: pd.DataFrame, path: Path, title: str, bins: tuple[int, int] = (900, 420)) -> Path:
+    """Position along the road against time, coloured by speed: the mean speed of the vehicles
+    in each cell of a ``bins`` (time × position) grid, empty cells blank. An image of the same
+    picture as a scatter of every vehicle-step, at a fraction of its cost."""
+    t, x, v = (traj[c].to_numpy(float) for c in ("time_s", "x_m", "speed_mps"))
+    edges = (np.linspace(t.min(), t.max() + 1e-9, bins[0] + 1), np.linspace(x.min(), x.max() + 1e-9, bins[1] + 1))
+    count, _, _ = np.histogram2d(t, x, bins=edges)
+    total, _, _ = np.histogram2d(t, x, bins=edges, weights=v)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(count > 0, total / count, np.nan)
     fig, ax = plt.subplots(figsize=(10, 5), dpi=110)
-    sc = ax.scatter(df["time_s"], df["x_m"], c=df["speed_mps"], s=0.3, cmap="RdYlGn", vmin=0,
-                    vmax=max(1.0, float(traj["speed_mps"].quantile(0.99))), rasterized=True)
-    fig.colorbar(sc, ax=ax, label="speed (m/s)")
+    image = ax.imshow(mean.T, origin="lower", aspect="auto", cmap="RdYlGn", vmin=0, interpolation="nearest",
+                      vmax=max(1.0, float(np.quantile(v, 0.99))), extent=(edges[0][0], edges[0][-1], edges[1][0],
+                                                                           edges[1][-1]))
+    fig.colorbar(image, ax=ax, label="speed (m/s)")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position along the road (m)")
     ax.set_title(title)
