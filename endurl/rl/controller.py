@@ -22,8 +22,8 @@ inside, :mod:`endurl.rl.policy`), a sweep trial directory holding one (``<trial>
 ``train:<controller>`` — the policies the sweep's ``train`` stage produced, looked up among the
 trial directories in ``trials_dir``: the 5 % leader and, for platoons, the follower policy of
 the lowest penetration above 5 %; in the bottleneck the policy trained at the penetration nearest
-the evaluated one; with ``train_seed``, those trained under that seed (else the lowest). ``csc`` (a ``csc_state.pt`` path) overrides the CSC the policy was trained
-with. A policy or CSC in an MLflow store (an MLflow run id, ``models:/NAME@ALIAS`` or
+the evaluated one; with ``train_seed``, those trained under that seed (else the lowest).
+``csc`` (a ``csc_state.pt`` path) overrides the CSC the policy was trained with. A policy or CSC in an MLflow store (an MLflow run id, ``models:/NAME@ALIAS`` or
 ``models:/NAME/VERSION``, docs/sweeps.md "Model registry"; ``tracking_uri`` names the store) is
 fetched to local files by :mod:`endurl.experiments.tracking.fetch` first, which the controller
 factories of :mod:`endurl.experiments.protocol.controllers` do. ``policy_forward`` (``torch``,
@@ -47,7 +47,6 @@ from endurl.envs.observations import platoon_order
 from endurl.rl.policy import (
     ACTOR_FILE,
     CHECKPOINT_DIR,
-    FORWARDS,
     POLICY_FILE,
     LoadedPolicy,
     load_policy,
@@ -260,9 +259,7 @@ def make_learned_controller(name: str, env_name: str, network, **options) -> Lea
     from local files: ``policy`` and ``csc`` as the module doc says."""
     check_learned_options(name, env_name, options)
     entry = CONTROLLERS[name]
-    forward = options.get("policy_forward", "torch")
-    if forward not in FORWARDS:
-        raise ValueError(f"policy_forward: must be one of {', '.join(FORWARDS)}, got {forward!r}")
+    forward = options.get("policy_forward", "torch")  # checked where it is used: LoadedPolicy
     policies = resolve_policies(entry.policy, env_name, options.get("policy"), options.get("trials_dir"),
                                 getattr(network, "penetration", None), options.get("train_seed"))
     if name == "rl_global":
