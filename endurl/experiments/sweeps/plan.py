@@ -55,7 +55,7 @@ class Phase:
     trials: list[Trial]
     self_tracked: bool = False
     # simulation-only trials run in warm workers: one Ray actor runs trial after trial (docs/sweeps.md,
-    # "Warm workers"); training trials keep a fresh process each
+    # "What happens when it runs"); training trials keep a fresh process each
     warm_workers: bool = False
 
 
