@@ -1,12 +1,12 @@
-# The robustness study (tune_configs/robustness.yaml) cut to fit one 2-core machine: ring
-# densities 60-120 veh/km (7 levels) and bottleneck inflows 2400-4200 veh/h (4 levels), 5 % and
-# 40 % RVs, 2 seeds, perturbed protocol with 300 s (not 1200 s) for the ring's RVs to stabilise
-# before the measured window. The ring's learned controllers drive the shipped policies
-# (policies/ring/, trained on the 260 m ring by tune_configs/ring-rl.yaml; the copy in
-# docs/results/robustness/ was made with earlier draws of them, from the policy cache); the
-# bottleneck has the classic controllers only.
+# The robustness study (tune_configs/robustness.yaml) cut to a quick look: ring densities
+# 60-120 veh/km (7 levels) and bottleneck inflows 2400-4200 veh/h (4 levels), 5 % and 40 % RVs,
+# 2 seeds, perturbed protocol with 300 s (not 1200 s) for the ring's RVs to stabilise before the
+# measured window. The ring's learned controllers drive the shipped policies (policies/ring/,
+# trained on the 260 m ring by tune_configs/ring-rl.yaml); the bottleneck has the classic
+# controllers only. The full study runs in about 52 minutes on 2 cores
+# (docs/results/robustness/README.md); this cut in a few minutes.
 #   .venv/bin/python jobs/launch.py tune_configs/robustness-small.yaml
-# Results: results/robustness-small/ (a copy is in docs/results/robustness/).
+# Results: results/robustness-small/.
 name: robustness-small
 description: robustness across ring densities and bottleneck inflows, reduced to one small machine
 tracking:

@@ -6,7 +6,7 @@
 # bottleneck's at 3600 veh/h by tune_configs/bottleneck-rl.yaml), so nothing is trained here;
 # tune_configs/robustness-train.yaml is the same grid with policies trained on drawn ring
 # lengths, a cluster's job. The report draws each metric against density and inflow
-# (figures/robustness_ring.png, robustness_bottleneck.png). On 2 cores:
+# (figures/robustness_ring.png, robustness_bottleneck.png). On 2 cores (52 min measured):
 #   .venv/bin/python jobs/launch.py tune_configs/robustness.yaml
 # Results: results/robustness/ (a copy is in docs/results/robustness/).
 name: robustness
