@@ -16,6 +16,7 @@ measured after the road has filled. Each measurement runs in a fresh process.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import sys
@@ -41,7 +42,14 @@ def _network(name: str):
 
 
 def _measure(name: str, mode: str, queue) -> None:
-    """One timing in this (fresh) process; puts steps/s on ``queue``."""
+    """One timing in this (fresh) process; puts steps/s on ``queue``. Whatever the libraries print
+    (TraCI's " Retrying in 1 seconds" while SUMO starts) goes to stderr, so that ``--json``
+    prints one JSON object."""
+    with contextlib.redirect_stdout(sys.stderr):
+        _time_scenario(name, mode, queue)
+
+
+def _time_scenario(name: str, mode: str, queue) -> None:
     from endurl.envs.scenario import Scenario
 
     fill, steps, traci_steps = SCENARIOS[name]
@@ -102,11 +110,12 @@ TRAINING_KEYS = {"ring": "ring_leader_training", "bottleneck": "bottleneck_train
 def _training(seconds: float, env: str, part: str, queue) -> None:
     from endurl.rl.bench import bench_bottleneck_env, bench_training, profile_env_step
 
-    if part == "env_only":
-        queue.put(bench_bottleneck_env(seconds))
-        return
-    profile = {"env_step_profile": profile_env_step()} if env == "ring" else {}
-    queue.put({**profile, **bench_training(seconds, env=env, sampler=part)})
+    with contextlib.redirect_stdout(sys.stderr):  # as in _measure: stdout is the JSON's
+        if part == "env_only":
+            queue.put(bench_bottleneck_env(seconds))
+            return
+        profile = {"env_step_profile": profile_env_step()} if env == "ring" else {}
+        queue.put({**profile, **bench_training(seconds, env=env, sampler=part)})
 
 
 def _in_fresh_process(seconds: float, env: str, part: str) -> dict:

@@ -49,3 +49,17 @@ def test_evaluation_seconds_per_run_split_the_slot():
     old = [{"key": k, "wall_s": 5.0} for k in ("a", "b")]  # a checkout that records no timings
     split = seconds_per_run(old, summaries, stage_wall_s=10.0, concurrency=2)
     assert split["figures_s"] is None and split["tracking_s"] is None and split["startup_s"] == 8.0
+
+
+def test_what_a_measurement_prints_goes_to_stderr_so_json_stays_one_object(monkeypatch, capsys):
+    import queue
+
+    def noisy(name, mode, q):  # what TraCI prints while SUMO starts
+        print(" Retrying in 1 seconds")
+        q.put(1.0)
+
+    monkeypatch.setattr(bench_job, "_time_scenario", noisy)
+    q = queue.Queue()
+    bench_job._measure("ring", "traci", q)
+    out = capsys.readouterr()
+    assert q.get_nowait() == 1.0 and out.out == "" and "Retrying" in out.err
