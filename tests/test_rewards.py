@@ -48,6 +48,17 @@ def test_safety_stability_bottleneck(accel, stage, expected):
     assert R.safety_stability_bottleneck_reward(5.0, 5.0, accel, stage) == pytest.approx(expected)
 
 
+@pytest.mark.parametrize("accel, stage, closing, expected", [
+    (0.5, C.FORMING, 2.0, 2.5 - 2.0 - 8.0 - 10.0),  # closing at 2 m/s: λ4·2 and the not-braking term
+    (0.5, C.FORMING, 0.0, 2.5 - 2.0),               # not closing in: the road's own speed is not charged
+    (-1.0, C.CONGESTED, 1.0, 2.5 - 4.0 - 4.0),      # braking while closing: λ4·1 only
+    (0.5, C.FREE_FLOW, 3.0, 0.5),                   # outside the risky stages: as the paper's
+])
+def test_safety_stability_bottleneck_closing_speed(accel, stage, closing, expected):
+    got = R.safety_stability_bottleneck_reward(5.0, 5.0, accel, stage, risky_speed="closing", closing=closing)
+    assert got == pytest.approx(expected)
+
+
 def test_follower_reward_best_for_a_tight_matched_platoon():
     # −2·2 − 4·|0.5| − 4·0.25 + 10 = 3
     assert R.platoon_follower_reward(2.0, 0.5, 0.25) == pytest.approx(3.0)

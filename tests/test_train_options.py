@@ -12,7 +12,7 @@ from conftest import ROOT
 from pydantic import ValidationError
 
 from endurl.envs.adapters import GLOBAL_ACTIONS
-from endurl.envs.rewards import ACCEL_CHARGES, FOLLOWER_REWARDS, FORMING_PENALTIES, REWARD_ACCELS
+from endurl.envs.rewards import ACCEL_CHARGES, FOLLOWER_REWARDS, FORMING_PENALTIES, REWARD_ACCELS, RISKY_SPEEDS
 from endurl.envs.rewards import FOLLOWER_TIME_HEADWAY_S as REWARDS_FOLLOWER_TIME_HEADWAY_S
 from endurl.envs.rewards import RL_LOCAL_ACCEL_WEIGHT as REWARDS_LOCAL_ACCEL_WEIGHT
 from endurl.envs.rewards import SAFETY_SPEED_WEIGHT as REWARDS_SAFETY_SPEED_WEIGHT
@@ -31,6 +31,7 @@ from endurl.rl.options import (
     FormingPenalty,
     GlobalAction,
     RewardAccel,
+    RiskySpeed,
     TrainOptions,
 )
 
@@ -39,7 +40,8 @@ SET = {"lr": {"lr": 1e-4}, "critic_lr": {"critic_lr": 1e-3}, "entropy_coeff": {"
        "initial_action_std": {"initial_action_std": 0.3}, "reward_scale": {"reward_scale": 0.05},
        "perturb": {"perturb": True}, "reward_accel": {"reward_accel": "larger"},
        "forming_penalty": {"forming_penalty": "accelerating"}, "speed_weight": {"speed_weight": 0.5},
-       "accel_charge": {"accel_charge": "square"}, "ttc_penalty": {"ttc_penalty": True},
+       "accel_charge": {"accel_charge": "square"}, "risky_speed": {"risky_speed": "closing"},
+       "ttc_penalty": {"ttc_penalty": True},
        "ttc_penalty_below_s": {"ttc_penalty": True, "ttc_penalty_below_s": 3.0},
        "ttc_penalty_weight": {"ttc_penalty": True, "ttc_penalty_weight": 5.0},
        "long_gap_penalty_m": {"long_gap_penalty_m": 25.0}, "override_penalty": {"override_penalty": 2.0}, "ring_length_range_m": {"ring_length_range_m": (220.0, 270.0)},
@@ -68,8 +70,9 @@ def test_defaults_and_one_row_per_option():
     assert list(ROLE_OPTIONS) == list(TrainOptions.model_fields) == list(SET)
     assert all(set(use.roles) <= set(ROLES) and set(use.env) <= set(use.roles) for use in ROLE_OPTIONS.values())
     # the enumerations are the envs' (which keep their own cheap check)
-    assert (get_args(RewardAccel), get_args(FormingPenalty), get_args(AccelCharge), get_args(FollowerReward),
-            get_args(GlobalAction)) == (REWARD_ACCELS, FORMING_PENALTIES, ACCEL_CHARGES, FOLLOWER_REWARDS, GLOBAL_ACTIONS)
+    assert (get_args(RewardAccel), get_args(FormingPenalty), get_args(AccelCharge), get_args(RiskySpeed),
+            get_args(FollowerReward), get_args(GlobalAction)) == \
+        (REWARD_ACCELS, FORMING_PENALTIES, ACCEL_CHARGES, RISKY_SPEEDS, FOLLOWER_REWARDS, GLOBAL_ACTIONS)
     assert TTC_PENALTY_BELOW_S == CRITICAL_TTC_S
     assert TrainOptions().local_accel_weight == REWARDS_LOCAL_ACCEL_WEIGHT
     assert TrainOptions().follower_time_headway_s == REWARDS_FOLLOWER_TIME_HEADWAY_S

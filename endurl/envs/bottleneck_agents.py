@@ -39,7 +39,7 @@ from endurl.envs.bottleneck import (
     BOTTLENECK_WARMUP_STEPS,
     BottleneckRun,
 )
-from endurl.envs.rewards import bottleneck_rv_reward, check_reward_kind
+from endurl.envs.rewards import bottleneck_rv_reward, check_reward_kind, check_risky_speed
 from endurl.sim.networks import RV_FLOW_ID
 
 
@@ -74,8 +74,8 @@ class BottleneckFleet(TrainingEnv):
 
     def __init__(self, reward: str = "efficiency", csc=None, penetration: float = BOTTLENECK_TRAIN_PENETRATION,
                  inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H, warmup_steps: int = BOTTLENECK_WARMUP_STEPS,
-                 horizon_steps: int = BOTTLENECK_HORIZON_STEPS) -> None:
-        self.keep_options(reward_kind=check_reward_kind(reward))
+                 horizon_steps: int = BOTTLENECK_HORIZON_STEPS, risky_speed: str = "own") -> None:
+        self.keep_options(reward_kind=check_reward_kind(reward), risky_speed=check_risky_speed(risky_speed))
         self.run = BottleneckRun(inflow_veh_per_h, penetration, warmup_steps, horizon_steps)
         self.adapter = DispersedAdapter(csc)
         self.csc_source = self.adapter.csc_source
@@ -124,7 +124,9 @@ class BottleneckFleet(TrainingEnv):
         speed = np.where(left, speed_before, self._speed[stays] if len(ids) else speed_before)
         next_obs = obs_before.copy()
         next_obs[~left] = obs[where[~left]]
-        rewards = bottleneck_rv_reward(self.reward_kind, speed, a, stage)
+        # closing speed on the leader after the step: obs column 2 is (v_leader − v)/10
+        closing = np.where(left, 0.0, -10.0 * next_obs[:, 2].astype(np.float64))
+        rewards = bottleneck_rv_reward(self.reward_kind, speed, a, stage, self.risky_speed, closing)
         truncated = self.run.truncated
         return FleetStep(acted, np.asarray(rewards, dtype=np.float64), left, next_obs, ids, obs, truncated,
                          self.run.episode_info() if truncated else {})
@@ -142,9 +144,10 @@ class BottleneckRVEnv(MultiAgentEnv):
 
     def __init__(self, reward: str = "efficiency", csc=None, penetration: float = BOTTLENECK_TRAIN_PENETRATION,
                  inflow_veh_per_h: float = BOTTLENECK_INFLOW_VEH_PER_H, warmup_steps: int = BOTTLENECK_WARMUP_STEPS,
-                 horizon_steps: int = BOTTLENECK_HORIZON_STEPS) -> None:
+                 horizon_steps: int = BOTTLENECK_HORIZON_STEPS, risky_speed: str = "own") -> None:
         super().__init__()
-        self.fleet = BottleneckFleet(reward, csc, penetration, inflow_veh_per_h, warmup_steps, horizon_steps)
+        self.fleet = BottleneckFleet(reward, csc, penetration, inflow_veh_per_h, warmup_steps, horizon_steps,
+                                     risky_speed)
         self.run, self.adapter = self.fleet.run, self.fleet.adapter
         self.reward_kind = self.fleet.reward_kind
         self.csc_source = self.fleet.csc_source

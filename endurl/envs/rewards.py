@@ -181,13 +181,30 @@ def safety_stability_ring_reward(v_star, accel, stage, forming_penalty: str = "a
     return r + forming * np.minimum(-1.0, LAMBDA_3 * mag)
 
 
-def safety_stability_bottleneck_reward(v_star, speed, accel, stage):
+# bottleneck safety+stability: what its Forming/Congested/Undefined speed term charges (docs/method.md §5:
+# "own", the RV's speed; "closing": only its closing speed on the leader, docs/method.md §8)
+RISKY_SPEEDS = ("own", "closing")
+
+
+def check_risky_speed(which: str) -> str:
+    if which not in RISKY_SPEEDS:
+        raise ValueError(f"risky_speed: must be one of {', '.join(RISKY_SPEEDS)}, got {which!r}")
+    return which
+
+
+def safety_stability_bottleneck_reward(v_star, speed, accel, stage, risky_speed: str = "own", closing=None):
     """``0.5·v* − 4|a|``; Forming/Congested/Undefined: ``+ λ4·v_n``, and if also ``a ≥ 0``
-    ``+ min(−2, λ5|a|)`` (docs/method.md §5, bottleneck, where ``v* = v_n``)."""
+    ``+ min(−2, λ5|a|)`` (docs/method.md §5, bottleneck, where ``v* = v_n``). ``risky_speed``
+    "closing" charges ``λ4·closing`` (``max(0, v − v_leader)``) there instead of ``λ4·v_n``, and the
+    not-braking term only while closing."""
     a, c = np.asarray(accel, dtype=float), np.asarray(stage)
     mag = np.abs(a)
     r = 0.5 * np.asarray(v_star, dtype=float) - 4.0 * mag
     risky = (c == CongestionStage.FORMING) | (c == CongestionStage.CONGESTED) | (c == CongestionStage.UNDEFINED)
+    if risky_speed == "closing":
+        closing = np.maximum(0.0, np.asarray(closing, dtype=float))
+        r = r + risky * (LAMBDA_4 * closing)
+        return r + (risky & (a >= 0) & (closing > 0)) * np.minimum(-2.0, LAMBDA_5 * mag)
     r = r + risky * (LAMBDA_4 * np.asarray(speed, dtype=float))
     return r + (risky & (a >= 0)) * np.minimum(-2.0, LAMBDA_5 * mag)
 
@@ -201,10 +218,10 @@ def ring_leader_reward(kind: str, speeds_mps, accel, stage, forming_penalty: str
     return efficiency_reward(v_star, accel, stage)
 
 
-def bottleneck_rv_reward(kind: str, speed, accel, stage):
+def bottleneck_rv_reward(kind: str, speed, accel, stage, risky_speed: str = "own", closing=None):
     """The rewards of docs/method.md §5 in the bottleneck (``v* = v_n``): efficiency or safety+stability, per RV."""
     if check_reward_kind(kind) == "safety":
-        return safety_stability_bottleneck_reward(speed, speed, accel, stage)
+        return safety_stability_bottleneck_reward(speed, speed, accel, stage, risky_speed, closing)
     return efficiency_reward(speed, accel, stage)
 
 

@@ -35,6 +35,7 @@ RING_LEADER_ROLES = ("leader", "follower")
 RewardAccel = Literal["commanded", "realised", "larger"]  # endurl/envs/rewards.py REWARD_ACCELS
 FormingPenalty = Literal["always", "accelerating", "beyond_zone"]  # endurl/envs/rewards.py FORMING_PENALTIES
 AccelCharge = Literal["abs", "square"]  # endurl/envs/rewards.py ACCEL_CHARGES
+RiskySpeed = Literal["own", "closing"]  # endurl/envs/rewards.py RISKY_SPEEDS
 FollowerReward = Literal["paper", "headway"]  # endurl/envs/rewards.py FOLLOWER_REWARDS
 GlobalAction = Literal["flow", "centred", "speed"]  # endurl/envs/adapters.py GLOBAL_ACTIONS
 Sampler = Literal["fleet", "multi_agent"]  # how the bottleneck's dispersed RVs are sampled (endurl/rl/config.py)
@@ -143,6 +144,8 @@ class TrainOptions(BaseModel):
     """ring safety+stability leader: its reward's acceleration terms charge |a| (docs/method.md §5)
     or a² ("square": braking hard and late costs more than braking gently and early, which under
     |a| cost the same; docs/method.md §8)"""
+    risky_speed: RiskySpeed = "own"
+    """bottleneck safety+stability RVs: in Forming/Congested/Undefined charge the own speed (the paper) or only the closing speed on the leader"""
     ttc_penalty: bool = False
     """ring leader: add −ttc_penalty_weight·max(0, ttc_penalty_below_s − TTC) to its reward (not in the
     paper; docs/method.md §5.1)"""
@@ -253,6 +256,8 @@ ROLE_OPTIONS: dict[str, OptionUse] = {
                               env=("leader",), controllers=("endurl_safety",)),
     "accel_charge": OptionUse("the ring safety+stability leader (and a platoon's leader)", RING_LEADER_ROLES,
                               env=("leader",), controllers=("endurl_safety",)),
+    "risky_speed": OptionUse("the bottleneck's safety+stability RVs", ("dispersed",), env=("dispersed",),
+                             controllers=("endurl_safety",)),
     "ttc_penalty": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_below_s": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
     "ttc_penalty_weight": OptionUse(_RING_LEADER, RING_LEADER_ROLES, env=("leader",)),
