@@ -132,6 +132,23 @@ for _ in range(80):
     total += r
 out["global"] = {"obs": len(o), "actions": g.action_space.shape[0], "reward_sum": total,
                  "outflow": info["outflow_veh"], "truncated": tr}
+g.close()
+from endurl.csc.labels import CongestionStage as C
+from endurl.envs.bottleneck_agents import BottleneckFleet
+fleet_rewards = {}
+for risky_speed in ("own", "closing"):  # the same seed and zero actions: the same traffic
+    f = BottleneckFleet(reward="safety", penetration=0.2, warmup_steps=60, horizon_steps=200, risky_speed=risky_speed)
+    ids, _, _ = f.reset(seed=1)
+    rows = []
+    for _ in range(200):
+        stage = f._stage.copy()
+        step = f.step(np.zeros(len(ids)))
+        risky = np.isin(stage, [C.FORMING, C.CONGESTED, C.UNDEFINED])
+        rows += [[float(r), bool(k)] for r, k in zip(step.rewards, risky)]
+        ids = step.ids
+    f.close()
+    fleet_rewards[risky_speed] = rows
+out["fleet_rewards"] = fleet_rewards
 print("RESULT" + json.dumps(out, default=str))
 '''
 
@@ -158,3 +175,14 @@ def test_rl_global_env_rewards_the_outflow(checked):
     assert (g["obs"], g["actions"]) == (169, 32)
     assert g["truncated"] and g["reward_sum"] > 0
     assert g["reward_sum"] <= g["outflow"]  # vehicles that left during the horizon, out of all that left
+
+
+@pytest.mark.integration
+def test_closing_speed_reward_charges_less_than_the_own_speed_and_only_in_the_risky_stages(checked):
+    own, closing = (np.array(checked["fleet_rewards"][k]) for k in ("own", "closing"))
+    assert own.shape == closing.shape and own[:, 1].tolist() == closing[:, 1].tolist()  # the same traffic
+    risky = own[:, 1].astype(bool)
+    assert risky.any() and (~risky).any()
+    assert np.array_equal(own[~risky, 0], closing[~risky, 0])  # outside the risky stages: the paper's reward
+    # there the closing speed (≤ the own speed) is charged instead, the not-braking term only while closing
+    assert (closing[risky, 0] >= own[risky, 0]).all() and (closing[risky, 0] > own[risky, 0]).any()

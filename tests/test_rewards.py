@@ -57,6 +57,10 @@ def test_safety_stability_bottleneck(accel, stage, expected):
 def test_safety_stability_bottleneck_closing_speed(accel, stage, closing, expected):
     got = R.safety_stability_bottleneck_reward(5.0, 5.0, accel, stage, risky_speed="closing", closing=closing)
     assert got == pytest.approx(expected)
+    with pytest.raises(ValueError, match="risky_speed: must be one of own, closing"):
+        R.safety_stability_bottleneck_reward(5.0, 5.0, accel, stage, risky_speed="close", closing=closing)
+    with pytest.raises(ValueError, match="closing"):
+        R.safety_stability_bottleneck_reward(5.0, 5.0, accel, stage, risky_speed="closing")
 
 
 def test_follower_reward_best_for_a_tight_matched_platoon():

@@ -30,6 +30,7 @@ from typing import ClassVar
 import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
+from endurl.csc.observation import SPEED_SCALE_MPS
 from endurl.envs.adapters import DispersedAdapter, agent_actions
 from endurl.envs.base import TrainingEnv
 from endurl.envs.bottleneck import (
@@ -68,8 +69,10 @@ class BottleneckFleet(TrainingEnv):
     ``reset(seed)`` → ``(ids, obs, info)``; ``step(accel)`` with one commanded acceleration per
     RV of ``ids`` (m/s², bounded to ±3 here) → :class:`FleetStep`. ``csc`` as in
     :class:`endurl.envs.ring.RingLeaderEnv` (None: the ground-truth label fallback, flagged in
-    ``csc_source``). One per process (libsumo); SUMO starts at the first reset. Its episode seed,
-    reset and close are :class:`endurl.envs.base.TrainingEnv`'s; its ``step`` is its own (arrays).
+    ``csc_source``). ``risky_speed``: what the safety+stability reward charges in the risky stages
+    (:func:`endurl.envs.rewards.safety_stability_bottleneck_reward`). One per process (libsumo);
+    SUMO starts at the first reset. Its episode seed, reset and close are
+    :class:`endurl.envs.base.TrainingEnv`'s; its ``step`` is its own (arrays).
     """
 
     def __init__(self, reward: str = "efficiency", csc=None, penetration: float = BOTTLENECK_TRAIN_PENETRATION,
@@ -124,8 +127,9 @@ class BottleneckFleet(TrainingEnv):
         speed = np.where(left, speed_before, self._speed[stays] if len(ids) else speed_before)
         next_obs = obs_before.copy()
         next_obs[~left] = obs[where[~left]]
-        # closing speed on the leader after the step: obs column 2 is (v_leader − v)/10
-        closing = np.where(left, 0.0, -10.0 * next_obs[:, 2].astype(np.float64))
+        closing = None
+        if self.risky_speed == "closing":  # v − v_leader after the step, from the leader observation's Δv
+            closing = np.where(left, 0.0, -SPEED_SCALE_MPS * next_obs[:, 2].astype(np.float64))
         rewards = bottleneck_rv_reward(self.reward_kind, speed, a, stage, self.risky_speed, closing)
         truncated = self.run.truncated
         return FleetStep(acted, np.asarray(rewards, dtype=np.float64), left, next_obs, ids, obs, truncated,

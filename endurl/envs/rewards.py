@@ -201,7 +201,9 @@ def safety_stability_bottleneck_reward(v_star, speed, accel, stage, risky_speed:
     mag = np.abs(a)
     r = 0.5 * np.asarray(v_star, dtype=float) - 4.0 * mag
     risky = (c == CongestionStage.FORMING) | (c == CongestionStage.CONGESTED) | (c == CongestionStage.UNDEFINED)
-    if risky_speed == "closing":
+    if check_risky_speed(risky_speed) == "closing":
+        if closing is None:
+            raise ValueError("closing: risky_speed 'closing' needs each RV's closing speed on its leader (m/s)")
         closing = np.maximum(0.0, np.asarray(closing, dtype=float))
         r = r + risky * (LAMBDA_4 * closing)
         return r + (risky & (a >= 0) & (closing > 0)) * np.minimum(-2.0, LAMBDA_5 * mag)

@@ -145,7 +145,9 @@ class TrainOptions(BaseModel):
     or a² ("square": braking hard and late costs more than braking gently and early, which under
     |a| cost the same; docs/method.md §8)"""
     risky_speed: RiskySpeed = "own"
-    """bottleneck safety+stability RVs: in Forming/Congested/Undefined charge the own speed (the paper) or only the closing speed on the leader"""
+    """bottleneck safety+stability RVs: in Forming/Congested/Undefined their reward charges the RV's
+    own speed (docs/method.md §5) or only its closing speed on the leader ("closing"; tried against
+    the stopped road and the WAR miss, not the default: docs/method.md §8)"""
     ttc_penalty: bool = False
     """ring leader: add −ttc_penalty_weight·max(0, ttc_penalty_below_s − TTC) to its reward (not in the
     paper; docs/method.md §5.1)"""
